@@ -1,0 +1,71 @@
+"""Small device helpers: quaternions, ellipsoid shape matrices, safe normalisation.
+
+Quaternions are Warp's ``(x, y, z, w)``, body to world. See ``warpmag.kernels`` for all conventions.
+"""
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.func
+def safe_normalize(v: wp.vec3, fallback: wp.vec3):
+    """Return ``v / |v|``, or ``fallback`` when ``|v|`` is (numerically) zero."""
+    n = wp.length(v)
+    if n > 1.0e-30:
+        return v / n
+    return fallback
+
+
+@wp.func
+def quat_to_matrix(q: wp.quat):
+    """Rotation matrix R (body to world) of a unit quaternion; columns are the body axes in world."""
+    return wp.quat_to_matrix(q)
+
+
+@wp.func
+def ellipsoid_axes_matrix(q: wp.quat, axes: wp.vec3):
+    """M = R diag(a, b, c): maps the unit sphere (body) onto the ellipsoid (world, centred)."""
+    r = wp.quat_to_matrix(q)
+    return r * wp.diag(axes)
+
+
+@wp.func
+def ellipsoid_shape_matrix(q: wp.quat, axes: wp.vec3):
+    """A = R diag(1/a^2, 1/b^2, 1/c^2) R^T, so that the surface is (x - c)^T A (x - c) = 1."""
+    r = wp.quat_to_matrix(q)
+    inv2 = wp.vec3(1.0 / (axes[0] * axes[0]), 1.0 / (axes[1] * axes[1]), 1.0 / (axes[2] * axes[2]))
+    return r * wp.diag(inv2) * wp.transpose(r)
+
+
+@wp.func
+def ellipsoid_support(q: wp.quat, axes: wp.vec3, d: wp.vec3):
+    """Offset from the centre of the surface point farthest along direction ``d`` (world, unit).
+
+    With M = R diag(a, b, c), the support point is M M^T d / |M^T d|.
+    """
+    db = wp.quat_rotate_inv(q, d)
+    s = wp.vec3(axes[0] * db[0], axes[1] * db[1], axes[2] * db[2])
+    h = wp.length(s)
+    pb = wp.vec3(axes[0] * s[0], axes[1] * s[1], axes[2] * s[2]) / wp.max(h, 1.0e-30)
+    return wp.quat_rotate(q, pb)
+
+
+@wp.func
+def ellipsoid_extent(q: wp.quat, axes: wp.vec3, d: wp.vec3):
+    """Support distance h(d) = |M^T d| of the centred ellipsoid along unit direction ``d``."""
+    db = wp.quat_rotate_inv(q, d)
+    return wp.length(wp.vec3(axes[0] * db[0], axes[1] * db[1], axes[2] * db[2]))
+
+
+@wp.func
+def ellipsoid_gaussian_radius(axes: wp.vec3, pb: wp.vec3):
+    """Radius of Gaussian curvature 1/sqrt(K) of the ellipsoid at body-frame surface point ``pb``.
+
+    K = 1 / (a^2 b^2 c^2 (x^2/a^4 + y^2/b^4 + z^2/c^4)^2).
+    """
+    a2 = axes[0] * axes[0]
+    b2 = axes[1] * axes[1]
+    c2 = axes[2] * axes[2]
+    s = pb[0] * pb[0] / (a2 * a2) + pb[1] * pb[1] / (b2 * b2) + pb[2] * pb[2] / (c2 * c2)
+    return axes[0] * axes[1] * axes[2] * s

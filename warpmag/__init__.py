@@ -1,0 +1,27 @@
+"""warpmag: iron filings on a plate over magnets, coils and wires, simulated with NVIDIA Warp.
+
+Public API::
+
+    scene = warpmag.load_scene("bar_magnet")          # or a path to a TOML scene file
+    sim = warpmag.Simulation(scene, particles=None, device=None, seed=0)
+    sim.run(steps, progress=True, out_dir="out/bar_magnet")
+    sim.state.positions, sim.state.orientations, sim.state.semi_axes, sim.state.moments
+
+Units are SI; quaternions are (x, y, z, w), body to world; a particle's semi-axes (a, b, c),
+a >= b >= c, lie along body x, y, z. ``import warpmag`` does not import USD, MPI or the renderer.
+"""
+
+__version__ = "0.1.0"
+
+import os as _os
+
+import warp as _wp
+
+# Warp's start-up banner and per-module compile messages are noise for warpmag's users;
+# WARPMAG_VERBOSE=1 (or `warpmag run --verbose`) brings them back.
+_wp.config.quiet = not _os.environ.get("WARPMAG_VERBOSE")
+
+from .scene import Scene, SceneError, load_scene  # noqa: E402
+from .simulation import DeviceError, Simulation, SimulationError, resolve_device  # noqa: E402
+
+__all__ = ["Scene", "SceneError", "load_scene", "Simulation", "SimulationError", "DeviceError", "resolve_device", "__version__"]

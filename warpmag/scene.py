@@ -1,0 +1,453 @@
+"""Scene files: TOML, validated on load into a :class:`Scene`.
+
+A scene names the field sources, the plate, the particle population (count, shapes, material),
+the strewing region, the contact law, the physics switches, the time step and the output. Every
+length is in metres, every time in seconds, fields in tesla (see ``docs/user-guide.md`` for every
+key with its unit and default).
+
+Validation is strict: an unknown key, a value of the wrong type, a non-positive length or an
+unknown source type raises :class:`SceneError`, whose message names the file, the key and what is
+allowed. Nothing is built or run before the whole file has passed.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal, Union
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+__all__ = ["Scene", "SceneError", "load_scene", "parse_scene", "apply_overrides"]
+
+
+class SceneError(ValueError):
+    """A scene file could not be read or failed validation (the message says where and why)."""
+
+
+PositiveFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
+NonNegFloat = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+Vec3 = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
+Quat = tuple[FiniteFloat, FiniteFloat, FiniteFloat, FiniteFloat]
+Range = tuple[FiniteFloat, FiniteFloat]
+LengthSpec = Union[PositiveFloat, tuple[PositiveFloat, PositiveFloat]]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+# --------------------------------------------------------------------------------------------
+# Field sources. The keys are the constructor arguments of warpmag.fields' source classes.
+# --------------------------------------------------------------------------------------------
+
+
+def _nonzero(v: Vec3, what: str) -> Vec3:
+    if math.hypot(*v) == 0.0:
+        raise ValueError(f"{what} must be a non-zero vector")
+    return v
+
+
+class CuboidSource(_Strict):
+    """Uniformly magnetized box (a bar magnet)."""
+
+    type: Literal["cuboid"]
+    center: Vec3
+    """Centre [m]."""
+    dimensions: tuple[PositiveFloat, PositiveFloat, PositiveFloat]
+    """Full edge lengths along the box's local x, y, z [m]."""
+    polarization: Vec3
+    """Magnetic polarization J = mu0 M in the box's local frame [T]."""
+    rotation: Quat | None = None
+    """Orientation (x, y, z, w), local to world; ``None`` is the identity."""
+
+    @field_validator("rotation")
+    @classmethod
+    def _unit(cls, v):
+        if v is not None and math.sqrt(sum(c * c for c in v)) == 0.0:
+            raise ValueError("rotation must be a non-zero quaternion (x, y, z, w)")
+        return v
+
+
+class CylinderSource(_Strict):
+    """Axially magnetized cylinder."""
+
+    type: Literal["cylinder"]
+    center: Vec3
+    axis: Vec3
+    """Cylinder axis (normalised on load)."""
+    diameter: PositiveFloat
+    height: PositiveFloat
+    polarization: FiniteFloat
+    """Polarization along ``axis`` [T]."""
+
+    _axis = field_validator("axis")(lambda cls, v: _nonzero(v, "axis"))
+
+
+class LoopSource(_Strict):
+    """Circular current loop; positive current circulates right-handed about ``normal``."""
+
+    type: Literal["loop"]
+    center: Vec3
+    normal: Vec3
+    radius: PositiveFloat
+    current: FiniteFloat
+    """Current [A]."""
+
+    _normal = field_validator("normal")(lambda cls, v: _nonzero(v, "normal"))
+
+
+class SolenoidSource(_Strict):
+    """Air-core coil of ``turns`` turns, right-handed about ``axis``."""
+
+    type: Literal["solenoid"]
+    center: Vec3
+    axis: Vec3
+    radius: PositiveFloat
+    length: PositiveFloat
+    turns: Annotated[int, Field(gt=0)]
+    current: FiniteFloat
+
+    _axis = field_validator("axis")(lambda cls, v: _nonzero(v, "axis"))
+
+
+class WireSource(_Strict):
+    """Straight conductor from ``start`` to ``end`` carrying ``current`` [A] in that direction."""
+
+    type: Literal["wire"]
+    start: Vec3
+    end: Vec3
+    current: FiniteFloat
+    radius: PositiveFloat = 1.0e-3
+    """Conductor radius [m]: drawn, and a collider where contacts are on."""
+
+    @model_validator(mode="after")
+    def _length(self):
+        if self.start == self.end:
+            raise ValueError("wire start and end must differ")
+        return self
+
+
+class DipoleSource(_Strict):
+    """Point dipole."""
+
+    type: Literal["dipole"]
+    center: Vec3
+    moment: Vec3
+    """Moment [A m^2]."""
+
+
+class UniformSource(_Strict):
+    """Uniform applied field."""
+
+    type: Literal["uniform"]
+    B: Vec3
+    """Flux density [T]."""
+
+
+Source = Annotated[
+    Union[CuboidSource, CylinderSource, LoopSource, SolenoidSource, WireSource, DipoleSource, UniformSource],
+    Field(discriminator="type"),
+]
+SOURCE_TYPES = ("cuboid", "cylinder", "loop", "solenoid", "wire", "dipole", "uniform")
+
+# --------------------------------------------------------------------------------------------
+# Sections
+# --------------------------------------------------------------------------------------------
+
+
+class SceneInfo(_Strict):
+    name: str = ""
+    description: str = ""
+
+
+class SimulationSection(_Strict):
+    dt: PositiveFloat = 2.0e-5
+    """Time step [s]."""
+    steps: Annotated[int, Field(gt=0)] = 10000
+    """Number of time steps of a full run."""
+    gravity: Vec3 = (0.0, 0.0, -9.81)
+    """Gravitational acceleration [m/s^2]."""
+    linear_drag: NonNegFloat = 0.0
+    """Linear velocity damping rate [1/s] (air drag and settling): v *= exp(-rate dt)."""
+    angular_drag: NonNegFloat = 0.0
+    """Angular velocity damping rate [1/s]."""
+
+
+class PlateSection(_Strict):
+    z: FiniteFloat = 0.0
+    """Height of the plate's top surface [m]."""
+    size: tuple[PositiveFloat, PositiveFloat] = (0.1, 0.1)
+    """Full extent in x and y [m], centred on the origin; particles beyond the edge fall off."""
+    thickness: PositiveFloat = 1.0e-3
+    """Plate thickness [m] (drawn; the contact is with the top surface)."""
+
+
+class ShapeSpec(_Strict):
+    """One particle species: each semi-axis a fixed length or a [min, max] range (uniform)."""
+
+    weight: PositiveFloat = 1.0
+    """Relative share of the population."""
+    a: LengthSpec
+    b: LengthSpec
+    c: LengthSpec
+
+    @field_validator("a", "b", "c")
+    @classmethod
+    def _range(cls, v):
+        if isinstance(v, tuple) and v[0] > v[1]:
+            raise ValueError(f"range [min, max] needs min <= max, got {list(v)}")
+        return v
+
+
+class ParticlesSection(_Strict):
+    count: Annotated[int, Field(ge=0)] = 1000
+    density: PositiveFloat = 7870.0
+    """Mass density [kg/m^3] (iron: 7870)."""
+    saturation_magnetization: PositiveFloat = 1.7e6
+    """Saturation magnetization Ms [A/m] (iron: 1.7e6)."""
+    susceptibility: PositiveFloat = 1000.0
+    """Intrinsic (initial) susceptibility chi of the material [-] (soft iron: 1e2 .. 1e4)."""
+    magnetization: Literal["soft", "saturated"] = "soft"
+    """Magnetization model: linear soft iron capped at Ms, or the saturated single domain."""
+    shapes: list[ShapeSpec] = Field(default_factory=lambda: [ShapeSpec(a=0.5e-3, b=0.1e-3, c=0.1e-3)], min_length=1)
+
+
+class StrewSection(_Strict):
+    x: Range | None = None
+    """Range of particle centres in x [m]; default: the plate's extent less the largest semi-axis."""
+    y: Range | None = None
+    height: Range = (0.5e-3, 2.0e-3)
+    """Range of centre heights above the plate's top surface [m]."""
+    max_rounds: Annotated[int, Field(gt=0)] = 200
+    """Rounds of redrawing overlapping particles before strewing gives up."""
+
+    @field_validator("x", "y", "height")
+    @classmethod
+    def _ordered(cls, v):
+        if v is not None and v[0] > v[1]:
+            raise ValueError(f"range [min, max] needs min <= max, got {list(v)}")
+        return v
+
+
+class ContactSection(_Strict):
+    youngs_modulus: PositiveFloat = 1.0e8
+    """Young's modulus E [Pa]. Soft-particle DEM runs at reduced stiffness (iron is 2e11) to
+    allow a practical time step; overlaps stay well under 1% of the particle size."""
+    poisson_ratio: Annotated[float, Field(ge=0.0, lt=0.5)] = 0.29
+    restitution: Annotated[float, Field(gt=0.0, le=1.0)] = 0.3
+    """Normal coefficient of restitution [-] (sets the Hertz damping)."""
+    friction_static: NonNegFloat = 0.5
+    friction_dynamic: NonNegFloat = 0.4
+    friction_velocity: PositiveFloat = 1.0e-4
+    """Regularisation speed of Coulomb friction [m/s]."""
+    rolling_friction: NonNegFloat = 0.0
+    """Rolling resistance coefficient [-] (torque mu_r R F_n against rolling)."""
+
+    @model_validator(mode="after")
+    def _mu(self):
+        if self.friction_dynamic > self.friction_static:
+            raise ValueError("friction_dynamic must not exceed friction_static")
+        return self
+
+
+class PhysicsSection(_Strict):
+    gravity: bool = True
+    plate: bool = True
+    """Contact with the plate's top surface."""
+    drag: bool = True
+    magnetism: bool = True
+    """Magnetize the particles in the sources' field; torque m x B and force grad(m.B)."""
+
+
+class OutputSection(_Strict):
+    frames: Annotated[int, Field(gt=0)] = 100
+    """Frames written after the initial one, evenly spaced over the run."""
+    checkpoint_every: Annotated[int, Field(gt=0)] = 10
+    """Write the restart checkpoint every this many frames (and at the end)."""
+
+
+class Scene(_Strict):
+    """A validated scene. ``text`` is the TOML source and ``path`` where it came from."""
+
+    scene: SceneInfo = SceneInfo()
+    simulation: SimulationSection = SimulationSection()
+    plate: PlateSection = PlateSection()
+    particles: ParticlesSection = ParticlesSection()
+    strew: StrewSection = StrewSection()
+    contact: ContactSection = ContactSection()
+    physics: PhysicsSection = PhysicsSection()
+    output: OutputSection = OutputSection()
+    sources: list[Source] = Field(default_factory=list)
+
+    # provenance, not part of the file
+    text: str = Field(default="", exclude=True)
+    path: str = Field(default="<string>", exclude=True)
+
+    @property
+    def name(self) -> str:
+        return self.scene.name or Path(self.path).stem
+
+    @property
+    def plate_z(self) -> float:
+        """Height of the plate's top surface [m]."""
+        return self.plate.z
+
+    @property
+    def field(self):
+        """The scene's applied field: the superposition of its sources (``warpmag.fields``)."""
+        from . import fields
+
+        return fields.Superposition([fields.source_from_config(s.type, s.model_dump(exclude={"type"})) for s in self.sources])
+
+    @model_validator(mode="after")
+    def _check(self):
+        for name in ("x", "y"):
+            r = getattr(self.strew, name)
+            half = self.plate.size[0 if name == "x" else 1] / 2
+            if r is not None and (r[0] < -half or r[1] > half):
+                raise ValueError(f"strew.{name} {list(r)} lies outside the plate (half-extent {half} m)")
+        if self.strew.height[0] <= 0.0:
+            raise ValueError("strew.height must lie above the plate (min > 0)")
+        return self
+
+
+def _model_at(loc: tuple) -> type[BaseModel] | None:
+    """The pydantic model that holds the key at ``loc`` (for listing the allowed keys)."""
+    model: Any = Scene
+    for part in loc[:-1]:
+        if isinstance(part, int):
+            continue
+        if model is Scene and part == "sources":
+            return None
+        field = getattr(model, "model_fields", {}).get(part)
+        if field is None:
+            return None
+        ann = field.annotation
+        args = getattr(ann, "__args__", ())
+        cand = [a for a in (ann, *args) if isinstance(a, type) and issubclass(a, BaseModel)]
+        if not cand:
+            return None
+        model = cand[0]
+    return model
+
+
+def _format_errors(err: ValidationError, path: str, data: dict) -> str:
+    lines = []
+    for e in err.errors():
+        loc = tuple(e["loc"])
+        # drop pydantic's union-member tags such as 'cuboid' after a list index of sources
+        clean = []
+        for i, p in enumerate(loc):
+            if i > 0 and loc[0] == "sources" and isinstance(loc[i - 1], int) and p in SOURCE_TYPES:
+                continue
+            clean.append(p)
+        key = ".".join(f"[{p}]" if isinstance(p, int) else str(p) for p in clean).replace(".[", "[")
+        if not key:
+            key = "<top level>"
+        msg = e["msg"]
+        if e["type"] == "extra_forbidden":
+            allowed = None
+            if clean and clean[0] == "sources" and len(clean) >= 3:
+                src = _lookup(data, clean[:2])
+                t = src.get("type") if isinstance(src, dict) else None
+                cls = _source_class(t)
+                if cls is not None:
+                    allowed = [k for k in cls.model_fields]
+            else:
+                model = _model_at(tuple(clean))
+                if model is not None:
+                    allowed = [k for k, f in model.model_fields.items() if not f.exclude]
+            msg = "unknown key" + (f"; allowed keys here: {', '.join(allowed)}" if allowed else "")
+        elif e["type"] in ("union_tag_invalid", "union_tag_not_found"):
+            msg = f"unknown or missing source type; allowed types: {', '.join(SOURCE_TYPES)}"
+        elif "input" in e and e["type"] not in ("missing",):
+            inp = e["input"]
+            if not isinstance(inp, dict):
+                msg = f"{msg} (got {inp!r})"
+        lines.append(f"  key '{key}': {msg}")
+    n = len(lines)
+    return f"scene file '{path}': {n} error{'s' if n > 1 else ''}:\n" + "\n".join(lines)
+
+
+def _source_class(t):
+    for cls in (CuboidSource, CylinderSource, LoopSource, SolenoidSource, WireSource, DipoleSource, UniformSource):
+        if cls.model_fields["type"].annotation.__args__[0] == t:
+            return cls
+    return None
+
+
+def _lookup(data, loc):
+    cur = data
+    for p in loc:
+        try:
+            cur = cur[p]
+        except (KeyError, IndexError, TypeError):
+            return None
+    return cur
+
+
+def parse_scene(text: str, path: str = "<string>", overrides: dict | None = None) -> Scene:
+    """Parse and validate TOML ``text``; ``overrides`` maps dotted keys to values (applied first)."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SceneError(f"scene file '{path}': not valid TOML: {exc}") from None
+    if overrides:
+        data = apply_overrides(data, overrides, path)
+    try:
+        scene = Scene.model_validate(data)
+    except ValidationError as exc:
+        raise SceneError(_format_errors(exc, path, data)) from None
+    return scene.model_copy(update={"text": text, "path": path})
+
+
+def apply_overrides(data: dict, overrides: dict, path: str = "<string>") -> dict:
+    """Return a copy of ``data`` with dotted-key ``overrides`` set (e.g. ``simulation.dt``)."""
+    import copy
+
+    data = copy.deepcopy(data)
+    for key, value in overrides.items():
+        parts = key.split(".")
+        cur = data
+        for p in parts[:-1]:
+            nxt = cur.get(p) if isinstance(cur, dict) else None
+            if nxt is None:
+                nxt = {}
+                cur[p] = nxt
+            if not isinstance(nxt, dict):
+                raise SceneError(f"scene file '{path}': override '{key}': '{p}' is not a table")
+            cur = nxt
+        cur[parts[-1]] = value
+    return data
+
+
+def load_scene(name_or_path: str | Path, overrides: dict | None = None) -> Scene:
+    """Load a built-in scene by name (``bar_magnet``) or a scene file by path, and validate it.
+
+    Args:
+        name_or_path: a built-in scene name (see ``warpmag scenes``) or the path of a TOML file.
+        overrides: dotted keys to set before validation, e.g. ``{"particles.count": 500}``.
+
+    Raises:
+        SceneError: the file is missing, is not TOML, or fails validation.
+    """
+    from warpmag import scenes as builtin
+
+    name = str(name_or_path)
+    p = Path(name)
+    if p.suffix != ".toml" and not p.exists() and name in builtin.scene_names():
+        res = builtin.scene_path(name)
+        return parse_scene(res.read_text(encoding="utf-8"), path=f"{name} (built-in)", overrides=overrides)
+    if not p.exists():
+        known = ", ".join(builtin.scene_names())
+        raise SceneError(f"scene file '{name}': no such file, and not a built-in scene (built-in: {known})")
+    if p.is_dir():
+        raise SceneError(f"scene file '{name}': is a directory, expected a .toml file")
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SceneError(f"scene file '{name}': cannot be read: {exc}") from None
+    return parse_scene(text, path=str(p), overrides=overrides)

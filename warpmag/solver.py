@@ -1,0 +1,125 @@
+"""The time step: one kernel launch per enabled physics stage, in a fixed order.
+
+``SolverSoftDEM.step(state)`` reads as a table of contents::
+
+    clear_wrench            f = tau = 0
+    stage.eval(...)         each enabled force stage adds its forces and torques, in order:
+                              magnetics   (magnetize; field torque m x B and force grad(m.B))
+                              contacts    (particle-particle)
+                              plate       (ellipsoid-plane contact)
+    integrate_rigid         v, x, omega, q (quaternion renormalised)
+
+A stage that a scene switches off is not built, so it costs nothing. Each stage gathers its own
+particle's forces (thread i writes only particle i), so a run repeats bit for bit on one device.
+On CUDA, ``advance`` captures a block of steps into a graph once and replays it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import warp as wp
+
+from .kernels import integrate as kint
+from .kernels import plate as kplate
+from .model import Model
+from .state import State
+
+__all__ = ["SolverSoftDEM", "PlateStage"]
+
+
+class PlateStage:
+    """Contact of every particle with the plate's top surface."""
+
+    name = "plate"
+
+    def eval(self, model: Model, state: State):
+        wp.launch(
+            kplate.eval_plate_contact,
+            dim=model.particle_count,
+            inputs=[
+                model.particle_axes,
+                model.particle_mass,
+                model.particle_inertia,
+                model.plate_z,
+                model.plate_half,
+                model.material,
+                state.particle_pos,
+                state.particle_quat,
+                state.particle_vel,
+                state.particle_omega,
+            ],
+            outputs=[state.particle_f, state.particle_tau],
+            device=model.device,
+        )
+
+
+class SolverSoftDEM:
+    """Soft-particle molecular dynamics of rigid ellipsoids with a fixed time step ``dt`` [s]."""
+
+    def __init__(self, model: Model, dt: float, stages: list | None = None):
+        self.model = model
+        self.dt = float(dt)
+        sim = model.scene.simulation
+        drag = model.scene.physics.drag
+        # per-step velocity factors exp(-rate dt)
+        self.linear_damping = math.exp(-sim.linear_drag * self.dt) if drag else 1.0
+        self.angular_damping = math.exp(-sim.angular_drag * self.dt) if drag else 1.0
+        if stages is None:
+            stages = []
+            if model.scene.physics.plate:
+                stages.append(PlateStage())
+        self.stages = stages
+        self._graph = None
+        self._graph_steps = 0
+
+    def step(self, state: State):
+        """Advance ``state`` by one time step (launches only; no host synchronisation)."""
+        model = self.model
+        n = model.particle_count
+        if n:
+            wp.launch(kint.clear_wrench, dim=n, inputs=[], outputs=[state.particle_f, state.particle_tau], device=model.device)
+            for stage in self.stages:
+                stage.eval(model, state)
+            wp.launch(
+                kint.integrate_rigid,
+                dim=n,
+                inputs=[
+                    model.particle_inv_mass,
+                    model.particle_inertia,
+                    model.gravity,
+                    self.linear_damping,
+                    self.angular_damping,
+                    self.dt,
+                    state.particle_f,
+                    state.particle_tau,
+                ],
+                outputs=[state.particle_pos, state.particle_quat, state.particle_vel, state.particle_omega],
+                device=model.device,
+            )
+        state.step += 1
+        state.time = state.step * self.dt
+
+    def advance(self, state: State, steps: int, graph_steps: int = 10):
+        """Advance ``state`` by ``steps`` steps; on CUDA, in captured graphs of ``graph_steps`` steps."""
+        device = self.model.device
+        use_graph = device.is_cuda and self.model.particle_count > 0 and all(getattr(s, "capturable", True) for s in self.stages)
+        if not use_graph:
+            for _ in range(steps):
+                self.step(state)
+            return
+        full, rest = divmod(steps, graph_steps)
+        if full:
+            if self._graph is None or self._graph_steps != graph_steps or self._graph_state is not state:
+                step0 = state.step
+                with wp.ScopedCapture(device=device) as cap:
+                    for _ in range(graph_steps):
+                        self.step(state)
+                state.step = step0  # the capture only recorded the launches
+                self._graph, self._graph_steps, self._graph_state = cap.graph, graph_steps, state
+            for _ in range(full):
+                wp.capture_launch(self._graph)
+            state.step += full * graph_steps
+            state.time = state.step * self.dt
+        for _ in range(rest):
+            self.step(state)

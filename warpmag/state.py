@@ -1,0 +1,86 @@
+"""State: what changes every step, as Warp arrays on the simulation device.
+
+Shapes are (particle_count,). Orientation quaternions are (x, y, z, w), body to world.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+__all__ = ["State", "Snapshot"]
+
+
+@dataclass
+class Snapshot:
+    """Numpy copies of a state at one step (what writers and users read)."""
+
+    step: int
+    time: float
+    positions: np.ndarray
+    """Centres [m], (N, 3)."""
+    orientations: np.ndarray
+    """Quaternions (x, y, z, w), body to world, (N, 4)."""
+    velocities: np.ndarray
+    """Linear velocities [m/s], (N, 3)."""
+    angular_velocities: np.ndarray
+    """World-frame angular velocities [rad/s], (N, 3)."""
+    moments: np.ndarray
+    """Magnetic moments [A m^2], (N, 3)."""
+    semi_axes: np.ndarray
+    """Semi-axes (a, b, c) [m], (N, 3)."""
+
+
+class State:
+    """Time-varying per-particle arrays, plus the step counter and time."""
+
+    def __init__(self, particle_count: int, device):
+        self.device = wp.get_device(device)
+        n = particle_count
+        self.particle_count = n
+        z3 = lambda: wp.zeros(n, dtype=wp.vec3, device=self.device)  # noqa: E731
+        self.particle_pos = z3()
+        """Centre positions [m], dtype vec3."""
+        self.particle_quat = wp.zeros(n, dtype=wp.quat, device=self.device)
+        """Orientations (x, y, z, w), body to world, dtype quat."""
+        self.particle_vel = z3()
+        """Linear velocities [m/s], dtype vec3."""
+        self.particle_omega = z3()
+        """World-frame angular velocities [rad/s], dtype vec3."""
+        self.particle_moment = z3()
+        """Magnetic moments [A m^2], dtype vec3."""
+        self.particle_f = z3()
+        """Force accumulator [N], dtype vec3."""
+        self.particle_tau = z3()
+        """Torque accumulator about the centre [N m], dtype vec3."""
+        self.step = 0
+        self.time = 0.0
+
+    def assign(self, positions, orientations, velocities=None, angular_velocities=None, moments=None):
+        """Copy host arrays into the state (missing ones are zeroed)."""
+        n = self.particle_count
+
+        def put(dst, src, k):
+            a = np.zeros((n, k)) if src is None else np.asarray(src, dtype=np.float64).reshape(n, k)
+            dst.assign(wp.array(a, dtype=dst.dtype, device=self.device))
+
+        put(self.particle_pos, positions, 3)
+        put(self.particle_quat, orientations, 4)
+        put(self.particle_vel, velocities, 3)
+        put(self.particle_omega, angular_velocities, 3)
+        put(self.particle_moment, moments, 3)
+
+    def snapshot(self, semi_axes: np.ndarray) -> Snapshot:
+        """Numpy copies of the state (one device-to-host copy per array)."""
+        return Snapshot(
+            step=self.step,
+            time=self.time,
+            positions=self.particle_pos.numpy().copy(),
+            orientations=self.particle_quat.numpy().copy(),
+            velocities=self.particle_vel.numpy().copy(),
+            angular_velocities=self.particle_omega.numpy().copy(),
+            moments=self.particle_moment.numpy().copy(),
+            semi_axes=semi_axes.copy(),
+        )
