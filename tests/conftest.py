@@ -28,5 +28,5 @@ def pytest_generate_tests(metafunc):
 def pytest_configure(config):
     import warp as wp
 
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     wp.init()

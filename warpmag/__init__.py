@@ -19,7 +19,8 @@ import warp as _wp
 
 # Warp's start-up banner and per-module compile messages are noise for warpmag's users;
 # WARPMAG_VERBOSE=1 (or `warpmag run --verbose`) brings them back.
-_wp.config.quiet = not _os.environ.get("WARPMAG_VERBOSE")
+if not _os.environ.get("WARPMAG_VERBOSE"):
+    _wp.config.log_level = _wp.LOG_WARNING
 
 from .scene import Scene, SceneError, load_scene  # noqa: E402
 from .simulation import DeviceError, Simulation, SimulationError, resolve_device  # noqa: E402

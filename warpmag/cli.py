@@ -72,7 +72,7 @@ def cmd_run(args) -> int:
     import warp as wp
 
     if args.verbose:
-        wp.config.quiet = False
+        wp.config.log_level = wp.LOG_INFO
     from .scene import SceneError, load_scene
     from .simulation import DeviceError, Simulation, SimulationError, resolve_device
 
@@ -86,7 +86,10 @@ def cmd_run(args) -> int:
             if args.out is None and args.scene is None:
                 return _error("--resume needs --out FOLDER or a scene name (whose default folder is out/<name>)")
             out = Path(args.out) if args.out else Path("out") / _scene_stem(args.scene)
-            sim = Simulation.resume(out, device=device)
+            try:
+                sim = Simulation.resume(out, device=device)
+            except SimulationError as exc:  # no or unreadable checkpoint: bad input
+                return _error(str(exc))
             if args.scene is not None and args.scene not in (sim.scene.name, sim.scene.path):
                 scene_given = load_scene(args.scene)
                 if scene_given.text != sim.scene.text:

@@ -336,6 +336,7 @@ def _model_at(loc: tuple) -> type[BaseModel] | None:
 
 def _format_errors(err: ValidationError, path: str, data: dict) -> str:
     lines = []
+    seen = set()
     for e in err.errors():
         loc = tuple(e["loc"])
         # drop pydantic's union-member tags such as 'cuboid' after a list index of sources
@@ -344,7 +345,14 @@ def _format_errors(err: ValidationError, path: str, data: dict) -> str:
             if i > 0 and loc[0] == "sources" and isinstance(loc[i - 1], int) and p in SOURCE_TYPES:
                 continue
             clean.append(p)
+        # pydantic names the members of a union (constrained-float, tuple[...]) in the location
+        union_member = [p for p in clean if isinstance(p, str) and ("[" in p or p.startswith("constrained"))]
+        clean = [p for p in clean if p not in union_member]
         key = ".".join(f"[{p}]" if isinstance(p, int) else str(p) for p in clean).replace(".[", "[")
+        if union_member:
+            if key in seen:
+                continue
+            e = dict(e, type="length_spec", msg="expected a positive length [m] or a [min, max] range of positive lengths")
         if not key:
             key = "<top level>"
         msg = e["msg"]
@@ -367,6 +375,7 @@ def _format_errors(err: ValidationError, path: str, data: dict) -> str:
             inp = e["input"]
             if not isinstance(inp, dict):
                 msg = f"{msg} (got {inp!r})"
+        seen.add(key)
         lines.append(f"  key '{key}': {msg}")
     n = len(lines)
     return f"scene file '{path}': {n} error{'s' if n > 1 else ''}:\n" + "\n".join(lines)

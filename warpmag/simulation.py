@@ -168,7 +168,7 @@ class Simulation:
             "warp_version": wp.config.version,
         }
 
-    def run(self, steps: int | None = None, progress: bool = True, out_dir=None, frames: int | None = None) -> RunSummary:
+    def run(self, steps: int | None = None, progress: bool = True, out_dir=None, frames: int | None = None, stop_at: int | None = None) -> RunSummary:
         """Run to step ``steps`` (a total count: a resumed run continues to it).
 
         Args:
@@ -176,6 +176,8 @@ class Simulation:
             progress: show a progress bar with steps/s and particle-steps/s.
             out_dir: folder for ``trajectory.h5`` (H5MD) and ``checkpoint.h5``; ``None`` writes nothing.
             frames: frames after the initial one (default: the scene's ``output.frames``).
+            stop_at: stop early at this step (rounded up to the next frame), leaving a checkpoint
+                there; the frame schedule still follows ``steps`` so ``resume`` continues it.
         """
         info = getattr(self, "_resume_info", None)
         total = int(steps if steps is not None else (info["total_steps"] if info else self.scene.simulation.steps))
@@ -204,7 +206,7 @@ class Simulation:
             from tqdm import tqdm
 
             bar = tqdm(
-                total=max(total - start, 0),
+                total=max((total if stop_at is None else min(total, stop_at)) - start, 0),
                 unit="step",
                 dynamic_ncols=True,
                 desc=self.scene.name,
@@ -212,8 +214,9 @@ class Simulation:
                 bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}<{remaining}{postfix}]",
             )
         t0 = _time.perf_counter()
+        end = total if stop_at is None else min(total, max(int(stop_at), start))
         try:
-            while state.step < total:
+            while state.step < end:
                 nxt = min(total, (state.step // interval + 1) * interval)
                 block = nxt - state.step
                 self.solver.advance(state, block)
@@ -225,7 +228,7 @@ class Simulation:
                     bar.set_postfix_str(f"{rate:,.0f} steps/s, {rate * self.particle_count:.3g} particle-steps/s")
                 if writer is not None:
                     k = state.step // interval
-                    self._write(writer, out_dir, run_info, checkpoint=(k % ckpt_every == 0) or state.step >= total)
+                    self._write(writer, out_dir, run_info, checkpoint=(k % ckpt_every == 0) or state.step >= end)
                     frames_written += 1
                 else:
                     self._check_finite()

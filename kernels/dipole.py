@@ -1,0 +1,460 @@
+"""Particle-particle magnetic dipole interactions: field, gradient, pair force and torque.
+
+Conventions (see ``warpmag.kernels`` for the package-wide ones):
+
+* A particle is a point dipole ``m`` [A·m²] at its centre ``x`` [m].
+* The flux density [T] at ``x`` of a dipole ``m`` at ``x_j`` is, with ``r = x - x_j``,
+  ``B = mu0/(4 pi) (3 (m·n) n - m) / |r|^3``, ``n = r / |r|``; ``H = B / mu0`` in free space.
+* ``G[a, b] = dB_a / dx_b`` [T/m] is the field gradient. Away from the source it is symmetric
+  and traceless (curl B = 0, div B = 0).
+* For a pair (i, j): ``r_ij = x_i - x_j`` points from j to i. ``F_ij`` is the force on i from j,
+  ``F_ij = grad_x (m_i · B_j)(x_i) = G_j(r_ij)^T m_i``, ``tau_ij = m_i x B_j(r_ij)``.
+  Newton's third law ``F_ji = -F_ij`` holds exactly; torques satisfy
+  ``tau_ij + tau_ji + r_ij x F_ij = 0``.
+
+Near/far split (Klein & Ertl eq. 4). With cell size ``h`` the integer cell of a point is
+``c(x) = floor(x * inv_h)`` per axis, computed in float32 exactly as ``wp.HashGrid`` does
+(``inv_h = 1.0f / h``). The near set of particle i is
+
+    Omega_i = { j != i : max_axis |c(x_j) - c(x_i)| <= 1 }        (the 27-cell block)
+
+and the far field of i is the field of the per-cell virtual dipoles of every occupied cell
+whose coordinate differs from c(x_i) by more than 1 on some axis, so near and far add up to
+every particle exactly once. A second near rule, ``|r_ij| < cutoff`` (``cutoff <= h``), is for
+runs without far field.
+
+Precision: per-pair maths in float32; per-particle and per-cell sums in float64. The pair
+functions never form ``r^-5`` or ``r^-7`` products: they normalise ``r`` first and multiply
+the constant by ``1/|r|`` one power at a time, so that with ``|r|`` in 1e-6..1 m and ``|m|``
+in 1e-12..1e-2 A·m² no intermediate leaves float32's normal range (tested at the extremes).
+
+Variants (near rule, cell source position, far-field assignment) are runtime ``int`` flags,
+not ``wp.static`` factories: they are uniform across a launch (no divergence), and one module
+compiles once, which matters on the 2-core CPU CI (~2 s per module).
+"""
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+MU0_OVER_4PI = wp.constant(1.0e-7)  # mu0 / (4 pi) [T·m/A], with mu0 = 4 pi 1e-7 T·m/A
+DIPOLE_R_MIN = wp.constant(1.0e-12)  # [m] separations below this give zero (self term, coincident points)
+
+NEAR_RULE_BLOCK = wp.constant(0)  # Omega = the 3x3x3 cell block around the particle's cell
+NEAR_RULE_SPHERE = wp.constant(1)  # Omega = particles with |r_ij| < cutoff
+
+CELL_SOURCE_MOMENT = wp.constant(0)  # virtual dipole at sum_j (m_j·M) x_j / |M|^2 (clamped to the cell)
+CELL_SOURCE_CENTROID = wp.constant(1)  # virtual dipole at the particles' centroid (paper's centre of mass)
+CELL_SOURCE_LATTICE = wp.constant(2)  # virtual dipole at cell centre + one global offset (a lattice; FFT-compatible)
+
+FAR_ASSIGN_CONSTANT = wp.constant(0)  # each particle takes its cell's far field
+FAR_ASSIGN_TAYLOR = wp.constant(1)  # B_far(x_i) = B_cell + G_cell (x_i - x_cell)
+
+
+# ---------------------------------------------------------------------------------------------
+# Pair physics
+# ---------------------------------------------------------------------------------------------
+
+
+@wp.func
+def dipole_field(m: wp.vec3, r: wp.vec3):
+    """Flux density [T] at offset ``r`` [m] from a point dipole ``m`` [A·m²].
+
+    B = mu0/(4 pi) (3 (m·n) n - m) / |r|^3, n = r/|r|; zero for |r| < DIPOLE_R_MIN.
+    """
+    d = wp.length(r)
+    if d < DIPOLE_R_MIN:
+        return wp.vec3(0.0)
+    inv_d = 1.0 / d
+    n = r * inv_d
+    c = MU0_OVER_4PI * inv_d * inv_d * inv_d
+    return c * (3.0 * wp.dot(m, n) * n - m)
+
+
+@wp.func
+def dipole_field_gradient(m: wp.vec3, r: wp.vec3):
+    """Field gradient G[a, b] = dB_a/dx_b [T/m] at offset ``r`` [m] from dipole ``m`` [A·m²].
+
+    G = 3 mu0/(4 pi |r|^4) (n m^T + m n^T + (m·n) I - 5 (m·n) n n^T): symmetric, traceless.
+    """
+    d = wp.length(r)
+    if d < DIPOLE_R_MIN:
+        return wp.mat33(0.0)
+    inv_d = 1.0 / d
+    n = r * inv_d
+    c = 3.0 * MU0_OVER_4PI * inv_d * inv_d * inv_d * inv_d
+    mn = wp.dot(m, n)
+    g = wp.outer(n, m) + wp.outer(m, n) + wp.diag(wp.vec3(mn)) - (5.0 * mn) * wp.outer(n, n)
+    return c * g
+
+
+@wp.func
+def dipole_pair_force(m_i: wp.vec3, m_j: wp.vec3, r_ij: wp.vec3):
+    """Force [N] on dipole ``m_i`` at x_i from dipole ``m_j`` at x_j, ``r_ij = x_i - x_j`` [m].
+
+    F_ij = 3 mu0/(4 pi r^4) [(m_i·n) m_j + (m_j·n) m_i + (m_i·m_j) n - 5 (m_i·n)(m_j·n) n],
+    n = r_ij/|r_ij|. Head-to-tail (m_i = m_j = m n): F_ij = -6 mu0 m²/(4 pi r^4) n (attraction).
+    """
+    d = wp.length(r_ij)
+    if d < DIPOLE_R_MIN:
+        return wp.vec3(0.0)
+    inv_d = 1.0 / d
+    n = r_ij * inv_d
+    c = 3.0 * MU0_OVER_4PI * inv_d * inv_d * inv_d * inv_d
+    a = wp.dot(m_i, n)
+    b = wp.dot(m_j, n)
+    return c * (a * m_j + b * m_i + (wp.dot(m_i, m_j) - 5.0 * a * b) * n)
+
+
+@wp.func
+def dipole_pair_torque(m_i: wp.vec3, m_j: wp.vec3, r_ij: wp.vec3):
+    """Torque [N·m] on dipole ``m_i`` about its own centre from dipole ``m_j``: m_i x B_j(r_ij)."""
+    return wp.cross(m_i, dipole_field(m_j, r_ij))
+
+
+@wp.func
+def dipole_cell_coord(x: wp.vec3, inv_h: float):
+    """Integer cell of point ``x`` [m]: floor(x * inv_h) per axis, as ``wp.HashGrid`` bins it."""
+    return wp.vec3i(int(wp.floor(x[0] * inv_h)), int(wp.floor(x[1] * inv_h)), int(wp.floor(x[2] * inv_h)))
+
+
+@wp.func
+def dipole_cells_adjacent(a: wp.vec3i, b: wp.vec3i):
+    """True when cells ``a`` and ``b`` differ by at most 1 on every axis (same 3x3x3 block)."""
+    d = a - b
+    return wp.abs(d[0]) <= 1 and wp.abs(d[1]) <= 1 and wp.abs(d[2]) <= 1
+
+
+# ---------------------------------------------------------------------------------------------
+# Near field (hash grid gather) and the all-pairs reference
+# ---------------------------------------------------------------------------------------------
+
+
+@wp.kernel
+def eval_dipole_near(
+    # Neighbors:
+    grid: wp.uint64,
+    query_radius: float,
+    inv_h: float,
+    near_rule: int,
+    cutoff: float,
+    # State in:
+    particle_pos: wp.array[wp.vec3],
+    particle_moment: wp.array[wp.vec3],
+    # out:
+    field_out: wp.array[wp.vec3],
+    field_grad_out: wp.array[wp.mat33],
+    neighbor_count_out: wp.array[wp.int32],
+):
+    """Field and gradient at each particle from the particles of its near set Omega_i."""
+    i = wp.tid()
+    x_i = particle_pos[i]
+    c_i = dipole_cell_coord(x_i, inv_h)
+    b = wp.vec3d(0.0)
+    g = wp.mat33d(0.0)
+    count = int(0)
+    query = wp.hash_grid_query(grid, x_i, query_radius)
+    j = int(0)
+    while wp.hash_grid_query_next(query, j):
+        if j == i:
+            continue
+        x_j = particle_pos[j]
+        r = x_i - x_j
+        if near_rule == NEAR_RULE_BLOCK:
+            if not dipole_cells_adjacent(c_i, dipole_cell_coord(x_j, inv_h)):
+                continue
+        else:
+            if wp.length(r) >= cutoff:
+                continue
+        m_j = particle_moment[j]
+        b += wp.vec3d(dipole_field(m_j, r))
+        g += wp.mat33d(dipole_field_gradient(m_j, r))
+        count += 1
+    field_out[i] = wp.vec3(b)
+    field_grad_out[i] = wp.mat33(g)
+    neighbor_count_out[i] = count
+
+
+@wp.kernel
+def eval_dipole_all_pairs(
+    # State in:
+    particle_pos: wp.array[wp.vec3],
+    particle_moment: wp.array[wp.vec3],
+    particle_count: int,
+    # out:
+    field_out: wp.array[wp.vec3],
+    field_grad_out: wp.array[wp.mat33],
+    force_out: wp.array[wp.vec3],
+    torque_out: wp.array[wp.vec3],
+):
+    """O(N^2) reference: field, gradient, and pair-summed force and torque on every particle."""
+    i = wp.tid()
+    x_i = particle_pos[i]
+    m_i = particle_moment[i]
+    b = wp.vec3d(0.0)
+    g = wp.mat33d(0.0)
+    f = wp.vec3d(0.0)
+    t = wp.vec3d(0.0)
+    for j in range(particle_count):
+        if j == i:
+            continue
+        r = x_i - particle_pos[j]
+        m_j = particle_moment[j]
+        b += wp.vec3d(dipole_field(m_j, r))
+        g += wp.mat33d(dipole_field_gradient(m_j, r))
+        f += wp.vec3d(dipole_pair_force(m_i, m_j, r))
+        t += wp.vec3d(dipole_pair_torque(m_i, m_j, r))
+    field_out[i] = wp.vec3(b)
+    field_grad_out[i] = wp.mat33(g)
+    force_out[i] = wp.vec3(f)
+    torque_out[i] = wp.vec3(t)
+
+
+@wp.kernel
+def compute_dipole_forces(
+    # State in:
+    particle_moment: wp.array[wp.vec3],
+    field: wp.array[wp.vec3],
+    field_grad: wp.array[wp.mat33],
+    # State out:
+    force_out: wp.array[wp.vec3],
+    torque_out: wp.array[wp.vec3],
+):
+    """Force F = G^T m [N] and torque tau = m x B [N·m] of each particle in its field (B, G)."""
+    i = wp.tid()
+    m = particle_moment[i]
+    force_out[i] = wp.transpose(field_grad[i]) * m
+    torque_out[i] = wp.cross(m, field[i])
+
+
+# ---------------------------------------------------------------------------------------------
+# Cell binning (virtual dipoles)
+# ---------------------------------------------------------------------------------------------
+
+
+@wp.kernel
+def compute_particle_cells(
+    # State in:
+    particle_pos: wp.array[wp.vec3],
+    inv_h: float,
+    # out:
+    particle_cell_out: wp.array[wp.vec3i],
+    cell_bounds_out: wp.array[wp.int32],
+):
+    """Integer cell per particle, and the cell bounding box (min xyz, max xyz) by integer atomics.
+
+    Integer min/max atomics are order-independent, so the bounds are deterministic.
+    """
+    i = wp.tid()
+    c = dipole_cell_coord(particle_pos[i], inv_h)
+    particle_cell_out[i] = c
+    for a in range(3):
+        wp.atomic_min(cell_bounds_out, a, c[a])
+        wp.atomic_max(cell_bounds_out, 3 + a, c[a])
+
+
+@wp.kernel
+def compute_cell_keys(
+    particle_cell: wp.array[wp.vec3i],
+    cell_origin: wp.vec3i,
+    cell_dims: wp.vec3i,
+    # out:
+    key_out: wp.array[wp.int32],
+    index_out: wp.array[wp.int32],
+):
+    """Dense linear cell index ix + nx (iy + ny iz) per particle (sort key) and the particle index."""
+    i = wp.tid()
+    c = particle_cell[i] - cell_origin
+    key_out[i] = c[0] + cell_dims[0] * (c[1] + cell_dims[1] * c[2])
+    index_out[i] = i
+
+
+@wp.kernel
+def compute_cell_dipoles(
+    # Binning:
+    sorted_index: wp.array[wp.int32],
+    run_key: wp.array[wp.int32],
+    run_start: wp.array[wp.int32],
+    run_length: wp.array[wp.int32],
+    run_count: wp.array[wp.int32],
+    cell_origin: wp.vec3i,
+    cell_dims: wp.vec3i,
+    h: float,
+    cell_source: int,
+    # State in:
+    particle_pos: wp.array[wp.vec3],
+    particle_moment: wp.array[wp.vec3],
+    # out:
+    cell_coord_out: wp.array[wp.vec3i],
+    cell_pos_out: wp.array[wp.vec3],
+    cell_offset_out: wp.array[wp.vec3],
+    cell_moment_out: wp.array[wp.vec3],
+    particle_cell_index_out: wp.array[wp.int32],
+):
+    """Virtual dipole of each occupied cell: moment sum and position x_c (see ``CELL_SOURCE_*``).
+
+    The moment-weighted position minimises |sum_j m_j (x_j - x_c)^T|_F, the first moment of the
+    cell's magnetisation about x_c: x_c = sum_j (m_j·M) x_j / |M|^2 with M = sum_j m_j. For
+    parallel moments it is the |m|-weighted mean and cancels the first moment exactly. Weights can
+    be negative when moments oppose, so x_c is clamped to the cell; it falls back to the centroid
+    when |M| < 1e-6 sum_j |m_j| (cancelling moments: the dipole term is then negligible anyway).
+    For ``CELL_SOURCE_LATTICE`` x_c is the cell centre here; ``compute_lattice_cell_pos`` then
+    adds the global offset. ``cell_offset_out`` is the centroid minus the cell centre.
+    """
+    t = wp.tid()
+    if t >= run_count[0]:
+        return
+    key = run_key[t]
+    ix = key % cell_dims[0]
+    iy = (key / cell_dims[0]) % cell_dims[1]
+    iz = key / (cell_dims[0] * cell_dims[1])
+    c = wp.vec3i(ix, iy, iz) + cell_origin
+    center = wp.vec3((float(c[0]) + 0.5) * h, (float(c[1]) + 0.5) * h, (float(c[2]) + 0.5) * h)
+    start = run_start[t]
+    end = start + run_length[t]
+    m_sum = wp.vec3d(0.0)
+    m_abs = wp.float64(0.0)
+    d_mean = wp.vec3d(0.0)
+    for k in range(start, end):
+        j = sorted_index[k]
+        m_j = wp.vec3d(particle_moment[j])
+        m_sum += m_j
+        m_abs += wp.length(m_j)
+        d_mean += wp.vec3d(particle_pos[j] - center)  # offsets from the centre keep float64 sums small
+        particle_cell_index_out[j] = t
+    d_mean = d_mean / wp.float64(end - start)
+    offset = wp.vec3d(0.0)
+    if cell_source == CELL_SOURCE_CENTROID:
+        offset = d_mean
+    elif cell_source == CELL_SOURCE_MOMENT:
+        mm = wp.dot(m_sum, m_sum)
+        if mm > wp.float64(1.0e-12) * m_abs * m_abs:
+            d_w = wp.vec3d(0.0)
+            for k in range(start, end):
+                j = sorted_index[k]
+                d_w += wp.dot(wp.vec3d(particle_moment[j]), m_sum) * wp.vec3d(particle_pos[j] - center)
+            offset = d_w / mm
+        else:
+            offset = d_mean
+        half = wp.float64(0.5 * h)
+        offset = wp.vec3d(
+            wp.clamp(offset[0], -half, half), wp.clamp(offset[1], -half, half), wp.clamp(offset[2], -half, half)
+        )
+    cell_coord_out[t] = c
+    cell_pos_out[t] = center + wp.vec3(offset)
+    cell_offset_out[t] = wp.vec3(d_mean)
+    cell_moment_out[t] = wp.vec3(m_sum)
+
+
+@wp.kernel
+def compute_lattice_offset(
+    run_length: wp.array[wp.int32],
+    cell_offset: wp.array[wp.vec3],
+    run_count: wp.array[wp.int32],
+    # out:
+    lattice_offset_out: wp.array[wp.vec3],
+):
+    """Mean offset of all particles from their cell centres (one thread, ordered float64 sum).
+
+    A lattice of virtual dipoles at centre + offset is still a lattice (FFT-compatible), and in a
+    layer thinner than h it sits in the layer instead of half a cell above or below it.
+    """
+    s = wp.vec3d(0.0)
+    w = wp.float64(0.0)
+    for t in range(run_count[0]):
+        n_t = wp.float64(run_length[t])
+        s += n_t * wp.vec3d(cell_offset[t])
+        w += n_t
+    lattice_offset_out[0] = wp.vec3(s / wp.max(w, wp.float64(1.0)))
+
+
+@wp.kernel
+def compute_lattice_cell_pos(
+    cell_coord: wp.array[wp.vec3i],
+    run_count: wp.array[wp.int32],
+    lattice_offset: wp.array[wp.vec3],
+    h: float,
+    # out:
+    cell_pos_out: wp.array[wp.vec3],
+):
+    """Lattice virtual-dipole position of each occupied cell: (c + 1/2) h + global offset."""
+    t = wp.tid()
+    if t >= run_count[0]:
+        return
+    c = cell_coord[t]
+    center = wp.vec3((float(c[0]) + 0.5) * h, (float(c[1]) + 0.5) * h, (float(c[2]) + 0.5) * h)
+    cell_pos_out[t] = center + lattice_offset[0]
+
+
+# ---------------------------------------------------------------------------------------------
+# Far field
+# ---------------------------------------------------------------------------------------------
+
+
+@wp.kernel
+def eval_far_cells_direct(
+    # Cells:
+    cell_coord: wp.array[wp.vec3i],
+    cell_pos: wp.array[wp.vec3],
+    cell_moment: wp.array[wp.vec3],
+    run_count: wp.array[wp.int32],
+    # out:
+    cell_field_out: wp.array[wp.vec3],
+    cell_field_grad_out: wp.array[wp.mat33],
+):
+    """O(M^2) far field at each occupied cell's point from the virtual dipoles outside its block.
+
+    ``cell_pos`` is both where a cell's virtual dipole sits and where its far field is evaluated:
+    in a layer thinner than h the particles sit far from the geometric cell centres, and using
+    the same point on both sides cancels that common offset.
+    """
+    t = wp.tid()
+    count = run_count[0]
+    if t >= count:
+        return
+    c_t = cell_coord[t]
+    x_t = cell_pos[t]
+    b = wp.vec3d(0.0)
+    g = wp.mat33d(0.0)
+    for s in range(count):
+        if dipole_cells_adjacent(c_t, cell_coord[s]):
+            continue
+        r = x_t - cell_pos[s]
+        m_s = cell_moment[s]
+        b += wp.vec3d(dipole_field(m_s, r))
+        g += wp.mat33d(dipole_field_gradient(m_s, r))
+    cell_field_out[t] = wp.vec3(b)
+    cell_field_grad_out[t] = wp.mat33(g)
+
+
+@wp.kernel
+def add_far_field(
+    # State in:
+    particle_pos: wp.array[wp.vec3],
+    particle_cell_index: wp.array[wp.int32],
+    near_field: wp.array[wp.vec3],
+    near_field_grad: wp.array[wp.mat33],
+    # Cells:
+    cell_pos: wp.array[wp.vec3],
+    cell_field: wp.array[wp.vec3],
+    cell_field_grad: wp.array[wp.mat33],
+    far_assign: int,
+    # out:
+    field_out: wp.array[wp.vec3],
+    field_grad_out: wp.array[wp.mat33],
+):
+    """Total field = near + far, with the far field taken from the particle's own cell.
+
+    Taylor assignment, B_far(x_i) = B_c + G_c (x_i - x_c) about the cell's point x_c, is first
+    order inside the cell; it
+    stays consistent with the near/far split because every particle of a cell excludes the same
+    27-cell block (interpolating between cells would mix different exclusion sets).
+    """
+    i = wp.tid()
+    t = particle_cell_index[i]
+    b_far = cell_field[t]
+    g_far = cell_field_grad[t]
+    if far_assign == FAR_ASSIGN_TAYLOR:
+        b_far = b_far + g_far * (particle_pos[i] - cell_pos[t])
+    field_out[i] = near_field[i] + b_far
+    field_grad_out[i] = near_field_grad[i] + g_far

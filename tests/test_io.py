@@ -1,0 +1,96 @@
+"""H5MD output, checkpoints and resume, determinism of whole runs."""
+
+import h5py
+import numpy as np
+import pytest
+
+import warpmag
+from warpmag.io_h5md import load_checkpoint, read_trajectory
+
+N = 60
+
+
+def _sim(device, seed=0):
+    scene = warpmag.load_scene("bar_magnet", overrides={"physics.magnetism": False})
+    return warpmag.Simulation(scene, particles=N, device=device, seed=seed)
+
+
+def test_h5md_layout_and_round_trip(device, tmp_path):
+    """Write a short run and read back the H5MD 1.1 layout and the frames' values."""
+    sim = _sim(device)
+    sim.run(steps=40, progress=False, out_dir=tmp_path, frames=4)
+    with h5py.File(tmp_path / "trajectory.h5", "r") as f:
+        assert list(f["h5md"].attrs["version"]) == [1, 1]
+        assert "name" in f["h5md/author"].attrs and f["h5md/creator"].attrs["name"] == "warpmag"
+        box = f["particles/filings/box"]
+        assert box.attrs["dimension"] == 3
+        assert [b.decode() if isinstance(b, bytes) else b for b in box.attrs["boundary"]] == ["none"] * 3
+        for name, k in (("position", 3), ("orientation", 4), ("moment", 3)):
+            g = f["particles/filings"][name]
+            assert g["value"].shape == (5, N, k)
+            assert list(g["step"][:]) == [0, 10, 20, 30, 40]
+            np.testing.assert_allclose(g["time"][:], np.array([0, 10, 20, 30, 40]) * sim.solver.dt)
+        assert f["particles/filings/semi_axes"].shape == (N, 3)
+        assert "[[sources]]" in f["parameters/scene"][()].decode()
+    traj = read_trajectory(tmp_path / "trajectory.h5")
+    st = sim.state
+    np.testing.assert_array_equal(traj["position"][-1], st.positions)
+    np.testing.assert_array_equal(traj["orientation"][-1], st.orientations)
+    np.testing.assert_array_equal(traj["semi_axes"], st.semi_axes.astype(np.float32))
+    snap, info, text = load_checkpoint(tmp_path / "checkpoint.h5")
+    assert snap.step == 40 and info["seed"] == 0 and info["particles"] == N and text == sim.scene.text
+
+
+def test_same_seed_same_trajectory(device):
+    """Run the same scene and seed twice on one device: the states are bit-identical."""
+    a, b = _sim(device, seed=9), _sim(device, seed=9)
+    a.step(60)
+    b.step(60)
+    np.testing.assert_array_equal(a.state.positions, b.state.positions)
+    np.testing.assert_array_equal(a.state.orientations, b.state.orientations)
+    assert not np.array_equal(_sim(device, seed=10).state.positions, a.state.positions)
+
+
+def test_resume_gives_the_uninterrupted_trajectory(device, tmp_path):
+    """Stop a run half-way and resume it: its frames equal those of one uninterrupted run."""
+    full = _sim(device)
+    full.run(steps=60, progress=False, out_dir=tmp_path / "full", frames=6)
+    part = _sim(device)
+    part.run(steps=60, progress=False, out_dir=tmp_path / "part", frames=6, stop_at=30)
+    assert read_trajectory(tmp_path / "part" / "trajectory.h5")["step"][-1] == 30
+    res = warpmag.Simulation.resume(tmp_path / "part", device=device)
+    res.run(progress=False, out_dir=tmp_path / "part")  # total steps and frames come from the checkpoint
+    a = read_trajectory(tmp_path / "full" / "trajectory.h5")
+    b = read_trajectory(tmp_path / "part" / "trajectory.h5")
+    np.testing.assert_array_equal(a["step"], b["step"])
+    for k in ("position", "orientation", "moment"):
+        np.testing.assert_array_equal(a[k], b[k])
+
+
+def test_resume_after_a_crash_rewrites_the_frames_past_the_checkpoint(device, tmp_path):
+    """Resume from a checkpoint older than the last frame: later frames are replaced, not duplicated."""
+    import shutil
+
+    full = _sim(device)
+    full.run(steps=40, progress=False, out_dir=tmp_path / "full", frames=4)
+    out = tmp_path / "crash"
+    _sim(device).run(steps=40, progress=False, out_dir=out, frames=4, stop_at=20)
+    shutil.copy(out / "checkpoint.h5", tmp_path / "ckpt20.h5")
+    warpmag.Simulation.resume(out, device=device).run(progress=False, out_dir=out, stop_at=30)
+    # the run "crashed" after writing frame 30 but before its checkpoint: restore the old one
+    shutil.copy(tmp_path / "ckpt20.h5", out / "checkpoint.h5")
+    warpmag.Simulation.resume(out, device=device).run(progress=False, out_dir=out)
+    a = read_trajectory(tmp_path / "full" / "trajectory.h5")
+    b = read_trajectory(out / "trajectory.h5")
+    assert list(b["step"]) == [0, 10, 20, 30, 40]
+    np.testing.assert_array_equal(a["position"], b["position"])
+
+
+def test_nonfinite_state_is_reported(device, tmp_path):
+    """Stop with a clear error naming the step when the state turns non-finite."""
+    sim = _sim(device)
+    pos = sim.state.positions
+    pos[3, 0] = np.nan
+    sim.wp_state.particle_pos.assign(pos)
+    with pytest.raises(warpmag.SimulationError, match="non-finite positions"):
+        sim.run(steps=5, progress=False, out_dir=tmp_path, frames=1)

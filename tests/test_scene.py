@@ -1,0 +1,128 @@
+"""Scene files: the built-in scenes load, and every class of bad input gets a clear message."""
+
+import pytest
+
+import warpmag
+from warpmag import scenes
+from warpmag.scene import SceneError, load_scene, parse_scene
+
+GOOD = """
+[simulation]
+dt = 1e-5
+steps = 10
+
+[particles]
+count = 10
+
+[[particles.shapes]]
+a = [0.3e-3, 0.5e-3]
+b = 0.1e-3
+c = 0.05e-3
+
+[[sources]]
+type = "cuboid"
+center = [0, 0, -0.01]
+dimensions = [0.02, 0.01, 0.01]
+polarization = [1.0, 0, 0]
+"""
+
+
+def test_builtin_scenes_load_with_the_paper_counts():
+    """Load the three paper scenes with their default particle counts."""
+    counts = {n: load_scene(n).particles.count for n in scenes.scene_names()}
+    assert counts["bar_magnet"] == 6000
+    assert counts["two_solenoids"] == 30000
+    assert counts["four_wires"] == 100000
+    s = load_scene("bar_magnet")
+    assert s.plate_z == 0.0 and s.sources[0].type == "cuboid"
+    assert [x.type for x in load_scene("four_wires").sources] == ["wire"] * 4
+
+
+def test_good_scene_parses(tmp_path):
+    """Parse a valid scene file and keep its text and path."""
+    p = tmp_path / "mine.toml"
+    p.write_text(GOOD)
+    s = load_scene(p)
+    assert s.simulation.dt == 1e-5 and s.particles.shapes[0].a == (0.3e-3, 0.5e-3)
+    assert s.text == GOOD and s.path == str(p) and s.name == "mine"
+
+
+def _err(text, tmp_path, name="bad.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    with pytest.raises(SceneError) as exc:
+        load_scene(p)
+    return str(exc.value), str(p)
+
+
+def test_unknown_key_names_file_key_and_allowed_keys(tmp_path):
+    """Reject an unknown key, naming the file, the key and the allowed keys."""
+    msg, path = _err(GOOD.replace("steps = 10", "stepz = 10"), tmp_path)
+    assert path in msg and "simulation.stepz" in msg and "unknown key" in msg
+    assert "dt" in msg and "steps" in msg and "gravity" in msg
+
+
+def test_wrong_type_is_reported(tmp_path):
+    """Reject a value of the wrong type, naming the key and the value given."""
+    msg, path = _err(GOOD.replace("count = 10", 'count = "many"'), tmp_path)
+    assert path in msg and "particles.count" in msg and "'many'" in msg
+
+
+def test_negative_length_is_reported(tmp_path):
+    """Reject a negative semi-axis and a negative time step."""
+    msg, _ = _err(GOOD.replace("b = 0.1e-3", "b = -0.1e-3"), tmp_path)
+    assert "particles.shapes[0].b" in msg and "positive length" in msg
+    msg, _ = _err(GOOD.replace("dt = 1e-5", "dt = -1e-5"), tmp_path)
+    assert "simulation.dt" in msg
+
+
+def test_reversed_range_is_reported(tmp_path):
+    """Reject a [min, max] range with min > max."""
+    msg, _ = _err(GOOD.replace("[0.3e-3, 0.5e-3]", "[0.5e-3, 0.3e-3]"), tmp_path)
+    assert "particles.shapes[0].a" in msg and "min <= max" in msg
+
+
+def test_unknown_source_type_lists_allowed_types(tmp_path):
+    """Reject an unknown source type and list the known ones."""
+    msg, _ = _err(GOOD.replace('type = "cuboid"', 'type = "horseshoe"'), tmp_path)
+    assert "sources[0]" in msg and "cuboid" in msg and "solenoid" in msg and "wire" in msg
+
+
+def test_unknown_source_key_lists_that_sources_keys(tmp_path):
+    """Reject a key a source does not have, listing that source type's keys."""
+    msg, _ = _err(GOOD.replace("dimensions =", "size ="), tmp_path)
+    assert "sources[0].size" in msg and "dimensions" in msg and "polarization" in msg
+
+
+def test_missing_file_and_bad_toml(tmp_path):
+    """Report a missing file (listing built-ins) and a file that is not TOML."""
+    with pytest.raises(SceneError) as exc:
+        load_scene(tmp_path / "nope.toml")
+    assert "nope.toml" in str(exc.value) and "no such file" in str(exc.value)
+    with pytest.raises(SceneError) as exc:
+        load_scene("no_such_scene")
+    assert "bar_magnet" in str(exc.value)
+    msg, path = _err("[simulation\ndt = 1", tmp_path)
+    assert path in msg and "not valid TOML" in msg
+
+
+def test_strew_region_outside_plate_is_rejected(tmp_path):
+    """Reject a strewing region that leaves the plate."""
+    msg, _ = _err(GOOD + "\n[strew]\nx = [-1.0, 0.0]\n", tmp_path)
+    assert "strew.x" in msg and "outside the plate" in msg
+
+
+def test_several_errors_are_all_reported(tmp_path):
+    """Report every error of a file at once, not just the first."""
+    msg, _ = _err(GOOD.replace("count = 10", "count = -3").replace("dt = 1e-5", "dt = 0"), tmp_path)
+    assert "2 errors" in msg and "particles.count" in msg and "simulation.dt" in msg
+
+
+def test_overrides_are_validated():
+    """Apply dotted-key overrides before validation, so a bad override is caught too."""
+    s = parse_scene(GOOD, overrides={"particles.count": 7})
+    assert s.particles.count == 7
+    with pytest.raises(SceneError) as exc:
+        parse_scene(GOOD, overrides={"particles.count": -1})
+    assert "particles.count" in str(exc.value)
+    assert isinstance(warpmag.load_scene("bar_magnet"), warpmag.Scene)

@@ -1,0 +1,112 @@
+"""Strewing: deterministic from the seed, inside the layer, no overlaps, shapes as specified."""
+
+import numpy as np
+
+from warpmag.scene import load_scene, parse_scene
+from warpmag.strew import _segment_distance, capsule_overlaps, lowest_offset, quat_rotate_np, random_quaternions, strew
+
+
+def _scene():
+    return load_scene("bar_magnet", overrides={"particles.count": 400})
+
+
+def test_same_seed_same_filings_other_seed_others():
+    """Strew twice with one seed (identical) and once with another (different)."""
+    s = _scene()
+    a = strew(s, 400, seed=3)
+    b = strew(s, 400, seed=3)
+    c = strew(s, 400, seed=4)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
+    assert not np.allclose(a[0], c[0])
+
+
+def test_filings_lie_in_the_layer_above_the_plate():
+    """Keep every centre in the strewing box and every ellipsoid above the plate."""
+    s = _scene()
+    pos, quat, axes = strew(s, 400, seed=1)
+    assert np.all(pos[:, 0] >= s.strew.x[0]) and np.all(pos[:, 0] <= s.strew.x[1])
+    assert np.all(pos[:, 1] >= s.strew.y[0]) and np.all(pos[:, 1] <= s.strew.y[1])
+    assert np.all(pos[:, 2] >= s.plate_z + s.strew.height[0]) and np.all(pos[:, 2] <= s.plate_z + s.strew.height[1])
+    # lowest point by brute force over surface samples (independent of lowest_offset)
+    rng = np.random.default_rng(0)
+    u = rng.normal(size=(2000, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    for i in range(0, 400, 37):
+        pts = quat_rotate_np(np.broadcast_to(quat[i], (len(u), 4)), u * axes[i]) + pos[i]
+        assert pts[:, 2].min() >= s.plate_z - 1e-12
+        # sampled depth below the centre never exceeds the exact support offset, and comes close
+        sampled = pos[i, 2] - pts[:, 2].min()
+        exact = lowest_offset(quat[i : i + 1], axes[i : i + 1])[0]
+        assert sampled <= exact * (1 + 1e-12) and sampled > 0.98 * exact
+    np.testing.assert_allclose(np.linalg.norm(quat, axis=1), 1.0, atol=1e-12)
+
+
+def test_shapes_are_sorted_and_within_their_ranges():
+    """Draw semi-axes in the scene's ranges, sorted a >= b >= c."""
+    s = _scene()
+    _, _, axes = strew(s, 400, seed=2)
+    sh = s.particles.shapes[0]
+    assert np.all(np.diff(axes, axis=1) <= 0)
+    assert axes[:, 0].min() >= sh.a[0] and axes[:, 0].max() <= sh.a[1]
+    assert axes[:, 2].min() >= min(sh.c) and axes[:, 2].max() <= max(sh.b)
+
+
+def test_no_two_filings_overlap():
+    """Strew densely and check no pair of ellipsoids overlaps, by surface sampling."""
+    text = """
+[plate]
+size = [0.01, 0.01]
+[particles]
+count = 300
+[[particles.shapes]]
+a = 0.4e-3
+b = 0.1e-3
+c = 0.08e-3
+[strew]
+height = [0.1e-3, 0.8e-3]
+"""
+    s = parse_scene(text)
+    pos, quat, axes = strew(s, 300, seed=5)
+    assert len(capsule_overlaps(pos, quat, axes)) == 0
+    # independent check: no sample point of one ellipsoid lies inside another
+    rng = np.random.default_rng(1)
+    u = rng.normal(size=(400, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    close = 0
+    for i in range(300):
+        d = np.linalg.norm(pos - pos[i], axis=1)
+        for j in np.nonzero((d < 2 * axes[:, 0].max()) & (np.arange(300) > i))[0]:
+            close += 1
+            pts = quat_rotate_np(np.broadcast_to(quat[i], (len(u), 4)), u * axes[i]) + pos[i]
+            local = quat_rotate_np(np.broadcast_to(quat[j] * [-1, -1, -1, 1], (len(u), 4)), pts - pos[j]) / axes[j]
+            assert np.all(np.sum(local**2, axis=1) > 1.0), (i, j)
+    assert close > 50  # the check saw many near pairs, so the strewing really was dense
+
+
+def test_segment_distance_matches_brute_force():
+    """Compare the vectorised segment-segment distance with dense sampling, parallel cases too."""
+    rng = np.random.default_rng(42)
+    n = 200
+    p1, p2 = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+    d1, d2 = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+    d2[:20] = d1[:20] * 0.7  # parallel segments
+    d1[20:30] = 0.0  # a point against a segment
+    got = _segment_distance(p1, d1, p2, d2)
+    s = np.linspace(-1, 1, 401)
+    for k in range(n):
+        a = p1[k] + s[:, None] * d1[k]
+        b = p2[k] + s[:, None] * d2[k]
+        ref = np.min(np.linalg.norm(a[:, None] - b[None], axis=2))
+        # grid spacing 0.005 of the segment: the sampled minimum overshoots by at most ~|d| * 0.005
+        assert got[k] <= ref + 1e-12 and ref - got[k] < 0.006 * (np.linalg.norm(d1[k]) + np.linalg.norm(d2[k])) + 1e-9
+
+
+def test_random_quaternions_are_uniform():
+    """Draw quaternions whose rotated x axes cover the sphere uniformly (mean ~ 0, <x^2> ~ 1/3)."""
+    rng = np.random.default_rng(0)
+    q = random_quaternions(rng, 20000)
+    v = quat_rotate_np(q, np.broadcast_to([1.0, 0.0, 0.0], (len(q), 3)))
+    # 20000 samples: the mean of a uniform unit vector component has std 1/sqrt(3 * 20000) = 0.004
+    assert np.all(np.abs(v.mean(axis=0)) < 0.02)
+    np.testing.assert_allclose((v**2).mean(axis=0), 1 / 3, atol=0.01)

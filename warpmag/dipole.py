@@ -1,0 +1,588 @@
+"""Host API for particle-particle dipole interactions (Klein & Ertl sec. 3.3, eq. 4).
+
+The field at particle i from all other particles is split into
+
+* a **near field**, the exact pair sum over Omega_i (the particles of the 3x3x3 block of cells of
+  size ``cell_size`` around i's cell, gathered with a ``wp.HashGrid``), and
+* a **far field** from one virtual dipole per occupied cell (sum of the cell's moments), summed
+  over the occupied cells outside i's block, either directly (``"cells"``, O(M^2) in the number
+  M of occupied cells) or by an FFT convolution on the cell lattice (``"fft"``, O(P log P) in
+  the padded lattice size P, numpy/scipy FFT on the host).
+
+See ``warpmag.kernels.dipole`` for the formulas and sign conventions and
+``docs/design/dipole.md`` for the measured errors.
+
+Example:
+    >>> import numpy as np, warp as wp
+    >>> from warpmag.dipole import DipoleInteractions
+    >>> rng = np.random.default_rng(0)
+    >>> pos = wp.array(rng.uniform(0.0, 0.01, (100, 3)), dtype=wp.vec3, device="cpu")
+    >>> mom = wp.array(np.tile([0.0, 0.0, 1e-6], (100, 1)), dtype=wp.vec3, device="cpu")
+    >>> dip = DipoleInteractions(cell_size=0.002, far_field="cells", device="cpu")
+    >>> field, field_grad = dip.compute(pos, mom)   # B [T], dB/dx [T/m] per particle
+    >>> force, torque = dip.forces(pos, mom)        # F [N], tau [N·m] per particle
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import scipy.fft
+import warp as wp
+
+from warpmag.kernels import dipole as kd
+
+MU0_OVER_4PI = 1.0e-7  # mu0 / (4 pi) [T·m/A], same constant as warpmag.kernels.dipole
+
+FAR_FIELD_MODES = ("none", "cells", "fft")
+_CELL_SOURCES = {"moment": 0, "centroid": 1, "lattice": 2}
+_FAR_ASSIGN = {"constant": 0, "taylor": 1}
+_QUERY_PAD = 1.0e-3  # query radius = h (1 + pad): covers the 3x3x3 block despite float32 rounding
+
+
+class DipoleInteractions:
+    """Dipole-dipole fields, gradients, forces and torques of a particle set (gathered, deterministic).
+
+    .. math::
+
+        \\mathbf B_i = \\sum_{j \\in \\Omega_i} \\mathbf B_{dip}(\\mathbf m_j, \\mathbf x_i - \\mathbf x_j)
+                     + \\mathbf B_{grid}(\\mathbf x_i), \\qquad
+        \\mathbf F_i = G_i^T \\mathbf m_i, \\qquad \\boldsymbol\\tau_i = \\mathbf m_i \\times \\mathbf B_i
+
+    Args:
+        cell_size: Cell edge h [m] of the hash grid and of the far-field cells. Omega_i is the
+            3x3x3 block of cells around particle i's cell, c = floor(x / h).
+        far_field: ``"none"`` (near field only), ``"cells"`` (virtual dipoles, direct O(M^2)
+            sum), or ``"fft"`` (virtual dipoles at cell centres, FFT convolution on the host).
+        cutoff: Only with ``far_field="none"``: replace the cell block by the sphere
+            |x_i - x_j| < cutoff [m], cutoff <= cell_size. ``None`` keeps the block.
+        cell_source: Where a cell's virtual dipole sits for ``"cells"``: ``"moment"`` (moment-
+            weighted centre, default), ``"centroid"`` (the paper's centre of mass for equal
+            masses) or ``"lattice"`` (cell centre plus one global offset, the particles' mean
+            offset from their cell centres; this is what ``"fft"`` uses).
+        far_assign: ``"taylor"`` (B_cell + G_cell (x_i - x_cell), default) or ``"constant"``.
+        device: Warp device.
+        grid_dim_max: Upper bound on the hash grid's cells per axis (cells beyond alias,
+            which only adds candidates that the near rule then rejects).
+        profile: Synchronise after every stage and record wall times [s] in ``stage_times``.
+    """
+
+    def __init__(
+        self,
+        cell_size: float,
+        far_field: str = "none",
+        cutoff: float | None = None,
+        cell_source: str = "moment",
+        far_assign: str = "taylor",
+        device=None,
+        grid_dim_max: int = 128,
+        profile: bool = False,
+    ):
+        if far_field not in FAR_FIELD_MODES:
+            raise ValueError(f"far_field must be one of {FAR_FIELD_MODES}, got {far_field!r}")
+        if cell_source not in _CELL_SOURCES:
+            raise ValueError(f"cell_source must be one of {tuple(_CELL_SOURCES)}, got {cell_source!r}")
+        if far_assign not in _FAR_ASSIGN:
+            raise ValueError(f"far_assign must be one of {tuple(_FAR_ASSIGN)}, got {far_assign!r}")
+        if cutoff is not None and (far_field != "none" or not 0.0 < cutoff <= cell_size):
+            raise ValueError("cutoff needs far_field='none' and 0 < cutoff <= cell_size")
+        self.cell_size = float(cell_size)
+        self.far_field = far_field
+        self.cutoff = cutoff
+        self.cell_source = "lattice" if far_field == "fft" else cell_source
+        self.far_assign = far_assign
+        self.device = wp.get_device(device)
+        self.grid_dim_max = int(grid_dim_max)
+        self.profile = profile
+        # inv_h exactly as wp.HashGrid computes it (1.0f / float(h)), so cell coordinates agree
+        self._inv_h = float(np.float32(1.0) / np.float32(self.cell_size))
+        self._grid = None
+        self._grid_dims = None
+        self._capacity = -1
+        self._fft_cache: dict = {}
+        self.stage_times: dict[str, float] = {}
+        self.neighbor_count: wp.array | None = None
+        """Near-set size |Omega_i| of the last call, shape (particle_count,), dtype int32."""
+        self.cell_count: int | None = None
+        """Occupied cells M of the last far-field call (read back only for ``"fft"`` or on demand)."""
+
+    # ------------------------------------------------------------------ buffers and timing
+    def _reserve(self, n: int):
+        if n == self._capacity:
+            return
+        d = self.device
+        self._capacity = n
+        self.neighbor_count = wp.zeros(n, dtype=wp.int32, device=d)
+        self._near_field = wp.zeros(n, dtype=wp.vec3, device=d)
+        self._near_grad = wp.zeros(n, dtype=wp.mat33, device=d)
+        self._field = wp.zeros(n, dtype=wp.vec3, device=d)
+        self._grad = wp.zeros(n, dtype=wp.mat33, device=d)
+        self._force = wp.zeros(n, dtype=wp.vec3, device=d)
+        self._torque = wp.zeros(n, dtype=wp.vec3, device=d)
+        self._particle_cell = wp.zeros(n, dtype=wp.vec3i, device=d)
+        self._bounds = wp.zeros(6, dtype=wp.int32, device=d)
+        if self.far_field != "none":
+            self._keys = wp.zeros(2 * n, dtype=wp.int32, device=d)  # radix sort needs 2n
+            self._index = wp.zeros(2 * n, dtype=wp.int32, device=d)
+            self._run_key = wp.zeros(n, dtype=wp.int32, device=d)
+            self._run_length = wp.zeros(n, dtype=wp.int32, device=d)
+            self._run_start = wp.zeros(n, dtype=wp.int32, device=d)
+            self._run_count = wp.zeros(1, dtype=wp.int32, device=d)
+            self._particle_cell_index = wp.zeros(n, dtype=wp.int32, device=d)
+            self._cell_coord = wp.zeros(n, dtype=wp.vec3i, device=d)
+            self._cell_pos = wp.zeros(n, dtype=wp.vec3, device=d)
+            self._cell_offset = wp.zeros(n, dtype=wp.vec3, device=d)
+            self._lattice_offset = wp.zeros(1, dtype=wp.vec3, device=d)
+            self._cell_moment = wp.zeros(n, dtype=wp.vec3, device=d)
+            self._cell_field = wp.zeros(n, dtype=wp.vec3, device=d)
+            self._cell_grad = wp.zeros(n, dtype=wp.mat33, device=d)
+
+    def _mark(self, name: str, t0: float) -> float:
+        if not self.profile:
+            return t0
+        wp.synchronize_device(self.device)
+        t1 = time.perf_counter()
+        self.stage_times[name] = self.stage_times.get(name, 0.0) + (t1 - t0)
+        return t1
+
+    # ------------------------------------------------------------------ stages
+    def _bin_particles(self, positions: wp.array) -> tuple[np.ndarray, np.ndarray]:
+        """Integer cells of all particles and their bounding box (one 6-int host read-back)."""
+        n = positions.shape[0]
+        big = np.iinfo(np.int32).max
+        self._bounds.assign(np.array([big, big, big, -big, -big, -big], dtype=np.int32))
+        wp.launch(
+            kd.compute_particle_cells,
+            dim=n,
+            inputs=[positions, self._inv_h],
+            outputs=[self._particle_cell, self._bounds],
+            device=self.device,
+        )
+        b = self._bounds.numpy()
+        return b[:3].astype(np.int64), (b[3:] - b[:3] + 1).astype(np.int64)
+
+    def _build_grid(self, positions: wp.array, dims: np.ndarray):
+        # >= 4 cells per axis: a padded query spans up to 4 cells, which must not alias
+        gd = tuple(int(v) for v in np.clip(dims + 2, 4, self.grid_dim_max))
+        if self._grid is None or gd != self._grid_dims:
+            self._grid = wp.HashGrid(*gd, device=self.device)
+            self._grid_dims = gd
+        self._grid.build(positions, self.cell_size)
+
+    def _near(self, positions: wp.array, moments: wp.array):
+        rule = 0 if self.cutoff is None else 1
+        wp.launch(
+            kd.eval_dipole_near,
+            dim=positions.shape[0],
+            inputs=[
+                self._grid.id,
+                self.cell_size * (1.0 + _QUERY_PAD),
+                self._inv_h,
+                rule,
+                float(self.cutoff or 0.0),
+                positions,
+                moments,
+            ],
+            outputs=[self._near_field, self._near_grad, self.neighbor_count],
+            device=self.device,
+        )
+
+    def _cells(self, positions, moments, origin, dims):
+        n = positions.shape[0]
+        if int(np.prod(dims)) >= 2**31:
+            raise ValueError(f"far-field cell lattice {tuple(dims)} exceeds int32 keys; increase cell_size")
+        o = wp.vec3i(*[int(v) for v in origin])
+        nd = wp.vec3i(*[int(v) for v in dims])
+        wp.launch(
+            kd.compute_cell_keys,
+            dim=n,
+            inputs=[self._particle_cell, o, nd],
+            outputs=[self._keys, self._index],
+            device=self.device,
+        )
+        wp.utils.radix_sort_pairs(self._keys, self._index, n)
+        wp.utils.runlength_encode(
+            self._keys, self._run_key, self._run_length, run_count=self._run_count, value_count=n
+        )
+        wp.utils.array_scan(self._run_length, self._run_start, inclusive=False)
+        wp.launch(
+            kd.compute_cell_dipoles,
+            dim=n,
+            inputs=[
+                self._index,
+                self._run_key,
+                self._run_start,
+                self._run_length,
+                self._run_count,
+                o,
+                nd,
+                self.cell_size,
+                _CELL_SOURCES[self.cell_source],
+                positions,
+                moments,
+            ],
+            outputs=[
+                self._cell_coord,
+                self._cell_pos,
+                self._cell_offset,
+                self._cell_moment,
+                self._particle_cell_index,
+            ],
+            device=self.device,
+        )
+        if self.cell_source == "lattice":
+            wp.launch(
+                kd.compute_lattice_offset,
+                dim=1,
+                inputs=[self._run_length, self._cell_offset, self._run_count],
+                outputs=[self._lattice_offset],
+                device=self.device,
+            )
+            wp.launch(
+                kd.compute_lattice_cell_pos,
+                dim=n,
+                inputs=[self._cell_coord, self._run_count, self._lattice_offset, self.cell_size],
+                outputs=[self._cell_pos],
+                device=self.device,
+            )
+
+    def _far_direct(self, n: int):
+        wp.launch(
+            kd.eval_far_cells_direct,
+            dim=n,
+            inputs=[self._cell_coord, self._cell_pos, self._cell_moment, self._run_count],
+            outputs=[self._cell_field, self._cell_grad],
+            device=self.device,
+        )
+
+    def _far_fft(self, dims: np.ndarray):
+        m_count = int(self._run_count.numpy()[0])
+        self.cell_count = m_count
+        keys = self._run_key.numpy()[:m_count]
+        moment = self._cell_moment.numpy()[:m_count].astype(np.float64)
+        field, grad = far_field_fft_lattice(keys, moment, dims, self.cell_size, cache=self._fft_cache)
+        self._cell_field.assign(np.concatenate([field, np.zeros((self._capacity - m_count, 3))]).astype(np.float32))
+        g = np.zeros((self._capacity, 3, 3), dtype=np.float32)
+        g[:m_count] = grad
+        self._cell_grad.assign(g)
+
+    # ------------------------------------------------------------------ public
+    def compute(self, positions: wp.array, moments: wp.array) -> tuple[wp.array, wp.array]:
+        """Field and field gradient at every particle from all the other particles.
+
+        Args:
+            positions: Particle centres [m], shape (N,), dtype vec3.
+            moments: Magnetic moments [A·m²], shape (N,), dtype vec3.
+
+        Returns:
+            ``(field, field_grad)``: B [T], shape (N,), vec3, and G = dB/dx [T/m], shape (N,),
+            mat33. Arrays are owned by this object and overwritten by the next call.
+        """
+        n = positions.shape[0]
+        self._reserve(n)
+        if n == 0:
+            return self._field, self._grad
+        t0 = time.perf_counter()
+        origin, dims = self._bin_particles(positions)
+        t0 = self._mark("bin", t0)
+        self._build_grid(positions, dims)
+        t0 = self._mark("grid_build", t0)
+        self._near(positions, moments)
+        t0 = self._mark("near", t0)
+        if self.far_field == "none":
+            return self._near_field, self._near_grad
+        self._cells(positions, moments, origin, dims)
+        t0 = self._mark("cells", t0)
+        if self.far_field == "cells":
+            self._far_direct(n)
+        else:
+            self._far_fft(dims)
+        t0 = self._mark("far", t0)
+        wp.launch(
+            kd.add_far_field,
+            dim=n,
+            inputs=[
+                positions,
+                self._particle_cell_index,
+                self._near_field,
+                self._near_grad,
+                self._cell_pos,
+                self._cell_field,
+                self._cell_grad,
+                _FAR_ASSIGN[self.far_assign],
+            ],
+            outputs=[self._field, self._grad],
+            device=self.device,
+        )
+        self._mark("assign", t0)
+        return self._field, self._grad
+
+    def cells(self) -> dict[str, np.ndarray]:
+        """Host copy of the last call's occupied cells (far-field modes only), for diagnostics.
+
+        Returns:
+            Dict of arrays over the M occupied cells, in dense-index order: ``coord`` (M, 3)
+            int, ``pos`` (M, 3) [m] virtual dipole / expansion point, ``moment`` (M, 3) [A·m²],
+            ``field`` (M, 3) [T] and ``field_grad`` (M, 3, 3) [T/m] far field at ``pos``.
+        """
+        if self.far_field == "none" or self._capacity <= 0:
+            raise RuntimeError("cells() needs a far-field mode and a previous compute() call")
+        count = int(self._run_count.numpy()[0])
+        self.cell_count = count
+        return {
+            "coord": self._cell_coord.numpy()[:count],
+            "pos": self._cell_pos.numpy()[:count],
+            "moment": self._cell_moment.numpy()[:count],
+            "field": self._cell_field.numpy()[:count],
+            "field_grad": self._cell_grad.numpy()[:count],
+        }
+
+    def forces(self, positions: wp.array, moments: wp.array) -> tuple[wp.array, wp.array]:
+        """Force F_i = G_i^T m_i [N] and torque tau_i = m_i x B_i [N·m] on every particle.
+
+        Args:
+            positions: Particle centres [m], shape (N,), dtype vec3.
+            moments: Magnetic moments [A·m²], shape (N,), dtype vec3.
+
+        Returns:
+            ``(force, torque)``, shape (N,), dtype vec3 each (owned by this object).
+        """
+        field, grad = self.compute(positions, moments)
+        t0 = time.perf_counter()
+        wp.launch(
+            kd.compute_dipole_forces,
+            dim=positions.shape[0],
+            inputs=[moments, field, grad],
+            outputs=[self._force, self._torque],
+            device=self.device,
+        )
+        self._mark("forces", t0)
+        return self._force, self._torque
+
+
+# ---------------------------------------------------------------------------------------------
+# FFT far field on the cell lattice
+# ---------------------------------------------------------------------------------------------
+
+
+def _lattice_kernels(dims: tuple[int, int, int], h: float) -> tuple[tuple[int, ...], np.ndarray, np.ndarray]:
+    """Spectra of the far-field dipole kernels on the zero-padded (z, y, x) lattice.
+
+    Returns (padded shape, T_hat (3, 3, ...), T3_hat (3, 3, 3, ...)) with
+    T_ab = k/r^3 (3 n_a n_b - delta_ab) and T3_abc = 3k/r^4 (n_a d_bc + n_b d_ac + n_c d_ab - 5 n_a n_b n_c),
+    so B_a = T_ab m_b and G_ab = T3_abc m_c; both are zero on the 3x3x3 block |d|_inf <= 1.
+    """
+    nx, ny, nz = dims
+    shape = tuple(scipy.fft.next_fast_len(2 * n - 1, real=True) for n in (nz, ny, nx))
+    axes_d = []
+    for p, n in zip(shape, (nz, ny, nx)):
+        i = np.arange(p)
+        axes_d.append(np.where(i < n, i, i - p).astype(np.float64))
+    dz, dy, dx = np.meshgrid(*axes_d, indexing="ij")
+    d = np.stack([dx, dy, dz])  # (3, Pz, Py, Px), world axis order x, y, z
+    dist = np.sqrt((d * d).sum(0))
+    keep = np.abs(d).max(0) > 1.0
+    safe = np.where(keep, dist, 1.0)
+    nvec = d / safe
+    r = safe * h
+    eye = np.eye(3)[:, :, None, None, None]
+    t2 = MU0_OVER_4PI / r**3 * (3.0 * nvec[:, None] * nvec[None, :] - eye) * keep
+    t3 = (
+        3.0
+        * MU0_OVER_4PI
+        / r**4
+        * (
+            nvec[:, None, None] * eye[None]
+            + nvec[None, :, None] * eye[:, None]
+            + nvec[None, None, :] * eye[:, :, None]
+            - 5.0 * nvec[:, None, None] * nvec[None, :, None] * nvec[None, None, :]
+        )
+        * keep
+    )
+    ax = (-3, -2, -1)
+    return shape, scipy.fft.rfftn(t2, axes=ax), scipy.fft.rfftn(t3, axes=ax)
+
+
+def far_field_fft_lattice(
+    keys: np.ndarray, moments: np.ndarray, dims, h: float, cache: dict | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Far field of lattice virtual dipoles at occupied cells, by zero-padded FFT convolution.
+
+    Args:
+        keys: Occupied cells' dense indices ix + nx (iy + ny iz), shape (M,).
+        moments: Cell moments [A·m²] placed at the cell centres, shape (M, 3).
+        dims: Lattice size (nx, ny, nz).
+        h: Cell size [m].
+        cache: Optional dict that keeps kernel spectra per (dims, h) between calls.
+
+    Returns:
+        ``(field, field_grad)`` at the occupied cells' centres: (M, 3) [T] and (M, 3, 3) [T/m],
+        float64, each the sum over occupied cells outside the cell's 3x3x3 block.
+    """
+    nx, ny, nz = (int(v) for v in dims)
+    ck = ((nx, ny, nz), float(h))
+    if cache is not None and ck in cache:
+        shape, t2h, t3h = cache[ck]
+    else:
+        shape, t2h, t3h = _lattice_kernels((nx, ny, nz), h)
+        if cache is not None:
+            cache.clear()  # one lattice at a time: spectra are large and dims change rarely
+            cache[ck] = (shape, t2h, t3h)
+    grid = np.zeros((3, nz * ny * nx))
+    grid[:, keys] = moments.T
+    grid = grid.reshape(3, nz, ny, nx)
+    ax = (-3, -2, -1)
+    mh = scipy.fft.rfftn(grid, s=shape, axes=ax)
+    b = scipy.fft.irfftn(np.einsum("ab...,b...->a...", t2h, mh), s=shape, axes=ax)[:, :nz, :ny, :nx]
+    g = scipy.fft.irfftn(np.einsum("abc...,c...->ab...", t3h, mh), s=shape, axes=ax)[:, :, :nz, :ny, :nx]
+    b = b.reshape(3, -1)[:, keys].T
+    g = g.reshape(3, 3, -1)[:, :, keys].transpose(2, 0, 1)
+    return b, g
+
+
+# ---------------------------------------------------------------------------------------------
+# References
+# ---------------------------------------------------------------------------------------------
+
+
+def dipole_fields_all_pairs(positions: wp.array, moments: wp.array) -> tuple[wp.array, wp.array, wp.array, wp.array]:
+    """O(N^2) Warp reference (float32 pairs, float64 sums): field, gradient, force, torque.
+
+    Forces and torques come from the pair functions (``dipole_pair_force`` /
+    ``dipole_pair_torque``), not from G^T m, so they check that route independently.
+
+    Returns:
+        ``(field [T], field_grad [T/m], force [N], torque [N·m])``, shape (N,) each.
+    """
+    n = positions.shape[0]
+    d = positions.device
+    out = [
+        wp.zeros(n, dtype=wp.vec3, device=d),
+        wp.zeros(n, dtype=wp.mat33, device=d),
+        wp.zeros(n, dtype=wp.vec3, device=d),
+        wp.zeros(n, dtype=wp.vec3, device=d),
+    ]
+    wp.launch(kd.eval_dipole_all_pairs, dim=n, inputs=[positions, moments, n], outputs=out, device=d)
+    return tuple(out)
+
+
+def _pair_blocks(positions, rows, cutoff):
+    r = positions[rows, None, :] - positions[None, :, :]  # (b, N, 3), r_ij = x_i - x_j
+    dist = np.linalg.norm(r, axis=-1)
+    valid = dist > 0.0
+    if cutoff is not None:
+        valid &= dist < cutoff
+    safe = np.where(valid, dist, 1.0)
+    return r / safe[..., None], safe, valid
+
+
+def _target_rows(n, targets, block):
+    t = np.arange(n) if targets is None else np.asarray(targets, dtype=np.int64)
+    for s in range(0, len(t), block):
+        yield slice(s, min(s + block, len(t))), t[s : s + block]
+
+
+def dipole_fields_direct(
+    positions: np.ndarray,
+    moments: np.ndarray,
+    cutoff: float | None = None,
+    targets: np.ndarray | None = None,
+    block: int = 128,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Float64 numpy O(N^2) field and gradient at every particle (or ``targets``) from all others.
+
+    Args:
+        positions: (N, 3) [m].
+        moments: (N, 3) [A·m²].
+        cutoff: If given, only pairs with |r_ij| < cutoff [m] count.
+        targets: Optional particle indices (T,) to evaluate at; default all N.
+        block: Rows per chunk (memory ~ block * N * 9 doubles).
+
+    Returns:
+        ``(field (T, 3) [T], field_grad (T, 3, 3) [T/m])``, G[i, a, b] = dB_a/dx_b.
+    """
+    x = np.asarray(positions, dtype=np.float64)
+    m = np.asarray(moments, dtype=np.float64)
+    n = x.shape[0] if targets is None else len(targets)
+    field = np.zeros((n, 3))
+    grad = np.zeros((n, 3, 3))
+    eye = np.eye(3)
+    for out, rows in _target_rows(x.shape[0], targets, block):
+        nv, d, valid = _pair_blocks(x, rows, cutoff)
+        mn = np.einsum("bjk,jk->bj", nv, m)
+        c3 = np.where(valid, MU0_OVER_4PI / d**3, 0.0)
+        field[out] = np.einsum("bj,bjk->bk", c3, 3.0 * mn[..., None] * nv - m[None])
+        c4 = np.where(valid, 3.0 * MU0_OVER_4PI / d**4, 0.0)
+        g = (
+            nv[..., :, None] * m[None, :, None, :]
+            + m[None, :, :, None] * nv[..., None, :]
+            + mn[..., None, None] * eye
+            - 5.0 * mn[..., None, None] * nv[..., :, None] * nv[..., None, :]
+        )
+        grad[out] = np.einsum("bj,bjkl->bkl", c4, g)
+    return field, grad
+
+
+def dipole_forces_direct(
+    positions: np.ndarray,
+    moments: np.ndarray,
+    cutoff: float | None = None,
+    targets: np.ndarray | None = None,
+    block: int = 128,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Float64 numpy O(N^2) pair-summed force and torque on every particle (or ``targets``).
+
+    The force is the closed-form pair force (not G^T m):
+    F_ij = 3k/r^4 [(m_i·n) m_j + (m_j·n) m_i + (m_i·m_j) n - 5 (m_i·n)(m_j·n) n], n = r_ij/|r_ij|.
+
+    Args: as :func:`dipole_fields_direct`.
+
+    Returns:
+        ``(force (T, 3) [N], torque (T, 3) [N·m])``.
+    """
+    x = np.asarray(positions, dtype=np.float64)
+    m = np.asarray(moments, dtype=np.float64)
+    n = x.shape[0] if targets is None else len(targets)
+    force = np.zeros((n, 3))
+    torque = np.zeros((n, 3))
+    for out, rows in _target_rows(x.shape[0], targets, block):
+        nv, d, valid = _pair_blocks(x, rows, cutoff)
+        mi = m[rows][:, None, :]
+        a = np.einsum("bjk,bk->bj", nv, m[rows])
+        b = np.einsum("bjk,jk->bj", nv, m)
+        mimj = m[rows] @ m.T
+        c4 = np.where(valid, 3.0 * MU0_OVER_4PI / d**4, 0.0)
+        f = a[..., None] * m[None] + b[..., None] * mi + (mimj - 5.0 * a * b)[..., None] * nv
+        force[out] = np.einsum("bj,bjk->bk", c4, f)
+        c3 = np.where(valid, MU0_OVER_4PI / d**3, 0.0)
+        bfield = np.einsum("bj,bjk->bk", c3, 3.0 * b[..., None] * nv - m[None])
+        torque[out] = np.cross(m[rows], bfield)
+    return force, torque
+
+
+def sample_plate_layer(
+    particle_count: int, spacing: float, rng: np.random.Generator, moment: float = 1.0e-6
+) -> tuple[np.ndarray, np.ndarray]:
+    """Plate-like test layer: jittered square lattice in a thin slab, moments along a smooth field.
+
+    Particles sit on a square lattice of pitch ``spacing`` [m] in x, y, jittered by up to
+    +-0.3 spacing (so no two are closer than 0.4 spacing in plane), with z uniform in
+    [0, 0.2 spacing]. Moments [A·m²] have magnitude ``moment`` +-20 % and follow a smoothly
+    tilting direction (up to ~35 degrees from +z), plus 5 % isotropic noise: the state of
+    filings magnetised by a smooth external field.
+
+    Returns:
+        ``(positions (N, 3) [m], moments (N, 3) [A·m²])``, float64.
+    """
+    n = int(particle_count)
+    k = int(np.ceil(np.sqrt(n)))
+    ij = np.stack(np.meshgrid(np.arange(k), np.arange(k), indexing="ij"), -1).reshape(-1, 2)[:n].astype(np.float64)
+    xy = (ij + 0.5 + rng.uniform(-0.3, 0.3, (n, 2))) * spacing
+    x = np.column_stack([xy, rng.uniform(0.0, 0.2 * spacing, n)])
+    size = k * spacing
+    tilt = 0.6 * np.sin(2.0 * np.pi * x[:, 0] / size) * np.cos(np.pi * x[:, 1] / size)
+    azim = np.pi * x[:, 1] / size
+    u = np.column_stack([np.sin(tilt) * np.cos(azim), np.sin(tilt) * np.sin(azim), np.cos(tilt)])
+    m = moment * (u * rng.uniform(0.8, 1.2, n)[:, None] + 0.05 * rng.normal(size=(n, 3)))
+    return x, m
