@@ -25,10 +25,11 @@ gravity = {gravity}
 plate = {plate}
 drag = {drag}
 magnetism = false
+contacts = {contacts}
 """
 
 
-def make_scene(dt=5e-6, lin=0.0, ang=0.0, gravity=True, plate=True, drag=False, extra=""):
+def make_scene(dt=5e-6, lin=0.0, ang=0.0, gravity=True, plate=True, drag=False, contacts=True, extra=""):
     """A scene with no sources built from keyword switches (TOML booleans in lower case)."""
-    text = BASE.format(dt=dt, lin=lin, ang=ang, gravity=str(gravity).lower(), plate=str(plate).lower(), drag=str(drag).lower()) + extra
+    text = BASE.format(dt=dt, lin=lin, ang=ang, gravity=str(gravity).lower(), plate=str(plate).lower(), drag=str(drag).lower(), contacts=str(contacts).lower()) + extra
     return parse_scene(text, path="<test>")

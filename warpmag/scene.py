@@ -245,6 +245,12 @@ class ContactSection(_Strict):
     """Regularisation speed of Coulomb friction [m/s]."""
     rolling_friction: NonNegFloat = 0.0
     """Rolling resistance coefficient [-] (torque mu_r R F_n against rolling)."""
+    method: Literal["depth", "perram_wertheim", "descent"] = "depth"
+    """Overlap measure of particle-particle contacts: the true penetration depth along the common
+    normal, the Perram-Wertheim contact function, or the paper's steepest-descent walk."""
+    pw_iter_max: Annotated[int, Field(gt=0)] = 30
+    newton_iter_max: Annotated[int, Field(gt=0)] = 20
+    descent_iter_max: Annotated[int, Field(gt=0)] = 200
 
     @model_validator(mode="after")
     def _mu(self):
@@ -257,9 +263,27 @@ class PhysicsSection(_Strict):
     gravity: bool = True
     plate: bool = True
     """Contact with the plate's top surface."""
+    contacts: bool = True
+    """Particle-particle contacts (soft-particle DEM with exact ellipsoid overlaps)."""
     drag: bool = True
     magnetism: bool = True
     """Magnetize the particles in the sources' field; torque m x B and force grad(m.B)."""
+
+
+class MagneticsSection(_Strict):
+    dipole: bool = True
+    """Particle-particle dipole fields (the filings magnetize each other and chain up)."""
+    far_field: Literal["none", "cells", "fft"] = "none"
+    """Field of the particles beyond the 27 cells around each particle: none, the paper's
+    per-cell virtual dipoles summed directly ("cells"), or the same by FFT convolution."""
+    cell_size: NonNegFloat = 0.0
+    """Cell edge of the near-field grid [m]; 0 picks 4 x the largest semi-axis."""
+    sweeps: Annotated[int, Field(gt=0)] = 2
+    """Jacobi sweeps of magnetization and near field per update (mutual induction)."""
+    relaxation: Annotated[float, Field(gt=0.0, le=1.0)] = 1.0
+    """Under-relaxation w of each sweep: m <- (1 - w) m + w m(H)."""
+    update_every: Annotated[int, Field(gt=0)] = 1
+    """Recompute the magnetization every this many steps (forces are evaluated every step)."""
 
 
 class OutputSection(_Strict):
@@ -279,6 +303,7 @@ class Scene(_Strict):
     strew: StrewSection = StrewSection()
     contact: ContactSection = ContactSection()
     physics: PhysicsSection = PhysicsSection()
+    magnetics: MagneticsSection = MagneticsSection()
     output: OutputSection = OutputSection()
     sources: list[Source] = Field(default_factory=list)
 

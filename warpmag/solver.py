@@ -66,7 +66,16 @@ class SolverSoftDEM:
         self.linear_damping = math.exp(-sim.linear_drag * self.dt) if drag else 1.0
         self.angular_damping = math.exp(-sim.angular_drag * self.dt) if drag else 1.0
         if stages is None:
+            from .magnetics import build_magnetic_stage
+
             stages = []
+            mag = build_magnetic_stage(model)
+            if mag is not None:
+                stages.append(mag)
+            if model.scene.physics.contacts and model.particle_count > 1:
+                from .contacts import ContactStage
+
+                stages.append(ContactStage(model))
             if model.scene.physics.plate:
                 stages.append(PlateStage())
         self.stages = stages
