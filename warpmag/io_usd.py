@@ -1,0 +1,467 @@
+"""USD export of filing trajectories (``UsdGeom.PointInstancer``) and H5MD frame readers.
+
+Stage layout (upAxis Z, metersPerUnit 1, one time code per written frame)::
+
+    /World                         Xform, defaultPrim
+      Filings                      PointInstancer: positions, orientations (time-sampled),
+                                   scales = semi-axes, protoIndices, ids (authored once)
+        Prototypes/Ellipsoid       Sphere radius 1 (scaled per instance into the ellipsoid)
+      Plate                        Cube, paper material
+      Sources/<type>_<i>           magnets (N/S halves), coils (torus / tube meshes), wires
+      Looks/{Iron,Paper,MagnetNorth,MagnetSouth,Copper,Steel}   UsdPreviewSurface materials
+      Camera                       top-down perspective camera (looks down -z, image up +y)
+      Lights/{Sun,Dome}            DistantLight + DomeLight
+
+Quaternions: Warp stores (x, y, z, w); USD's ``Gf.Quath`` is constructed real first,
+``Gf.Quath(w, x, y, z)``. ``warp_quats_to_usd`` is the single place this conversion happens.
+
+Memory: a ``.usdc`` layer written with ``Usd.Stage.CreateNew`` keeps every time sample in
+memory until ``Save()``. Saving a crate layer appends the new samples to the file and the layer
+then refers to them on disk, so ``WriterUSD`` saves every ``save_every`` frames (default 1):
+measured on 200,000 particles x 40 frames (160 MB of samples), resident memory grew by 190 MB
+with one save at the end and by 17 MB with a save per frame. ``.usda`` layers cannot do this
+(text is rewritten whole), so they are saved only on ``close()``; use them for small exports.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import h5py
+import numpy as np
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, Vt
+
+from warpmag.render.renderer import RenderScene
+
+_FILINGS = "/particles/filings"
+
+
+# --------------------------------------------------------------------------------------------
+# H5MD
+# --------------------------------------------------------------------------------------------
+
+
+def h5md_frame_count(path) -> int:
+    """Number of frames in an H5MD trajectory (length of ``/particles/filings/position/value``)."""
+    with h5py.File(path, "r") as f:
+        return int(f[f"{_FILINGS}/position/value"].shape[0])
+
+
+def _step_time(group, frame: int, name: str):
+    ds = group[name]
+    if ds.shape == ():  # H5MD fixed interval: value times frame plus optional offset
+        return ds[()] * frame + ds.attrs.get("offset", 0)
+    return ds[frame]
+
+
+def read_h5md_frame(path, frame: int):
+    """Read one frame of an H5MD filings trajectory.
+
+    Args:
+        path: H5MD file.
+        frame: Frame index (negative counts from the end).
+
+    Returns:
+        (positions [m] (N, 3) float32, orientations (x, y, z, w) (N, 4) float32,
+        semi_axes [m] (N, 3) float32, step (int), time [s] (float)).
+    """
+    with h5py.File(path, "r") as f:
+        g = f[_FILINGS]
+        count = g["position/value"].shape[0]
+        if not -count <= frame < count:
+            raise IndexError(f"frame {frame} out of range for {count} frames in {path}")
+        frame = frame % count
+        pos = np.asarray(g["position/value"][frame], dtype=np.float32)
+        quat = np.asarray(g["orientation/value"][frame], dtype=np.float32)
+        axes_node = g["semi_axes"]
+        axes = axes_node["value"][0] if isinstance(axes_node, h5py.Group) else axes_node[()]
+        step = int(_step_time(g["position"], frame, "step"))
+        time = float(_step_time(g["position"], frame, "time"))
+    return pos, quat, np.asarray(axes, dtype=np.float32), step, time
+
+
+def read_h5md_scene(path) -> RenderScene | None:
+    """The ``RenderScene`` of the TOML text in ``/parameters/scene``, or ``None`` if absent."""
+    with h5py.File(path, "r") as f:
+        if "parameters/scene" not in f:
+            return None
+        text = f["parameters/scene"][()]
+    if isinstance(text, bytes):
+        text = text.decode("utf-8")
+    elif isinstance(text, np.ndarray):
+        text = text.item().decode("utf-8") if isinstance(text.item(), bytes) else str(text.item())
+    return RenderScene.from_toml(text)
+
+
+# --------------------------------------------------------------------------------------------
+# Conversions
+# --------------------------------------------------------------------------------------------
+
+
+def warp_quats_to_usd(orientations) -> Vt.QuathArray:
+    """Convert Warp (x, y, z, w) quaternions, shape (N, 4), to a USD ``quath[]`` value.
+
+    This is warpmag's only Warp -> USD quaternion conversion. ``Gf.Quath`` is *constructed*
+    real first, ``Gf.Quath(w, x, y, z)``, but it *stores* its imaginary part first
+    (``GfVec3h _imaginary; half _real``), so an (N, 4) half array in Warp's (x, y, z, w) order
+    has exactly the memory layout of ``N`` ``Gf.Quath(w, x, y, z)``: it is handed to
+    ``FromNumpy`` without reordering (reordering to (w, x, y, z) here would swap w and z).
+    ``tests/test_usd.py`` checks this through ``Gf.Quath.GetReal()`` / ``GetImaginary()``.
+    """
+    q = np.ascontiguousarray(np.asarray(orientations, dtype=np.float32).reshape(-1, 4).astype(np.float16))
+    return Vt.QuathArray.FromNumpy(q)
+
+
+def _gf_quat(q_xyzw) -> Gf.Quatf:
+    """One Warp (x, y, z, w) quaternion as ``Gf.Quatf(w, x, y, z)`` for xformOp:orient."""
+    x, y, z, w = (float(v) for v in q_xyzw)
+    return Gf.Quatf(w, x, y, z)
+
+
+def _quat_z_to(axis) -> np.ndarray:
+    """Warp-order quaternion rotating +z onto ``axis``."""
+    a = np.asarray(axis, dtype=np.float64)
+    a = a / np.linalg.norm(a)
+    c = float(a[2])
+    if c < -1.0 + 1e-12:
+        return np.array([1.0, 0.0, 0.0, 0.0])
+    v = np.cross([0.0, 0.0, 1.0], a)
+    q = np.array([v[0], v[1], v[2], 1.0 + c])
+    return q / np.linalg.norm(q)
+
+
+# --------------------------------------------------------------------------------------------
+# Stage building blocks
+# --------------------------------------------------------------------------------------------
+
+_MATERIALS = {
+    # name: (diffuseColor, metallic, roughness)
+    "Iron": ((0.30, 0.30, 0.32), 0.8, 0.4),
+    "Paper": ((0.85, 0.82, 0.74), 0.0, 0.9),
+    "MagnetNorth": ((0.62, 0.06, 0.05), 0.0, 0.55),
+    "MagnetSouth": ((0.05, 0.12, 0.50), 0.0, 0.55),
+    "Copper": ((0.95, 0.64, 0.54), 1.0, 0.35),
+    "Steel": ((0.6, 0.6, 0.62), 0.9, 0.3),
+}
+
+
+def _define_materials(stage) -> dict[str, UsdShade.Material]:
+    UsdGeom.Scope.Define(stage, "/World/Looks")
+    out = {}
+    for name, (color, metallic, roughness) in _MATERIALS.items():
+        mat = UsdShade.Material.Define(stage, f"/World/Looks/{name}")
+        shader = UsdShade.Shader.Define(stage, f"/World/Looks/{name}/PreviewSurface")
+        shader.CreateIdAttr("UsdPreviewSurface")
+        shader.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(*color))
+        shader.CreateInput("metallic", Sdf.ValueTypeNames.Float).Set(float(metallic))
+        shader.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(float(roughness))
+        mat.CreateSurfaceOutput().ConnectToSource(shader.ConnectableAPI(), "surface")
+        out[name] = mat
+    return out
+
+
+def _bind(prim, material) -> None:
+    UsdShade.MaterialBindingAPI.Apply(prim.GetPrim()).Bind(material)
+
+
+def _xform(prim, translate=(0.0, 0.0, 0.0), orient=None, scale=None) -> None:
+    api = UsdGeom.Xformable(prim)
+    api.AddTranslateOp().Set(Gf.Vec3d(*(float(v) for v in translate)))
+    if orient is not None:
+        api.AddOrientOp().Set(_gf_quat(orient))
+    if scale is not None:
+        api.AddScaleOp().Set(Gf.Vec3f(*(float(v) for v in scale)))
+
+
+def _torus_points(major: float, minor: float, nu: int = 48, nv: int = 12):
+    u = np.linspace(0.0, 2 * np.pi, nu, endpoint=False)
+    v = np.linspace(0.0, 2 * np.pi, nv, endpoint=False)
+    uu, vv = np.meshgrid(u, v, indexing="ij")
+    r = major + minor * np.cos(vv)
+    pts = np.stack([r * np.cos(uu), r * np.sin(uu), minor * np.sin(vv)], -1).reshape(-1, 3)
+    faces = []
+    for i in range(nu):
+        for j in range(nv):
+            a, b = i * nv + j, ((i + 1) % nu) * nv + j
+            c, d = ((i + 1) % nu) * nv + (j + 1) % nv, i * nv + (j + 1) % nv
+            faces.append((a, b, c, d))
+    return pts, faces
+
+
+def _tube_points(r_out: float, r_in: float, half_h: float, n: int = 64):
+    """Closed hollow cylinder along z: outer wall, inner wall, two annular caps (quads)."""
+    ang = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+    ring = np.stack([np.cos(ang), np.sin(ang)], -1)
+    pts = []
+    for r, z in ((r_out, -half_h), (r_out, half_h), (r_in, half_h), (r_in, -half_h)):
+        pts.append(np.column_stack([r * ring, np.full(n, z)]))
+    pts = np.concatenate(pts)
+    faces = []
+    for k in range(4):  # outer wall, top cap, inner wall, bottom cap (consistent winding)
+        a0, b0 = k * n, ((k + 1) % 4) * n
+        for i in range(n):
+            j = (i + 1) % n
+            faces.append((a0 + i, a0 + j, b0 + j, b0 + i))
+    return pts, faces
+
+
+def _mesh(stage, path, pts, faces):
+    mesh = UsdGeom.Mesh.Define(stage, path)
+    mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(np.asarray(pts, np.float32)))
+    mesh.CreateFaceVertexCountsAttr(Vt.IntArray([len(f) for f in faces]))
+    mesh.CreateFaceVertexIndicesAttr(Vt.IntArray([int(i) for f in faces for i in f]))
+    mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+    lo, hi = np.min(pts, 0), np.max(pts, 0)
+    mesh.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(*lo.tolist()), Gf.Vec3f(*hi.tolist())]))
+    return mesh
+
+
+def _unit_cube(stage, path, translate, orient, scale, material):
+    cube = UsdGeom.Cube.Define(stage, path)
+    cube.CreateSizeAttr(1.0)
+    cube.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(-0.5, -0.5, -0.5), Gf.Vec3f(0.5, 0.5, 0.5)]))
+    _xform(cube, translate, orient, scale)
+    _bind(cube, material)
+    return cube
+
+
+def _cylinder(stage, path, radius, height, translate, orient, material):
+    cyl = UsdGeom.Cylinder.Define(stage, path)
+    cyl.CreateAxisAttr(UsdGeom.Tokens.z)
+    cyl.CreateRadiusAttr(float(radius))
+    cyl.CreateHeightAttr(float(height))
+    r, h = float(radius), 0.5 * float(height)
+    cyl.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(-r, -r, -h), Gf.Vec3f(r, r, h)]))
+    _xform(cyl, translate, orient)
+    _bind(cyl, material)
+    return cyl
+
+
+def _add_sources(stage, scene: RenderScene, mats) -> None:
+    UsdGeom.Xform.Define(stage, "/World/Sources")
+    for i, src in enumerate(scene.sources):
+        kind = src["type"]
+        if kind == "uniform":
+            continue
+        root = f"/World/Sources/{kind}_{i}"
+        if kind == "cuboid":
+            xf = UsdGeom.Xform.Define(stage, root)
+            _xform(xf, src["center"], src.get("rotation") or (0, 0, 0, 1))
+            dims = np.asarray(src["dimensions"], dtype=np.float64)
+            pol = np.asarray(src["polarization"], dtype=np.float64)
+            # split the box in two halves across its local axis closest to the polarization
+            k = int(np.argmax(np.abs(pol)))
+            sign = 1.0 if pol[k] >= 0 else -1.0
+            half = dims.copy()
+            half[k] *= 0.5
+            for name, s in (("North", sign), ("South", -sign)):
+                off = np.zeros(3)
+                off[k] = 0.25 * dims[k] * s
+                _unit_cube(stage, f"{root}/{name}", off, None, half, mats[f"Magnet{name}"])
+        elif kind == "cylinder":
+            xf = UsdGeom.Xform.Define(stage, root)
+            _xform(xf, src["center"], _quat_z_to(src["axis"]))
+            h = float(src["height"])
+            sign = 1.0 if float(src["polarization"]) >= 0 else -1.0
+            for name, s in (("North", sign), ("South", -sign)):
+                _cylinder(stage, f"{root}/{name}", 0.5 * float(src["diameter"]), 0.5 * h, (0, 0, 0.25 * h * s), None, mats[f"Magnet{name}"])
+        elif kind == "loop":
+            r = float(src["radius"])
+            mesh = _mesh(stage, root, *_torus_points(r, 0.05 * r))
+            _xform(mesh, src["center"], _quat_z_to(src["normal"]))
+            _bind(mesh, mats["Copper"])
+        elif kind == "solenoid":
+            r = float(src["radius"])
+            mesh = _mesh(stage, root, *_tube_points(1.06 * r, 0.94 * r, 0.5 * float(src["length"])))
+            _xform(mesh, src["center"], _quat_z_to(src["axis"]))
+            _bind(mesh, mats["Copper"])
+        elif kind == "wire":
+            a, b = np.asarray(src["start"], float), np.asarray(src["end"], float)
+            _cylinder(stage, root, float(src.get("radius", 1.0e-3)), float(np.linalg.norm(b - a)), 0.5 * (a + b), _quat_z_to(b - a), mats["Copper"])
+        elif kind == "dipole":
+            m = np.asarray(src["moment"], dtype=np.float64)
+            r = 0.025 * min(scene.plate_size)
+            xf = UsdGeom.Xform.Define(stage, root)
+            _xform(xf, src["center"], _quat_z_to(m) if np.linalg.norm(m) > 0 else None)
+            sphere = UsdGeom.Sphere.Define(stage, f"{root}/Body")
+            sphere.CreateRadiusAttr(r)
+            sphere.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(-r, -r, -r), Gf.Vec3f(r, r, r)]))
+            _bind(sphere, mats["Steel"])
+            _cylinder(stage, f"{root}/NorthArrow", 0.25 * r, 1.2 * r, (0, 0, 0.9 * r), None, mats["MagnetNorth"])
+        else:
+            raise ValueError(f"unknown source type {kind!r}")
+
+
+# --------------------------------------------------------------------------------------------
+# Writer
+# --------------------------------------------------------------------------------------------
+
+
+class WriterUSD:
+    """Stream filing frames into a USD stage as time samples of a ``PointInstancer``.
+
+    ``.usdc`` (and ``.usd``) files are written as binary crate and saved every ``save_every``
+    frames so memory stays bounded; ``.usda`` is saved on ``close()``.
+
+    Args:
+        path: Output file; the extension picks the format.
+        semi_axes: Semi-axes [m], shape (N, 3): the per-instance scales of a unit sphere.
+        scene: Plate and sources drawn as geometry (``None``: filings only).
+        fps: Time codes per second (one time code per frame).
+        save_every: Frames between saves of a crate layer.
+
+    Example:
+        >>> with WriterUSD("run.usdc", axes, scene) as w:          # doctest: +SKIP
+        ...     for k, (pos, quat) in enumerate(frames):
+        ...         w.write_frame(k, pos, quat)
+    """
+
+    def __init__(self, path, semi_axes, scene: RenderScene | None = None, fps: float = 24.0, save_every: int = 1):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._crate = self.path.suffix.lower() != ".usda"
+        self._save_every = max(int(save_every), 1)
+        axes = np.asarray(semi_axes, dtype=np.float32).reshape(-1, 3)
+        self.particle_count = axes.shape[0]
+        self._axes_max = float(axes.max()) if axes.size else 0.0
+        self._frames = 0
+        self._t_lo = math.inf
+        self._t_hi = -math.inf
+        self._closed = False
+
+        stage = Usd.Stage.CreateNew(str(self.path))
+        self.stage = stage
+        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
+        UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+        stage.SetTimeCodesPerSecond(float(fps))
+        stage.SetFramesPerSecond(float(fps))
+        world = UsdGeom.Xform.Define(stage, "/World")
+        stage.SetDefaultPrim(world.GetPrim())
+        mats = _define_materials(stage)
+
+        inst = UsdGeom.PointInstancer.Define(stage, "/World/Filings")
+        UsdGeom.Scope.Define(stage, "/World/Filings/Prototypes")
+        proto = UsdGeom.Sphere.Define(stage, "/World/Filings/Prototypes/Ellipsoid")
+        proto.CreateRadiusAttr(1.0)
+        proto.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(-1, -1, -1), Gf.Vec3f(1, 1, 1)]))
+        _bind(proto, mats["Iron"])
+        inst.CreatePrototypesRel().SetTargets([proto.GetPath()])
+        # constant per-instance data, authored once as defaults
+        inst.CreateScalesAttr(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(axes)))
+        inst.CreateProtoIndicesAttr(Vt.IntArray.FromNumpy(np.zeros(self.particle_count, np.int32)))
+        inst.CreateIdsAttr(Vt.Int64Array.FromNumpy(np.arange(self.particle_count, dtype=np.int64)))
+        self._positions = inst.CreatePositionsAttr()
+        self._orientations = inst.CreateOrientationsAttr()
+        self._extent = inst.CreateExtentAttr()
+        prim = inst.GetPrim()
+        self._step = prim.CreateAttribute("warpmag:step", Sdf.ValueTypeNames.Int64, custom=True)
+        self._time = prim.CreateAttribute("warpmag:time", Sdf.ValueTypeNames.Double, custom=True)
+        self.instancer = inst
+
+        if scene is not None:
+            t = scene.plate_thickness
+            size = (scene.plate_size[0], scene.plate_size[1], t)
+            _unit_cube(stage, "/World/Plate", (0.0, 0.0, scene.plate_z - 0.5 * t), None, size, mats["Paper"])
+            _add_sources(stage, scene, mats)
+        self._add_camera_and_lights(scene)
+        if self._crate:
+            stage.GetRootLayer().Save()
+
+    def _add_camera_and_lights(self, scene: RenderScene | None) -> None:
+        stage = self.stage
+        sx, sy = scene.plate_size if scene is not None else (0.1, 0.1)
+        z0 = scene.plate_z if scene is not None else 0.0
+        cam = UsdGeom.Camera.Define(stage, "/World/Camera")
+        # a USD camera looks down its local -z with local +y up: untransformed it is already the
+        # top-down view (image x = world x, image up = world y)
+        fov = math.radians(20.0)
+        aperture = 20.955  # horizontal aperture; only its ratio to focalLength sets the view
+        focal = 0.5 * aperture / math.tan(0.5 * fov)
+        dist = 1.08 * 0.5 * max(sx, sy * 1.5) / math.tan(0.5 * fov)
+        cam.CreateFocalLengthAttr(float(focal))
+        cam.CreateHorizontalApertureAttr(float(aperture))
+        cam.CreateVerticalApertureAttr(float(aperture / 1.5))
+        cam.CreateClippingRangeAttr(Gf.Vec2f(0.01 * dist, 10.0 * dist))
+        _xform(cam, (0.0, 0.0, z0 + dist))
+        UsdGeom.Xform.Define(stage, "/World/Lights")
+        sun = UsdLux.DistantLight.Define(stage, "/World/Lights/Sun")
+        sun.CreateIntensityAttr(3.0)
+        sun.CreateAngleAttr(2.0)
+        # a DistantLight shines along its local -z: turn local +z towards the light
+        _xform(sun, (0.0, 0.0, 0.0), _quat_z_to((-0.45, 0.55, 0.70)))
+        dome = UsdLux.DomeLight.Define(stage, "/World/Lights/Dome")
+        dome.CreateIntensityAttr(0.4)
+
+    def write_frame(self, time_code: float, positions, orientations, step: int | None = None, time: float | None = None) -> None:
+        """Author one frame's time samples.
+
+        Args:
+            time_code: USD time code of the frame (frames are usually 0, 1, 2, ...).
+            positions: Centres [m], shape (N, 3).
+            orientations: Warp quaternions (x, y, z, w), body to world, shape (N, 4).
+            step: Simulation step (stored as ``warpmag:step``), optional.
+            time: Simulation time [s] (stored as ``warpmag:time``), optional.
+        """
+        if self._closed:
+            raise RuntimeError("WriterUSD is closed")
+        pos = np.ascontiguousarray(np.asarray(positions, dtype=np.float32).reshape(-1, 3))
+        if pos.shape[0] != self.particle_count:
+            raise ValueError(f"{pos.shape[0]} positions for {self.particle_count} particles")
+        tc = Usd.TimeCode(float(time_code))
+        self._positions.Set(Vt.Vec3fArray.FromNumpy(pos), tc)
+        self._orientations.Set(warp_quats_to_usd(orientations), tc)
+        if pos.shape[0]:
+            lo = pos.min(0) - self._axes_max
+            hi = pos.max(0) + self._axes_max
+            self._extent.Set(Vt.Vec3fArray([Gf.Vec3f(*lo.tolist()), Gf.Vec3f(*hi.tolist())]), tc)
+        if step is not None:
+            self._step.Set(int(step), tc)
+        if time is not None:
+            self._time.Set(float(time), tc)
+        self._t_lo = min(self._t_lo, float(time_code))
+        self._t_hi = max(self._t_hi, float(time_code))
+        self.stage.SetStartTimeCode(self._t_lo)
+        self.stage.SetEndTimeCode(self._t_hi)
+        self._frames += 1
+        if self._crate and self._frames % self._save_every == 0:
+            self.stage.GetRootLayer().Save()
+
+    def close(self) -> None:
+        """Save the stage and release it."""
+        if self._closed:
+            return
+        self.stage.GetRootLayer().Save()
+        self._closed = True
+        self.stage = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def export_usd(h5_path, usd_path, scene: RenderScene | None = None, frames=None, fps: float = 24.0) -> Path:
+    """Convert an H5MD filings trajectory to USD, one frame at a time.
+
+    Args:
+        h5_path: H5MD file in warpmag's layout.
+        usd_path: Output ``.usdc`` / ``.usd`` (binary) or ``.usda`` (text).
+        scene: Geometry to draw; default the file's ``/parameters/scene`` TOML, if any.
+        frames: Frame indices to export (default all); each frame index is its time code.
+        fps: Time codes per second.
+
+    Returns:
+        The output path.
+    """
+    count = h5md_frame_count(h5_path)
+    frames = range(count) if frames is None else [int(f) % count for f in frames]
+    if scene is None:
+        scene = read_h5md_scene(h5_path)
+    _, _, axes, _, _ = read_h5md_frame(h5_path, 0)
+    with WriterUSD(usd_path, axes, scene, fps=fps) as writer:
+        for f in frames:
+            pos, quat, _, step, time = read_h5md_frame(h5_path, f)
+            writer.write_frame(f, pos, quat, step=step, time=time)
+    return Path(usd_path)
