@@ -48,8 +48,29 @@ def create_parser() -> argparse.ArgumentParser:
     r.add_argument("--overwrite", action="store_true", help="replace a run already in the output folder")
     r.add_argument("--resume", action="store_true", help="continue the run in the output folder from its checkpoint")
     r.add_argument("-o", "--set", dest="overrides", action="append", default=[], type=_parse_override, metavar="KEY=VALUE", help="override a scene key, e.g. -o simulation.dt=1e-6 (repeatable)")
+    r.add_argument("--no-render", action="store_true", help="do not render the final frame to final.png")
+    r.add_argument("--no-usd", action="store_true", help="do not export the trajectory to trajectory.usdc")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.add_argument("--verbose", action="store_true", help="show Warp's kernel compilation messages")
+
+    d = sub.add_parser("render", help="render frames of an H5MD trajectory to PNG (or an animation)")
+    d.add_argument("trajectory", help="trajectory .h5 file written by 'warpmag run'")
+    g = d.add_mutually_exclusive_group()
+    g.add_argument("--frame", type=int, default=-1, help="frame index (negative counts from the end; default: the last)")
+    g.add_argument("--all", action="store_true", help="render every frame (PNG sequence, or an animation with --out X.gif/.mp4)")
+    d.add_argument("--camera", choices=["top", "oblique"], default="top", help="top-down photograph or oblique perspective view")
+    d.add_argument("--width", type=int, default=1600)
+    d.add_argument("--height", type=int, help="default: from the plate's aspect ratio (top) or 3/4 of the width")
+    d.add_argument("--color", choices=["iron", "alignment", "field"], default="iron", help="plain iron, alignment of the long axis with B, or |B|")
+    d.add_argument("--aa", type=int, default=2, help="supersampling factor per axis")
+    d.add_argument("--no-shadows", action="store_true")
+    d.add_argument("--out", help="output .png (or folder for --all, or .gif/.mp4)")
+    d.add_argument("--device", help="cpu, cuda or cuda:K")
+
+    e = sub.add_parser("export", help="export an H5MD trajectory to USD for Blender, Houdini, Omniverse and usdview")
+    e.add_argument("trajectory", help="trajectory .h5 file written by 'warpmag run'")
+    e.add_argument("--usd", required=True, help="output .usd, .usdc (binary) or .usda (text)")
+    e.add_argument("--fps", type=float, default=24.0, help="time codes per second of the stage")
     return p
 
 
@@ -116,10 +137,122 @@ def cmd_run(args) -> int:
     except KeyboardInterrupt:
         return _error("interrupted; the frames written so far and the last checkpoint are kept (continue with --resume)", 130)
     where = f"; wrote {out}/trajectory.h5" if (out is not None and not args.no_output) else ""
+    if out is not None and not args.no_output:
+        traj = out / "trajectory.h5"
+        try:
+            if not args.no_render:
+                img = _render_file(traj, -1, "top", 1600, None, "iron", 2, True, device)
+                from .render import save_png
+
+                save_png(img, out / "final.png")
+                where += f", {out}/final.png"
+            if not args.no_usd:
+                from .io_usd import export_usd
+
+                export_usd(traj, out / "trajectory.usdc")
+                where += f", {out}/trajectory.usdc"
+        except Exception as exc:  # the run itself succeeded and its trajectory is kept
+            print(f"warpmag: warning: writing the picture or USD failed: {exc}", file=sys.stderr)
     print(
         f"{sim.scene.name}: {summary.particle_count:,d} particles, {summary.steps:,d} steps in {summary.wall_s:.1f} s "
         f"({summary.steps_per_s:,.0f} steps/s, {summary.particle_steps_per_s:.3g} particle-steps/s) on {summary.device}{where}"
     )
+    return 0
+
+
+def _render_file(traj, frame, camera, width, height, color, aa, shadows, device):
+    """Render one frame of a trajectory with the scene stored in it."""
+    import numpy as np
+
+    from .io_usd import read_h5md_frame, read_h5md_scene
+    from .render import Camera, color_by_alignment, color_by_magnitude, render_frame
+    from .scene import parse_scene
+
+    pos, quat, axes, _, _ = read_h5md_frame(traj, frame)
+    rscene = read_h5md_scene(traj)
+    bounds = rscene.bounds() if rscene is not None else (pos.min(0), pos.max(0))
+    if camera == "top":
+        cam = Camera.top_down(bounds, width=width, height=height)
+    else:
+        cam = Camera.oblique(bounds, width=width, height=height or (3 * width) // 4)
+    colors = None
+    if color != "iron":
+        import h5py
+
+        with h5py.File(traj, "r") as f:
+            raw = f["parameters/scene"][()]
+        text = raw.decode("utf-8") if isinstance(raw, bytes) else raw
+        b = parse_scene(text, path=str(traj)).field.field(np.asarray(pos, dtype=np.float64))
+        if color == "alignment":
+            colors = color_by_alignment(quat, b)
+        else:
+            colors = color_by_magnitude(np.linalg.norm(b, axis=1), log=True)
+    return render_frame(pos, quat, axes, rscene, cam, colors=colors, shadows=shadows, aa=aa, device=device)
+
+
+def cmd_render(args) -> int:
+    from .io_usd import h5md_frame_count
+    from .simulation import DeviceError, resolve_device
+
+    traj = Path(args.trajectory)
+    if not traj.is_file():
+        return _error(f"trajectory '{traj}': no such file")
+    try:
+        device = resolve_device(args.device)
+        count = h5md_frame_count(traj)
+    except DeviceError as exc:
+        return _error(str(exc))
+    except (OSError, KeyError) as exc:
+        return _error(f"trajectory '{traj}': not an H5MD trajectory written by warpmag ({exc})")
+    if args.width <= 0 or (args.height is not None and args.height <= 0) or args.aa <= 0:
+        return _error("--width, --height and --aa must be positive")
+    if count == 0:
+        return _error(f"trajectory '{traj}': holds no frames")
+    from .render import save_animation, save_png
+
+    frames = list(range(count)) if args.all else [args.frame if args.frame >= 0 else count + args.frame]
+    if any(f < 0 or f >= count for f in frames):
+        return _error(f"--frame {args.frame}: the trajectory has {count} frames (0..{count - 1})")
+    kw = dict(camera=args.camera, width=args.width, height=args.height, color=args.color, aa=args.aa, shadows=not args.no_shadows, device=device)
+    if args.all:
+        out = Path(args.out) if args.out else traj.with_name(traj.stem + "_frames")
+        images = []
+        for f in frames:
+            img = _render_file(traj, f, **kw)
+            if out.suffix.lower() in (".gif", ".mp4"):
+                images.append(img)
+            else:
+                out.mkdir(parents=True, exist_ok=True)
+                save_png(img, out / f"frame_{f:05d}.png")
+        if images:
+            try:
+                save_animation(images, out)
+            except ImportError as exc:
+                return _error(str(exc))
+        print(f"rendered {len(frames)} frames to {out}")
+        return 0
+    out = Path(args.out) if args.out else traj.with_name(f"{traj.stem}_{frames[0]:05d}.png")
+    save_png(_render_file(traj, frames[0], **kw), out)
+    print(f"rendered frame {frames[0]} to {out}")
+    return 0
+
+
+def cmd_export(args) -> int:
+    traj = Path(args.trajectory)
+    if not traj.is_file():
+        return _error(f"trajectory '{traj}': no such file")
+    usd = Path(args.usd)
+    if usd.suffix.lower() not in (".usd", ".usdc", ".usda"):
+        return _error(f"--usd '{usd}': the extension must be .usd, .usdc or .usda")
+    if args.fps <= 0:
+        return _error("--fps must be positive")
+    from .io_usd import export_usd
+
+    try:
+        export_usd(traj, usd, fps=args.fps)
+    except (OSError, KeyError) as exc:
+        return _error(f"trajectory '{traj}': cannot be exported ({exc})")
+    print(f"exported {traj} to {usd}")
     return 0
 
 
@@ -141,7 +274,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     if os.environ.get("WARPMAG_QUIET"):
         args.quiet = True if hasattr(args, "quiet") else None
-    handler = {"scenes": cmd_scenes, "run": cmd_run}[args.command]
+    handler = {"scenes": cmd_scenes, "run": cmd_run, "render": cmd_render, "export": cmd_export}[args.command]
     return handler(args)
 
 
