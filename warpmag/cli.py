@@ -35,6 +35,7 @@ def create_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
     sub.add_parser("scenes", help="list the built-in scenes")
+    sub.add_parser("bench", help="time the simulation step of the built-in scenes (see 'warpmag bench --help')", add_help=False)
 
     r = sub.add_parser("run", help="run a scene and write its trajectory (H5MD) and checkpoint")
     r.add_argument("scene", nargs="?", help="built-in scene name or path of a scene file (TOML)")
@@ -262,6 +263,11 @@ def _scene_stem(scene: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["bench"]:
+        from .bench import main as bench_main
+
+        return bench_main(argv[1:])
     parser = create_parser()
     args = parser.parse_args(argv)
     if args.version:

@@ -310,6 +310,8 @@ class Scene(_Strict):
     # provenance, not part of the file
     text: str = Field(default="", exclude=True)
     path: str = Field(default="<string>", exclude=True)
+    overrides: dict = Field(default_factory=dict, exclude=True)
+    """Dotted-key overrides applied on top of ``text`` (kept so a resumed run rebuilds the same scene)."""
 
     @property
     def name(self) -> str:
@@ -435,7 +437,7 @@ def parse_scene(text: str, path: str = "<string>", overrides: dict | None = None
         scene = Scene.model_validate(data)
     except ValidationError as exc:
         raise SceneError(_format_errors(exc, path, data)) from None
-    return scene.model_copy(update={"text": text, "path": path})
+    return scene.model_copy(update={"text": text, "path": path, "overrides": dict(overrides or {})})
 
 
 def apply_overrides(data: dict, overrides: dict, path: str = "<string>") -> dict:

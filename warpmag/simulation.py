@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import time as _time
 from dataclasses import dataclass
@@ -135,7 +136,8 @@ class Simulation:
         if not ckpt.exists():
             raise SimulationError(f"--resume: no checkpoint in '{out_dir}' (expected {ckpt})")
         snap, info, text = load_checkpoint(ckpt)
-        scene = parse_scene(text, path=str(info.get("scene_path", ckpt)), overrides=None)
+        overrides = json.loads(info.get("scene_overrides", "{}"))
+        scene = parse_scene(text, path=str(info.get("scene_path", ckpt)), overrides=overrides or None)
         sim = cls(scene, device=device, seed=int(info.get("seed", 0)), _initial=snap)
         sim._resume_info = info
         return sim
@@ -165,6 +167,7 @@ class Simulation:
             "device": self.device,
             "scene_name": self.scene.name,
             "scene_path": self.scene.path,
+            "scene_overrides": json.dumps(self.scene.overrides),
             "warp_version": wp.config.version,
         }
 

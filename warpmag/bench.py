@@ -1,0 +1,119 @@
+"""Benchmark driver: build a scene, run one untimed warm-up block (JIT), time steps and stages.
+
+Definitions are data: each case names a scene, a particle count and a number of steps. Timing is
+bracketed by ``wp.synchronize_device``; per-stage times come from running each stage's launches
+alone on the same state (so they sum to about the step time).
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import re
+import subprocess
+import time
+from dataclasses import asdict, dataclass, field
+
+import warp as wp
+
+CASES = [
+    ("bar_magnet", 6000, 200),
+    ("two_solenoids", 30000, 200),
+    ("four_wires", 100000, 100),
+    ("bar_magnet_1e6", 1000000, 20),
+]
+
+
+@dataclass
+class BenchResult:
+    case: str
+    scene: str
+    particles: int
+    steps: int
+    device: str
+    device_name: str
+    jit_s: float
+    step_ms: float
+    steps_per_s: float
+    particle_steps_per_s: float
+    stages_ms: dict = field(default_factory=dict)
+    provenance: dict = field(default_factory=dict)
+
+
+def _provenance(device: str) -> dict:
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5).stdout.strip()
+    except (OSError, subprocess.TimeoutExpired):
+        commit = ""
+    return {"commit": commit, "warp": wp.config.version, "device": wp.get_device(device).name, "python": platform.python_version(), "precision": "float32 (rotation float64)"}
+
+
+def run_case(case: str, scene_name: str, particles: int, steps: int, device: str, seed: int = 0, overrides: dict | None = None) -> BenchResult:
+    """Time one case; ``scene_name`` may carry a suffix (``bar_magnet_1e6``) that only renames the case."""
+    from .scene import load_scene
+    from .simulation import Simulation
+
+    base = re.sub(r"_1e\d+$", "", scene_name)
+    ov = dict(overrides or {})
+    if particles > load_scene(base).particles.count:
+        # a larger population on the same scene: scale the plate and strewing region with sqrt(N)
+        s0 = load_scene(base)
+        k = (particles / s0.particles.count) ** 0.5
+        ov.setdefault("plate.size", [s0.plate.size[0] * k, s0.plate.size[1] * k])
+        if s0.strew.x:
+            ov.setdefault("strew.x", [s0.strew.x[0] * k, s0.strew.x[1] * k])
+        if s0.strew.y:
+            ov.setdefault("strew.y", [s0.strew.y[0] * k, s0.strew.y[1] * k])
+    scene = load_scene(base, overrides=ov or None)
+    sim = Simulation(scene, particles=particles, device=device, seed=seed)
+    t0 = time.perf_counter()
+    sim.step(min(10, steps))
+    wp.synchronize_device(device)
+    jit = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    sim.step(steps)
+    wp.synchronize_device(device)
+    wall = time.perf_counter() - t0
+    stages = {}
+    reps = max(1, min(steps, 20))
+    for stage in sim.solver.stages:
+        wp.synchronize_device(device)
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            stage.eval(sim.model, sim.wp_state)
+        wp.synchronize_device(device)
+        stages[stage.name] = (time.perf_counter() - t0) / reps * 1e3
+    n = sim.particle_count
+    return BenchResult(case, base, n, steps, device, wp.get_device(device).name, jit, wall / steps * 1e3, steps / wall, steps / wall * n, stages, _provenance(device))
+
+
+def main(argv=None) -> int:
+    import argparse
+
+    from .simulation import resolve_device
+
+    p = argparse.ArgumentParser(prog="warpmag bench", description="time the simulation step of the built-in scenes")
+    p.add_argument("-f", "--filter", default=".*", help="regular expression on case names")
+    p.add_argument("--device")
+    p.add_argument("--steps", type=int, help="override each case's step count")
+    p.add_argument("--scale", type=float, default=1.0, help="multiply each case's particle count (e.g. 0.05 on a CPU)")
+    p.add_argument("--format", choices=["human", "json"], default="human")
+    p.add_argument("--output", help="also write the JSON results here")
+    a = p.parse_args(argv)
+    device = resolve_device(a.device)
+    results = []
+    for case, n, steps in CASES:
+        if not re.search(a.filter, case):
+            continue
+        r = run_case(case, case, max(2, int(n * a.scale)), a.steps or steps, device)
+        results.append(r)
+        if a.format == "human":
+            st = ", ".join(f"{k} {v:.3f}" for k, v in r.stages_ms.items())
+            print(f"{r.case:16s} N={r.particles:>8d} {r.step_ms:9.3f} ms/step  {r.particle_steps_per_s:9.3g} particle-steps/s  jit {r.jit_s:5.1f} s  [{st}] ms  on {r.device_name}", flush=True)
+    data = [asdict(r) for r in results]
+    if a.format == "json":
+        print(json.dumps(data, indent=1))
+    if a.output:
+        with open(a.output, "w") as f:
+            json.dump(data, f, indent=1)
+    return 0

@@ -1,0 +1,791 @@
+"""Static magnetic field sources: magnets, coils, wires, dipoles (host side, float64 references).
+
+Every source gives the flux density **B [T]** and its gradient ``G[i, j] = dB_i/dx_j [T/m]`` at
+points in metres, two ways:
+
+* ``source.field(points)`` -> (N, 3) and ``source.gradient(points)`` -> (N, 3, 3): vectorised
+  NumPy float64 on the CPU, the reference the device code is tested against;
+* ``Superposition(sources).to_device(device)`` -> :class:`DeviceField`, flat float32 device
+  arrays that any kernel can pass to ``warpmag.kernels.fields.eval_field`` /
+  ``eval_field_gradient`` / ``eval_field_and_gradient``.
+
+The formulas (one set, written twice: NumPy here and Warp in ``kernels/fields.py``) are chosen
+to avoid catastrophic cancellation near axes, edges and wires; ``docs/design/magnetics.md``
+derives them. In short:
+
+* cuboid: magnetic surface charges, corner sums of ``ln(v + R)`` and ``atan`` terms with
+  ``v + R`` evaluated as ``(u^2 + w^2) / (R - v)`` when ``v < 0``, after reflecting the point
+  into the positive octant (so points on the extension of an edge stay finite); analytic
+  gradient from the same corner terms;
+* cylinder (axial) and solenoid: the exact finite current sheet of Derby & Olbert (2010) with
+  Bulirsch's ``cel``; gradient from ``dB/dz = n [B_loop(z + L/2) - B_loop(z - L/2)]`` (the end
+  loops of the sheet), curl B = 0 and div B = 0;
+* current loop: complete elliptic integrals written as ``K``, ``B = (E - kc^2 K)/m`` and
+  ``S = (2B - K)/m``, each from one Bulirsch/AGM run with the first step unrolled, so no
+  ``(K - E)/m``-type cancellation near the axis or far away; analytic gradient from
+  ``dK/dm = B/(2 kc^2)``, ``dB/dm = -S/2``, ``m dS/dm = -(2S + B/(2 kc^2))``;
+* finite straight wire: Hanson & Hirshman (2002), with ``R_i + R_f - L`` summed from two
+  positive, cancellation-free parts; analytic gradient. An open segment is not a closed
+  circuit, so its gradient alone is not symmetric; a closed chain of wires is;
+* point dipole, uniform field: closed forms.
+
+Units: SI. Magnets take the polarization ``J = mu0 M`` [T]; coils and wires the current [A];
+dipoles the moment [A·m²]. Inside a magnet ``B = mu0 (H + M)``; outside, ``H = B / mu0``.
+Quaternions are Warp's ``(x, y, z, w)``, body to world.
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+MU_0 = 4.0e-7 * math.pi
+"""Vacuum permeability [T·m/A] (the classical 4π·1e-7; CODATA differs by 5e-10 relative)."""
+
+SOURCE_STRIDE = 16
+"""Number of float32 slots per source record in :attr:`DeviceField.source_data`."""
+
+KIND_UNIFORM = 0
+KIND_DIPOLE = 1
+KIND_WIRE = 2
+KIND_LOOP = 3
+KIND_SHEET = 4  # finite cylindrical current sheet: solenoid, or axially magnetised cylinder
+KIND_CUBOID = 5
+
+_CEL_TOL = 1.0e-8  # Bulirsch stopping rule; quadratic convergence gives ~1e-16 at exit
+
+
+# ----------------------------------------------------------------------------------------------
+# small helpers
+# ----------------------------------------------------------------------------------------------
+
+
+def _as_points(points) -> np.ndarray:
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim == 1:
+        p = p.reshape(1, 3)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {p.shape}")
+    return p
+
+
+def _vec3(v, name: str) -> np.ndarray:
+    a = np.asarray(v, dtype=np.float64).reshape(-1)
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be a finite 3-vector, got {v!r}")
+    return a
+
+
+def _unit(v, name: str) -> np.ndarray:
+    a = _vec3(v, name)
+    n = np.linalg.norm(a)
+    if n == 0.0:
+        raise ValueError(f"{name} must be non-zero")
+    return a / n
+
+
+def _positive(x, name: str) -> float:
+    x = float(x)
+    if not (x > 0.0 and math.isfinite(x)):
+        raise ValueError(f"{name} must be positive and finite, got {x!r}")
+    return x
+
+
+def quat_to_matrix(q) -> np.ndarray:
+    """Rotation matrix (body to world) of a Warp-order ``(x, y, z, w)`` quaternion (normalised here)."""
+    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _cel(kc, p, c, s):
+    """Bulirsch's general complete elliptic integral, vectorised float64.
+
+    cel(kc, p, c, s) = int_0^{pi/2} (c cos^2 t + s sin^2 t) / ((cos^2 t + p sin^2 t)
+    sqrt(cos^2 t + kc^2 sin^2 t)) dt, for kc != 0 (Bulirsch 1969, Numer. Math. 13, 305).
+    """
+    kc, p, c, s = np.broadcast_arrays(*(np.asarray(x, dtype=np.float64) for x in (kc, p, c, s)))
+    kc, p, c, s = kc.copy(), p.copy(), c.copy(), s.copy()
+    pos = p > 0.0
+    pp = np.where(pos, np.sqrt(np.where(pos, p, 1.0)), 0.0)
+    s = np.where(pos, s / np.where(pos, pp, 1.0), s)
+    neg = ~pos
+    if np.any(neg):
+        f = kc[neg] ** 2
+        q = 1.0 - f
+        g = 1.0 - p[neg]
+        f = f - p[neg]
+        q = q * (s[neg] - c[neg] * p[neg])
+        ppn = np.sqrt(f / g)
+        cn = (c[neg] - s[neg]) / g
+        s[neg] = -q / (g * g * ppn) + cn * ppn
+        c[neg] = cn
+        pp[neg] = ppn
+    return _cel_iterate(np.abs(kc), pp, c, s)
+
+
+def _cel_iterate(qc, p, c, s):
+    em = np.ones_like(qc)
+    kk = qc.copy()
+    while True:
+        g = kk / p
+        c, s = c + s / p, 2.0 * (s + c * g)
+        p = p + g
+        g = em
+        em = em + qc
+        if np.all(np.abs(g - qc) <= g * _CEL_TOL):
+            break
+        qc = 2.0 * np.sqrt(kk)
+        kk = em * qc
+    return 0.5 * np.pi * (s + c * em) / (em * (em + p))
+
+
+def _elliptic_kbs(kc):
+    """K(m), B(m) = (E - kc^2 K)/m and S(m) = (2B - K)/m for kc = sqrt(1 - m), without cancellation.
+
+    All three are cel(kc, 1, c, s): K = (1, 1), B = (1, 0) and m S = cel(kc, 1, 1, -1). The
+    first AGM step is done by hand so that S starts as (c, s) = (0, -2/(1 + kc)) with the factor
+    m divided out exactly; every later step adds same-signed terms. S(0) = -pi/16.
+    """
+    kc = np.asarray(kc, dtype=np.float64)
+    one = np.ones_like(kc)
+    # state after the first iteration (p = 1, em = 1, qc = kk = kc)
+    p = 1.0 + kc
+    em = 1.0 + kc
+    cs = [(2.0 * one, 2.0 * (1.0 + kc)), (one, 2.0 * kc), (0.0 * one, -2.0 / (1.0 + kc))]
+    g = one
+    qc = kc.copy()
+    kk = kc.copy()
+    out_c = [c for c, _ in cs]
+    out_s = [s for _, s in cs]
+    while not np.all(np.abs(g - qc) <= g * _CEL_TOL):
+        qc = 2.0 * np.sqrt(kk)
+        kk = em * qc
+        g = kk / p
+        for i in range(3):
+            out_c[i], out_s[i] = out_c[i] + out_s[i] / p, 2.0 * (out_s[i] + out_c[i] * g)
+        p = p + g
+        g = em
+        em = em + qc
+    den = em * (em + p)
+    return tuple(0.5 * np.pi * (out_s[i] + out_c[i] * em) / den for i in range(3))
+
+
+def _axisymmetric_to_world(rel, axis, b_rho, b_z, d_zz, d_zrho, hoop, want_grad):
+    """Assemble world B and G from cylindrical components about ``axis`` through the origin of ``rel``.
+
+    ``hoop`` = B_rho / rho; d_rhorho follows from div B = 0: d_rhorho = -d_zz - hoop.
+    """
+    z = rel @ axis
+    rvec = rel - z[:, None] * axis[None, :]
+    rho = np.linalg.norm(rvec, axis=1)
+    safe = rho > 0.0
+    e = np.zeros_like(rel)
+    e[safe] = rvec[safe] / rho[safe, None]
+    bfield = b_rho[:, None] * e + b_z[:, None] * axis[None, :]
+    if not want_grad:
+        return bfield, None
+    d_rr = -d_zz - hoop
+    n = axis[None, :, None] * axis[None, None, :]
+    ee = e[:, :, None] * e[:, None, :]
+    en = e[:, :, None] * axis[None, None, :]
+    eye = np.eye(3)[None]
+    grad = (
+        d_rr[:, None, None] * ee
+        + hoop[:, None, None] * (eye - n - ee)
+        + d_zrho[:, None, None] * (en + np.transpose(en, (0, 2, 1)))
+        + d_zz[:, None, None] * n
+    )
+    return bfield, grad
+
+
+def _loop_cyl(radius, pref, rho, z):
+    """Loop of radius a in the plane z = 0: (B_rho, B_z, d_zz, d_zrho, hoop) with prefactor mu0 I/(pi a).
+
+    In units r = rho/a, t = z/a, x0 = t^2 + (1 + r)^2, m = 4r/x0, kc^2 = (t^2 + (1 - r)^2)/x0:
+    B_z = P [K - r m S + (1 - r) m B / kc^2] / x0^1.5 and B_rho = P t m (S + B/kc^2) / x0^1.5.
+    Points on the wire (kc = 0) return zeros.
+    """
+    a = radius
+    r = rho / a
+    t = z / a
+    x0 = t * t + (1.0 + r) ** 2
+    kc2 = (t * t + (1.0 - r) ** 2) / x0
+    on_wire = kc2 <= 0.0
+    kc2 = np.where(on_wire, 1.0, kc2)
+    m = 4.0 * r / x0
+    kk, bb, ss = _elliptic_kbs(np.sqrt(kc2))
+    x15 = x0 * np.sqrt(x0)
+    nn = kk - r * m * ss + (1.0 - r) * m * bb / kc2
+    w = ss + bb / kc2
+    q = m * w
+    b_z = pref * nn / x15
+    b_rho = pref * t * q / x15
+    hoop = pref * t * w * 4.0 / (a * x0 * x15)
+    # derivatives with respect to m (see module docstring)
+    dmS = -ss - bb / (2.0 * kc2)  # d(m S)/dm
+    dmB = bb / kc2 - m * ss / (2.0 * kc2) + m * bb / (kc2 * kc2)  # d(m B / kc^2)/dm
+    dn = bb / (2.0 * kc2) - r * dmS + (1.0 - r) * dmB
+    dq = dmS + dmB
+    d_zz = -pref * (2.0 * t / (x0 * x15)) * (m * dn + 1.5 * nn) / a
+    d_zrho = pref / x15 * (q - (2.0 * t * t / x0) * (m * dq + 1.5 * q)) / a
+    out = [np.where(on_wire, 0.0, v) for v in (b_rho, b_z, d_zz, d_zrho, hoop)]
+    return tuple(out)
+
+
+def _sheet_cyl(radius, half_length, b0, rho, z, want_grad):
+    """Finite cylindrical current sheet (Derby & Olbert 2010): B0 = mu0 n I [T], radius a, half length b.
+
+    B_rho = (B0/pi) [alpha+ m+ S+ - alpha- m- S-],
+    B_z = (B0/pi) a/(a + rho) [beta+ cel(k+, g^2, 1, g) - beta- cel(k-, g^2, 1, g)], g = (a-rho)/(a+rho),
+    with z+- = z +- b, den = sqrt(z+-^2 + (a + rho)^2), alpha = a/den, beta = z+-/den,
+    m = 4 a rho / den^2, kc^2 = (z+-^2 + (a - rho)^2) / den^2.
+    """
+    a = radius
+    gam = (a - rho) / (a + rho)
+    b_rho = np.zeros_like(rho)
+    b_z = np.zeros_like(rho)
+    hoop = np.zeros_like(rho)
+    sing = np.zeros(rho.shape, dtype=bool)
+    for sign, zz in ((1.0, z + half_length), (-1.0, z - half_length)):
+        den2 = zz * zz + (a + rho) ** 2
+        den = np.sqrt(den2)
+        kc2 = (zz * zz + (a - rho) ** 2) / den2
+        sing |= kc2 <= 0.0
+        kc = np.sqrt(np.where(kc2 > 0.0, kc2, 1.0))
+        _, _, ss = _elliptic_kbs(kc)
+        alpha = a / den
+        beta = zz / den
+        m = 4.0 * a * rho / den2
+        c2 = _cel(kc, gam * gam, 1.0, gam)
+        b_rho += sign * alpha * m * ss
+        hoop += sign * alpha * (4.0 * a / den2) * ss
+        b_z += sign * beta * c2
+    b_rho *= b0 / np.pi
+    hoop *= b0 / np.pi
+    b_z *= b0 / np.pi * a / (a + rho)
+    if not want_grad:
+        d_zz = d_zrho = np.zeros_like(rho)
+    else:
+        pref = b0 / (np.pi * a)  # mu0 (n I) / (pi a): the end loops carry n I per unit length
+        br_p, bz_p, _, _, _ = _loop_cyl(a, pref, rho, z + half_length)
+        br_m, bz_m, _, _, _ = _loop_cyl(a, pref, rho, z - half_length)
+        d_zz = bz_p - bz_m
+        d_zrho = br_p - br_m
+    out = [np.where(sing, 0.0, v) for v in (b_rho, b_z, d_zz, d_zrho, hoop)]
+    return tuple(out)
+
+
+def _stable_v_plus_r(v, r, uw2):
+    """v + R with R = sqrt(uw2 + v^2), as uw2 / (R - v) when v < 0 (no cancellation)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(v >= 0.0, v + r, uw2 / (r - v))
+
+
+def _cuboid_core_z(p, half):
+    """H-like field and gradient of a box with unit z-polarization (B = J * result), local frame.
+
+    p (N, 3) local coordinates, half (3,) half edge lengths. Reflects into the positive octant
+    first: the surface charges are even in x and y and odd in z, so H(r) = s_z S H(S r) and
+    G(r) = s_z S G(S r) S with S = diag(sign).
+    """
+    sgn = np.where(p >= 0.0, 1.0, -1.0)
+    x, y, z = (np.abs(p[:, i]) for i in range(3))
+    a, b, c = half
+    h = np.zeros((p.shape[0], 3))
+    g = np.zeros((p.shape[0], 3, 3))
+    for sigma, z0 in ((1.0, c), (-1.0, -c)):
+        w = z - z0
+        ww = w * w
+        wsgn = np.where(w >= 0.0, 1.0, -1.0)
+        for su, u in ((-1.0, x - a), (1.0, x + a)):
+            for sv, v in ((-1.0, y - b), (1.0, y + b)):
+                s = sigma * su * sv
+                r = np.sqrt(u * u + v * v + ww)
+                qv = _stable_v_plus_r(v, r, u * u + ww)
+                qu = _stable_v_plus_r(u, r, v * v + ww)
+                ok = (qv > 0.0) & (qu > 0.0) & (r > 0.0)
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    lqv = np.where(ok, np.log(np.where(ok, qv, 1.0)), 0.0)
+                    lqu = np.where(ok, np.log(np.where(ok, qu, 1.0)), 0.0)
+                    at = np.arctan2(u * v * wsgn, np.abs(w) * r)
+                    inv_r = np.where(ok, 1.0 / np.where(ok, r, 1.0), 0.0)
+                    rqv = np.where(ok, inv_r / np.where(ok, qv, 1.0), 0.0)
+                    rqu = np.where(ok, inv_r / np.where(ok, qu, 1.0), 0.0)
+                h[:, 0] += s * (-lqv)
+                h[:, 1] += s * (-lqu)
+                h[:, 2] += s * at
+                gxx = -u * rqv
+                gyy = -v * rqu
+                gxy = -inv_r
+                gxz = -w * rqv
+                gyz = -w * rqu
+                g[:, 0, 0] += s * gxx
+                g[:, 1, 1] += s * gyy
+                g[:, 2, 2] -= s * (gxx + gyy)
+                g[:, 0, 1] += s * gxy
+                g[:, 0, 2] += s * gxz
+                g[:, 1, 2] += s * gyz
+    g[:, 1, 0] = g[:, 0, 1]
+    g[:, 2, 0] = g[:, 0, 2]
+    g[:, 2, 1] = g[:, 1, 2]
+    h /= 4.0 * np.pi
+    g /= 4.0 * np.pi
+    inside = (x < a) & (y < b) & (z < c)
+    h[inside, 2] += 1.0
+    sz = sgn[:, 2]
+    h = sz[:, None] * sgn * h
+    g = sz[:, None, None] * sgn[:, :, None] * g * sgn[:, None, :]
+    return h, g
+
+
+# ----------------------------------------------------------------------------------------------
+# sources
+# ----------------------------------------------------------------------------------------------
+
+
+class Source(abc.ABC):
+    """Base class of a static field source: ``field`` [T] and ``gradient`` [T/m] at points [m]."""
+
+    kind: int = -1
+
+    def field(self, points) -> np.ndarray:
+        """Flux density B [T] at ``points`` (N, 3) [m]; returns (N, 3) float64."""
+        return self._eval(_as_points(points), want_grad=False)[0]
+
+    def gradient(self, points) -> np.ndarray:
+        """Gradient G[n, i, j] = dB_i/dx_j [T/m] at ``points`` (N, 3) [m]; returns (N, 3, 3) float64."""
+        return self._eval(_as_points(points), want_grad=True)[1]
+
+    def field_and_gradient(self, points) -> tuple[np.ndarray, np.ndarray]:
+        """Both B (N, 3) [T] and G (N, 3, 3) [T/m] in one pass."""
+        return self._eval(_as_points(points), want_grad=True)
+
+    @abc.abstractmethod
+    def _eval(self, p: np.ndarray, want_grad: bool):
+        """Return (B (N, 3), G (N, 3, 3) or None) at world points ``p`` (N, 3) [m]."""
+
+    @abc.abstractmethod
+    def _record(self) -> np.ndarray:
+        """The source's float record for the device (at most SOURCE_STRIDE values)."""
+
+    def sources(self) -> list[Source]:
+        """The elementary sources this one is made of (itself for a single source)."""
+        return [self]
+
+
+@dataclass(init=False)
+class UniformField(Source):
+    """Spatially uniform flux density ``B`` [T]; gradient zero."""
+
+    B: np.ndarray
+    kind = KIND_UNIFORM
+
+    def __init__(self, B):
+        self.B = _vec3(B, "B")
+
+    def _eval(self, p, want_grad):
+        b = np.broadcast_to(self.B, p.shape).copy()
+        return b, (np.zeros((p.shape[0], 3, 3)) if want_grad else None)
+
+    def _record(self):
+        return np.concatenate([self.B])
+
+
+@dataclass(init=False)
+class Dipole(Source):
+    """Point dipole of moment ``moment`` [A·m²] at ``center`` [m].
+
+    B = mu0/(4 pi r^3) (3 (m·r̂) r̂ - m); G_ij = 3 mu0/(4 pi r^5) [m_i r_j + m_j r_i + (m·r) δ_ij
+    - 5 (m·r) r_i r_j / r^2]. The singular point r = 0 returns zeros.
+    """
+
+    center: np.ndarray
+    moment: np.ndarray
+    kind = KIND_DIPOLE
+
+    def __init__(self, center, moment):
+        self.center = _vec3(center, "center")
+        self.moment = _vec3(moment, "moment")
+
+    def _eval(self, p, want_grad):
+        r = p - self.center
+        r2 = np.einsum("ni,ni->n", r, r)
+        ok = r2 > 0.0
+        r2s = np.where(ok, r2, 1.0)
+        inv_r = 1.0 / np.sqrt(r2s)
+        inv_r3 = inv_r / r2s
+        mr = r @ self.moment
+        k = MU_0 / (4.0 * np.pi)
+        b = k * (3.0 * (mr / r2s)[:, None] * r - self.moment[None, :]) * inv_r3[:, None]
+        b[~ok] = 0.0
+        if not want_grad:
+            return b, None
+        m = self.moment[None, :, None]
+        c = 3.0 * k * inv_r3 / r2s
+        grad = c[:, None, None] * (
+            m * r[:, None, :]
+            + r[:, :, None] * self.moment[None, None, :]
+            + mr[:, None, None] * np.eye(3)[None]
+            - 5.0 * (mr / r2s)[:, None, None] * r[:, :, None] * r[:, None, :]
+        )
+        grad[~ok] = 0.0
+        return b, grad
+
+    def _record(self):
+        return np.concatenate([self.center, self.moment])
+
+
+@dataclass(init=False)
+class Wire(Source):
+    """Finite straight wire from ``start`` to ``end`` [m] carrying ``current`` [A] from start to end.
+
+    Biot–Savart in the form of Hanson & Hirshman (Phys. Plasmas 9, 2002):
+    B = mu0 I/(4 pi) * 2 L (R_i + R_f) / (R_i R_f ((R_i + R_f)^2 - L^2)) * (û × (x - start)),
+    with (R_i + R_f)^2 - L^2 = (R_i + R_f + L) * Δ and Δ = (R_i - s_i) + (R_f - s_f) summed from two
+    non-negative parts (s_i, s_f the projections on the wire), each written as d^2/(R + s) when
+    s > 0. Points on the segment return zeros. The gradient of an open segment has a
+    non-zero antisymmetric part (current is not conserved at its ends); a closed chain does not.
+    """
+
+    start: np.ndarray
+    end: np.ndarray
+    current: float
+    kind = KIND_WIRE
+
+    def __init__(self, start, end, current):
+        self.start = _vec3(start, "start")
+        self.end = _vec3(end, "end")
+        self.current = float(current)
+        if np.linalg.norm(self.end - self.start) == 0.0:
+            raise ValueError("wire start and end must differ")
+
+    def _eval(self, p, want_grad):
+        lvec = self.end - self.start
+        length = np.linalg.norm(lvec)
+        u = lvec / length
+        r1 = p - self.start
+        r2 = p - self.end
+        ri = np.linalg.norm(r1, axis=1)
+        rf = np.linalg.norm(r2, axis=1)
+        cr = np.cross(u[None, :], r1)
+        d2 = np.einsum("ni,ni->n", cr, cr)
+        si = r1 @ u
+        sf = -(r2 @ u)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pi_ = np.where(si > 0.0, d2 / (ri + si), ri - si)
+            pf_ = np.where(sf > 0.0, d2 / (rf + sf), rf - sf)
+        delta = pi_ + pf_
+        ssum = ri + rf
+        ok = (delta > 0.0) & (ri > 0.0) & (rf > 0.0)
+        den = np.where(ok, ri * rf * (ssum + length) * delta, 1.0)
+        f = np.where(ok, 2.0 * length * ssum / den, 0.0)
+        k = MU_0 * self.current / (4.0 * np.pi)
+        b = k * f[:, None] * cr
+        if not want_grad:
+            return b, None
+        ris = np.where(ok, ri, 1.0)
+        rfs = np.where(ok, rf, 1.0)
+        dels = np.where(ok, delta, 1.0)
+        common = 2.0 * ssum / ((ssum + length) * dels)
+        dfi = -f * (rf / (ssum * ris) + common)
+        dff = -f * (ri / (ssum * rfs) + common)
+        gradf = (dfi / ris)[:, None] * r1 + (dff / rfs)[:, None] * r2
+        ux = np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
+        grad = k * (f[:, None, None] * ux[None] + cr[:, :, None] * gradf[:, None, :])
+        grad[~ok] = 0.0
+        return b, grad
+
+    def _record(self):
+        return np.concatenate([self.start, self.end, [self.current]])
+
+
+@dataclass(init=False)
+class CurrentLoop(Source):
+    """Circular current loop: ``center`` [m], unit ``normal``, ``radius`` [m], ``current`` [A].
+
+    Positive current circulates right-handed about ``normal`` (B at the centre is along +normal,
+    magnitude mu0 I / (2 R)). Exact, via complete elliptic integrals (see ``_loop_cyl``).
+    """
+
+    center: np.ndarray
+    normal: np.ndarray
+    radius: float
+    current: float
+    kind = KIND_LOOP
+
+    def __init__(self, center, normal, radius, current):
+        self.center = _vec3(center, "center")
+        self.normal = _unit(normal, "normal")
+        self.radius = _positive(radius, "radius")
+        self.current = float(current)
+
+    def _eval(self, p, want_grad):
+        rel = p - self.center
+        z = rel @ self.normal
+        rho = np.linalg.norm(rel - z[:, None] * self.normal[None, :], axis=1)
+        pref = MU_0 * self.current / (np.pi * self.radius)
+        comps = _loop_cyl(self.radius, pref, rho, z)
+        return _axisymmetric_to_world(rel, self.normal, *comps, want_grad)
+
+    def _record(self):
+        return np.concatenate([self.center, self.normal, [self.radius, self.current]])
+
+
+@dataclass(init=False)
+class Solenoid(Source):
+    """Finite solenoid as the **exact finite current sheet** (not a stack of loops).
+
+    ``center`` [m], unit ``axis``, ``radius`` [m], ``length`` [m], ``turns`` (count) and
+    ``current`` [A] per turn; the sheet carries the surface current n I = turns·current/length
+    [A/m], right-handed about ``axis``. Field: Derby & Olbert (Am. J. Phys. 78, 2010) with
+    Bulirsch's cel; it equals the limit of ``turns`` loops smeared uniformly over the length, and
+    a stack of ``turns`` discrete loops approaches it away from the windings as O(1/turns^2).
+    """
+
+    center: np.ndarray
+    axis: np.ndarray
+    radius: float
+    length: float
+    turns: float
+    current: float
+    kind = KIND_SHEET
+
+    def __init__(self, center, axis, radius, length, turns, current):
+        self.center = _vec3(center, "center")
+        self.axis = _unit(axis, "axis")
+        self.radius = _positive(radius, "radius")
+        self.length = _positive(length, "length")
+        self.turns = _positive(turns, "turns")
+        self.current = float(current)
+
+    @property
+    def sheet_b0(self) -> float:
+        """mu0 n I [T], the field deep inside an infinitely long version of this solenoid."""
+        return MU_0 * self.turns * self.current / self.length
+
+    def _eval(self, p, want_grad):
+        rel = p - self.center
+        z = rel @ self.axis
+        rho = np.linalg.norm(rel - z[:, None] * self.axis[None, :], axis=1)
+        comps = _sheet_cyl(self.radius, 0.5 * self.length, self.sheet_b0, rho, z, want_grad)
+        return _axisymmetric_to_world(rel, self.axis, *comps, want_grad)
+
+    def _record(self):
+        return np.concatenate([self.center, self.axis, [self.radius, 0.5 * self.length, self.sheet_b0]])
+
+
+@dataclass(init=False)
+class CylinderMagnet(Source):
+    """Axially magnetised solid cylinder: ``center`` [m], unit ``axis``, ``diameter``, ``height`` [m].
+
+    ``polarization`` J = mu0 M [T] is a scalar along ``axis``. By the Amperian equivalence the
+    B-field (inside and outside) is that of a current sheet with n I = M, so this shares the
+    solenoid's formula with B0 = J.
+    """
+
+    center: np.ndarray
+    axis: np.ndarray
+    diameter: float
+    height: float
+    polarization: float
+    kind = KIND_SHEET
+
+    def __init__(self, center, axis, diameter, height, polarization):
+        self.center = _vec3(center, "center")
+        self.axis = _unit(axis, "axis")
+        self.diameter = _positive(diameter, "diameter")
+        self.height = _positive(height, "height")
+        self.polarization = float(polarization)
+
+    def _eval(self, p, want_grad):
+        rel = p - self.center
+        z = rel @ self.axis
+        rho = np.linalg.norm(rel - z[:, None] * self.axis[None, :], axis=1)
+        comps = _sheet_cyl(0.5 * self.diameter, 0.5 * self.height, self.polarization, rho, z, want_grad)
+        return _axisymmetric_to_world(rel, self.axis, *comps, want_grad)
+
+    def _record(self):
+        return np.concatenate(
+            [self.center, self.axis, [0.5 * self.diameter, 0.5 * self.height, self.polarization]]
+        )
+
+
+@dataclass(init=False)
+class CuboidMagnet(Source):
+    """Uniformly magnetised cuboid (as magpylib's ``Cuboid``).
+
+    Args:
+        center: centre [m], (3,).
+        dimensions: full edge lengths [m] along the body x, y, z axes, (3,).
+        polarization: J = mu0 M [T], a 3-vector **in the body frame** (magpylib's convention: it
+            turns with the magnet).
+        rotation: optional Warp ``(x, y, z, w)`` quaternion, body to world.
+    """
+
+    center: np.ndarray
+    dimensions: np.ndarray
+    polarization: np.ndarray
+    rotation: np.ndarray
+    kind = KIND_CUBOID
+
+    def __init__(self, center, dimensions, polarization, rotation=None):
+        self.center = _vec3(center, "center")
+        self.dimensions = _vec3(dimensions, "dimensions")
+        if np.any(self.dimensions <= 0.0):
+            raise ValueError("cuboid dimensions must be positive")
+        self.polarization = _vec3(polarization, "polarization")
+        q = np.array([0.0, 0.0, 0.0, 1.0]) if rotation is None else np.asarray(rotation, dtype=np.float64)
+        if q.shape != (4,) or np.linalg.norm(q) == 0.0:
+            raise ValueError("rotation must be an (x, y, z, w) quaternion")
+        self.rotation = q / np.linalg.norm(q)
+
+    def _eval(self, p, want_grad):
+        rot = quat_to_matrix(self.rotation)
+        loc = (p - self.center) @ rot  # R^T (p - c)
+        half = 0.5 * self.dimensions
+        b = np.zeros_like(loc)
+        g = np.zeros((loc.shape[0], 3, 3))
+        for axis, perm in ((0, (1, 2, 0)), (1, (2, 0, 1)), (2, (0, 1, 2))):
+            j = self.polarization[axis]
+            if j == 0.0:
+                continue
+            perm = list(perm)
+            h, gg = _cuboid_core_z(loc[:, perm], half[perm])
+            b[:, perm] += j * h
+            g[np.ix_(np.arange(loc.shape[0]), perm, perm)] += j * gg
+        bw = b @ rot.T
+        gw = rot[None] @ g @ rot.T[None] if want_grad else None
+        return bw, gw
+
+    def _record(self):
+        return np.concatenate([self.center, self.rotation, 0.5 * self.dimensions, self.polarization])
+
+
+class Superposition(Source):
+    """Sum of sources; empty means B = 0. ``to_device`` packs it for kernels."""
+
+    def __init__(self, sources=()):
+        flat: list[Source] = []
+        for s in sources:
+            flat.extend(s.sources())
+        self._sources = flat
+
+    def sources(self) -> list[Source]:
+        return list(self._sources)
+
+    def __len__(self) -> int:
+        return len(self._sources)
+
+    def _eval(self, p, want_grad):
+        b = np.zeros_like(p)
+        g = np.zeros((p.shape[0], 3, 3)) if want_grad else None
+        for s in self._sources:
+            bs, gs = s._eval(p, want_grad)
+            b += bs
+            if want_grad:
+                g += gs
+        return b, g
+
+    def _record(self):
+        raise TypeError("a Superposition has no single record; pack() packs its sources one by one")
+
+    def pack(self) -> tuple[np.ndarray, np.ndarray]:
+        """Flat records: kinds (S,) int32 and data (S * SOURCE_STRIDE,) float32."""
+        kinds = np.array([s.kind for s in self._sources], dtype=np.int32)
+        data = np.zeros(len(self._sources) * SOURCE_STRIDE, dtype=np.float32)
+        for i, s in enumerate(self._sources):
+            rec = s._record()
+            data[i * SOURCE_STRIDE : i * SOURCE_STRIDE + rec.size] = rec
+        return kinds, data
+
+    def to_device(self, device=None) -> DeviceField:
+        """Pack into flat float32 device arrays for ``warpmag.kernels.fields``."""
+        return DeviceField(self, device)
+
+
+class DeviceField:
+    """A :class:`Superposition` on a Warp device.
+
+    Attributes:
+        source_kind: wp.array[wp.int32], shape (source_count,), one of the ``KIND_*`` codes.
+        source_data: wp.array[wp.float32], shape (source_count * SOURCE_STRIDE,), SI records.
+        source_count: number of sources (0 is allowed and costs nothing in the loop).
+        device: the Warp device.
+    """
+
+    def __init__(self, superposition: Superposition, device=None):
+        import warp as wp
+
+        kinds, data = superposition.pack()
+        self.device = wp.get_device(device)
+        self.source_count = int(kinds.size)
+        self.source_kind = wp.array(kinds, dtype=wp.int32, device=self.device)
+        self.source_data = wp.array(data, dtype=wp.float32, device=self.device)
+
+    def evaluate(self, points) -> tuple[np.ndarray, np.ndarray]:
+        """Evaluate B (N, 3) [T] and G (N, 3, 3) [T/m] at ``points`` (N, 3) [m] on the device (float32)."""
+        import warp as wp
+
+        from warpmag.kernels.fields import eval_field_points
+
+        p = _as_points(points)
+        pts = wp.array(p.astype(np.float32), dtype=wp.vec3, device=self.device)
+        b = wp.zeros(p.shape[0], dtype=wp.vec3, device=self.device)
+        g = wp.zeros(p.shape[0], dtype=wp.mat33, device=self.device)
+        wp.launch(
+            eval_field_points,
+            dim=p.shape[0],
+            inputs=[self.source_kind, self.source_data, self.source_count, pts],
+            outputs=[b, g],
+            device=self.device,
+        )
+        return b.numpy().astype(np.float64), g.numpy().astype(np.float64)
+
+
+_CONFIG_KINDS = {
+    "cuboid": CuboidMagnet,
+    "cylinder": CylinderMagnet,
+    "loop": CurrentLoop,
+    "solenoid": Solenoid,
+    "wire": Wire,
+    "dipole": Dipole,
+    "uniform": UniformField,
+}
+
+
+def source_from_config(kind: str, params: dict) -> Source:
+    """Build a source from a scene-file table.
+
+    Args:
+        kind: one of "cuboid", "cylinder", "loop", "solenoid", "wire", "dipole", "uniform".
+        params: keyword arguments with exactly the constructor names, e.g.
+            ``{"center": [0, 0, 0], "normal": [0, 0, 1], "radius": 0.01, "current": 2.0}``.
+
+    Raises:
+        ValueError: unknown kind, or missing/unknown keys.
+    """
+    import inspect
+
+    try:
+        cls = _CONFIG_KINDS[kind]
+    except KeyError:
+        raise ValueError(f"unknown field source kind {kind!r}; expected one of {sorted(_CONFIG_KINDS)}") from None
+    sig = inspect.signature(cls.__init__)
+    names = [n for n in sig.parameters if n != "self"]
+    required = {n for n in names if sig.parameters[n].default is inspect.Parameter.empty}
+    unknown = set(params) - set(names)
+    missing = required - set(params)
+    if unknown or missing:
+        raise ValueError(
+            f"{kind}: unknown keys {sorted(unknown)}, missing keys {sorted(missing)}; expected {names}"
+        )
+    return cls(**params)
