@@ -18,8 +18,9 @@ Conventions (see also ``warpmag.kernels``):
   ``sigma = min(c_A, c_B)`` (the smaller minor axis), so that tolerances are relative to it.
 
 Precision: per-pair iterations run in float32. Two parts run in float64 because measurement
-(``docs/design/contacts.md``) shows float32 fails there: the algebraic separation test (its
-quartic decision loses the sign for gaps below ~1e-3 of the minor axis in float32) and the final
+(``docs/design/contacts.md``) shows float32 fails there: the algebraic separation test (in float32
+it misclassifies 20 % of needle pairs 1e-2 minor axes from touching, 3 % of disc pairs at 1e-3;
+float64 none down to 1e-7) and the final
 evaluation of ``phi`` and of the contact points (``phi`` is a difference of lengths of order
 ``|r|``, so float32 leaves an absolute error ~6e-8 |r|, i.e. 2 % of a depth of 1e-4 minor axes
 for needles touching tip to tip). The float32 Newton iterate is accurate enough to feed the
@@ -260,7 +261,7 @@ def ellipsoid_separation_root_count(
     """Distinct positive roots of det(x A + B) (Wang, Wang & Kim 2001), evaluated in float64.
 
     2: separated, 1: touching externally (double root), 0: overlapping. Float64 because float32
-    misclassifies pairs with gaps below ~1e-3 of the minor axis (docs/design/contacts.md).
+    misclassifies needle pairs already at gaps of 1e-2 minor axes (docs/design/contacts.md).
     """
     r = wp.vec3d(cb) - wp.vec3d(ca)
     q, c, det = separation_frame(r, wp.quatd(qa), wp.vec3d(ha), wp.quatd(qb), wp.vec3d(hb))
@@ -558,15 +559,11 @@ def _try_seed(
     r: wp.vec3,
     da: wp.vec3,
     db: wp.vec3,
-    avoid: wp.vec3,
-    cos_max: float,
 ):
-    """Keep whichever of ``m`` (oriented along r) and ``best`` has the smaller phi; skip m within acos(cos_max) of +-avoid."""
+    """Keep whichever of ``m`` (oriented along r) and ``best`` has the smaller phi."""
     mm = m
     if wp.dot(mm, r) < 0.0:
         mm = -mm
-    if wp.abs(wp.dot(mm, avoid)) > cos_max:
-        return best, best_phi
     ea, pa = _support_local(mm, wp.identity(n=3, dtype=float), da)
     eb, pb = _support_local(mm, rab, db)
     phi = ea + eb - wp.dot(mm, r)
@@ -576,25 +573,22 @@ def _try_seed(
 
 
 @wp.func
-def _best_seed(rab: wp.mat33, r: wp.vec3, da: wp.vec3, db: wp.vec3, m0: wp.vec3, avoid: wp.vec3, cos_max: float):
-    """Smallest-phi direction among m0, r, the six body axes and the long axes' common perpendicular.
-
-    Returns (m, phi); phi = 1e30 when every candidate was within acos(cos_max) of +-avoid.
-    """
+def _best_seed(rab: wp.mat33, r: wp.vec3, da: wp.vec3, db: wp.vec3, m0: wp.vec3):
+    """Smallest-phi direction (m, phi) among m0, r, the six body axes and the long axes' common perpendicular."""
     best = m0
     best_phi = float(1.0e30)
-    best, best_phi = _try_seed(wp.normalize(m0), best, best_phi, rab, r, da, db, avoid, cos_max)
+    best, best_phi = _try_seed(wp.normalize(m0), best, best_phi, rab, r, da, db)
     rl = wp.length(r)
     if rl > 1.0e-12:
-        best, best_phi = _try_seed(r / rl, best, best_phi, rab, r, da, db, avoid, cos_max)
+        best, best_phi = _try_seed(r / rl, best, best_phi, rab, r, da, db)
     for k in range(3):
         ek = wp.vec3(0.0)
         ek[k] = 1.0
-        best, best_phi = _try_seed(ek, best, best_phi, rab, r, da, db, avoid, cos_max)
-        best, best_phi = _try_seed(rab * ek, best, best_phi, rab, r, da, db, avoid, cos_max)
+        best, best_phi = _try_seed(ek, best, best_phi, rab, r, da, db)
+        best, best_phi = _try_seed(rab * ek, best, best_phi, rab, r, da, db)
     cr = wp.cross(wp.vec3(1.0, 0.0, 0.0), rab * wp.vec3(1.0, 0.0, 0.0))
     if wp.length(cr) > 1.0e-3:
-        best, best_phi = _try_seed(wp.normalize(cr), best, best_phi, rab, r, da, db, avoid, cos_max)
+        best, best_phi = _try_seed(wp.normalize(cr), best, best_phi, rab, r, da, db)
     return best, best_phi
 
 
@@ -660,6 +654,26 @@ def _gap_newton(
 
 
 @wp.func
+def _seed_candidate(k: int, rab: wp.mat33, r: wp.vec3, m0: wp.vec3):
+    """Candidate k of the multi-start: 0 m0, 1 r, 2-4 A's axes, 5-7 B's axes, 8 long axes' perpendicular."""
+    c = m0
+    if k == 1:
+        c = r
+    elif k >= 2 and k <= 4:
+        c = wp.vec3(0.0)
+        c[k - 2] = 1.0
+    elif k >= 5 and k <= 7:
+        e = wp.vec3(0.0)
+        e[k - 5] = 1.0
+        c = rab * e
+    elif k == 8:
+        c = wp.cross(wp.vec3(1.0, 0.0, 0.0), rab * wp.vec3(1.0, 0.0, 0.0))
+    if wp.dot(c, r) < 0.0:
+        c = -c
+    return c
+
+
+@wp.func
 def support_gap_newton(rab: wp.mat33, r: wp.vec3, da: wp.vec3, db: wp.vec3, m0: wp.vec3, max_iter: int):
     """Minimise phi(m) = |diag(da) m| + |diag(db) rab^T m| - m.r over unit m (local frame, float32).
 
@@ -669,24 +683,29 @@ def support_gap_newton(rab: wp.mat33, r: wp.vec3, da: wp.vec3, db: wp.vec3, m0: 
     0.5 rad, and a backtracking search (8 halvings) requires phi not to increase beyond float32
     noise. The seed is the best of m0, r, the six body axes and the axes' common perpendicular.
     phi can have several local minima when the overlap is deep; when the result is deeper than
-    DEEP_OVERLAP a second run starts from the best candidate more than 10 degrees away from the
-    first result, and the smaller minimum wins.
+    DEEP_OVERLAP, Newton also runs from every candidate more than 10 degrees away from the
+    first result, and the smallest minimum wins (rare in a simulation, so cheap on average).
 
     Returns:
-        (m, phi, iters): unit minimiser (local frame), phi [sigma], Newton iterations (both runs).
+        (m, phi, iters): unit minimiser (local frame), phi [sigma], Newton iterations (all runs).
     """
     sa = wp.diag(wp.cw_mul(da, da))
     sb = rab * wp.diag(wp.cw_mul(db, db)) * wp.transpose(rab)
-    seed, seed_phi = _best_seed(rab, r, da, db, m0, wp.vec3(0.0), 2.0)
+    seed, seed_phi = _best_seed(rab, r, da, db, m0)
     m, phi, iters = _gap_newton(seed, rab, r, da, db, sa, sb, max_iter)
     if phi > DEEP_OVERLAP:
-        seed2, phi2s = _best_seed(rab, r, da, db, m0, m, COS_10_DEG)
-        if phi2s < 1.0e29:
-            m2, phi2, iters2 = _gap_newton(seed2, rab, r, da, db, sa, sb, max_iter)
-            iters += iters2
-            if phi2 < phi:
-                m = m2
-                phi = phi2
+        m1 = m
+        for k in range(9):
+            c = _seed_candidate(k, rab, r, m0)
+            cl = wp.length(c)
+            if cl > 1.0e-6:
+                c = c / cl
+                if wp.abs(wp.dot(c, m1)) < COS_10_DEG:
+                    m2, phi2, iters2 = _gap_newton(c, rab, r, da, db, sa, sb, max_iter)
+                    iters += iters2
+                    if phi2 < phi:
+                        m = m2
+                        phi = phi2
     return m, phi, iters
 
 

@@ -126,3 +126,16 @@ def test_overrides_are_validated():
         parse_scene(GOOD, overrides={"particles.count": -1})
     assert "particles.count" in str(exc.value)
     assert isinstance(warpmag.load_scene("bar_magnet"), warpmag.Scene)
+
+
+def test_builtin_scene_fields_are_in_the_expected_range():
+    """Build each built-in scene's field: finite, and 0.1 mT to 1 T on the plate's strewing area."""
+    import numpy as np
+
+    rng = np.random.default_rng(3)
+    for name in scenes.scene_names():
+        s = load_scene(name)
+        pts = np.column_stack([rng.uniform(*s.strew.x, 50), rng.uniform(*s.strew.y, 50), np.full(50, s.plate_z + 1e-4)])
+        b = np.linalg.norm(s.field.field(pts), axis=1)
+        assert np.all(np.isfinite(b)), name
+        assert np.median(b) > 1e-4 and b.max() < 1.0, (name, np.median(b), b.max())

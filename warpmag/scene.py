@@ -327,7 +327,11 @@ class Scene(_Strict):
         """The scene's applied field: the superposition of its sources (``warpmag.fields``)."""
         from . import fields
 
-        return fields.Superposition([fields.source_from_config(s.type, s.model_dump(exclude={"type"})) for s in self.sources])
+        # keys that only draw a source or make it a collider (a wire's radius) are not field parameters
+        drawing_only = {"type", "radius"}
+        return fields.Superposition(
+            [fields.source_from_config(s.type, s.model_dump(exclude=drawing_only if s.type == "wire" else {"type"})) for s in self.sources]
+        )
 
     @model_validator(mode="after")
     def _check(self):
