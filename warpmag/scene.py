@@ -248,8 +248,8 @@ class ContactSection(_Strict):
     method: Literal["depth", "perram_wertheim", "descent"] = "depth"
     """Overlap measure of particle-particle contacts: the true penetration depth along the common
     normal, the Perram-Wertheim contact function, or the paper's steepest-descent walk."""
-    pw_iter_max: Annotated[int, Field(gt=0)] = 30
-    newton_iter_max: Annotated[int, Field(gt=0)] = 20
+    pw_iter_max: Annotated[int, Field(gt=0)] = 8
+    newton_iter_max: Annotated[int, Field(gt=0)] = 4
     descent_iter_max: Annotated[int, Field(gt=0)] = 200
 
     @model_validator(mode="after")
