@@ -138,6 +138,8 @@ def eval_dipole_near(
     inv_h: float,
     near_rule: int,
     cutoff: float,
+    softening: int,
+    particle_radius: wp.array[float],
     # State in:
     particle_pos: wp.array[wp.vec3],
     particle_moment: wp.array[wp.vec3],
@@ -146,7 +148,13 @@ def eval_dipole_near(
     field_grad_out: wp.array[wp.mat33],
     neighbor_count_out: wp.array[wp.int32],
 ):
-    """Field and gradient at each particle from the particles of its near set Omega_i."""
+    """Field and gradient at each particle from the particles of its near set Omega_i.
+
+    With ``softening`` on, a pair closer than r_min = R_i + R_j (``particle_radius``, the
+    particles' equivalent-sphere radii) sees the field at distance r_min along the same
+    direction: the point-dipole 1/r^4 force between touching or overlapping filings is an
+    artefact of the point model and would otherwise diverge as centres approach.
+    """
     i = wp.tid()
     x_i = particle_pos[i]
     c_i = dipole_cell_coord(x_i, inv_h)
@@ -166,6 +174,11 @@ def eval_dipole_near(
         else:
             if wp.length(r) >= cutoff:
                 continue
+        if softening != 0:
+            r_min = particle_radius[i] + particle_radius[j]
+            rl = wp.length(r)
+            if rl < r_min and rl > 0.0:
+                r = r * (r_min / rl)
         m_j = particle_moment[j]
         b += wp.vec3d(dipole_field(m_j, r))
         g += wp.mat33d(dipole_field_gradient(m_j, r))

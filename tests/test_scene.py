@@ -139,3 +139,15 @@ def test_builtin_scene_fields_are_in_the_expected_range():
         b = np.linalg.norm(s.field.field(pts), axis=1)
         assert np.all(np.isfinite(b)), name
         assert np.median(b) > 1e-4 and b.max() < 1.0, (name, np.median(b), b.max())
+
+
+def test_colliders_validate(tmp_path):
+    """Accept the three collider types and reject an unknown type or key with their allowed values."""
+    ok = GOOD + '\n[[colliders]]\ntype = "box"\ncenter = [0, 0, 0.002]\ndimensions = [0.01, 0.01, 0.004]\n'
+    p = tmp_path / "c.toml"
+    p.write_text(ok)
+    assert load_scene(p).colliders[0].type == "box"
+    msg, _ = _err(GOOD + '\n[[colliders]]\ntype = "cone"\n', tmp_path)
+    assert "colliders[0]" in msg and "capsule" in msg and "box" in msg and "collider type" in msg
+    msg, _ = _err(GOOD + '\n[[colliders]]\ntype = "capsule"\nstart = [0,0,0]\nend = [0,0,1]\nradius = 1e-3\nlength = 2\n', tmp_path)
+    assert "colliders[0].length" in msg and "radius" in msg

@@ -95,6 +95,9 @@ class DipoleInteractions:
         self.device = wp.get_device(device)
         self.grid_dim_max = int(grid_dim_max)
         self.profile = profile
+        self.softening_radius = None
+        """Optional per-particle radii [m] (wp.array of float): pairs closer than R_i + R_j see
+        the field at R_i + R_j (see ``kernels.dipole.eval_dipole_near``). ``None``: exact point dipoles."""
         # inv_h exactly as wp.HashGrid computes it (1.0f / float(h)), so cell coordinates agree
         self._inv_h = float(np.float32(1.0) / np.float32(self.cell_size))
         self._grid = None
@@ -181,12 +184,19 @@ class DipoleInteractions:
                 self._inv_h,
                 rule,
                 float(self.cutoff or 0.0),
+                int(self.softening_radius is not None),
+                self.softening_radius if self.softening_radius is not None else self._no_radius(positions.shape[0]),
                 positions,
                 moments,
             ],
             outputs=[self._near_field, self._near_grad, self.neighbor_count],
             device=self.device,
         )
+
+    def _no_radius(self, n: int) -> wp.array:
+        if getattr(self, "_zero_radius", None) is None or self._zero_radius.shape[0] < max(n, 1):
+            self._zero_radius = wp.zeros(max(n, 1), dtype=float, device=self.device)
+        return self._zero_radius
 
     def _cells(self, positions, moments, origin, dims):
         n = positions.shape[0]

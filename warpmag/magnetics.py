@@ -46,6 +46,9 @@ class MagneticStage:
         if self.use_dip:
             cell = config.cell_size or 4.0 * float(model.semi_axes_np[:, 0].max())
             self.dipoles = DipoleInteractions(cell_size=cell, far_field=config.far_field, device=dev)
+            if config.softening:
+                r_eq = np.cbrt(np.prod(model.semi_axes_np, axis=1))  # equivalent-sphere radius
+                self.dipoles.softening_radius = wp.array(r_eq, dtype=float, device=dev)
         else:
             self.dipoles = None
             self._zero3 = wp.zeros(max(n, 1), dtype=wp.vec3, device=dev)

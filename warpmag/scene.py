@@ -147,6 +147,45 @@ class UniformSource(_Strict):
     """Flux density [T]."""
 
 
+# --------------------------------------------------------------------------------------------
+# Colliders: solid obstacles the particles touch with the same contact law as the plate.
+# --------------------------------------------------------------------------------------------
+
+
+class CapsuleCollider(_Strict):
+    """A capsule (a wire or rod): the points within ``radius`` of the segment start-end."""
+
+    type: Literal["capsule"]
+    start: Vec3
+    end: Vec3
+    radius: PositiveFloat
+
+
+class CylinderCollider(_Strict):
+    """A solid finite cylinder with flat ends."""
+
+    type: Literal["cylinder"]
+    center: Vec3
+    axis: Vec3
+    radius: PositiveFloat
+    height: PositiveFloat
+
+    _axis = field_validator("axis")(lambda cls, v: _nonzero(v, "axis"))
+
+
+class BoxCollider(_Strict):
+    """A solid box (e.g. a magnet lying on the plate)."""
+
+    type: Literal["box"]
+    center: Vec3
+    dimensions: tuple[PositiveFloat, PositiveFloat, PositiveFloat]
+    """Full edge lengths along the box's local x, y, z [m]."""
+    rotation: Quat | None = None
+
+
+Collider = Annotated[Union[CapsuleCollider, CylinderCollider, BoxCollider], Field(discriminator="type")]
+COLLIDER_TYPES = ("capsule", "cylinder", "box")
+
 Source = Annotated[
     Union[CuboidSource, CylinderSource, LoopSource, SolenoidSource, WireSource, DipoleSource, UniformSource],
     Field(discriminator="type"),
@@ -265,6 +304,8 @@ class PhysicsSection(_Strict):
     """Contact with the plate's top surface."""
     contacts: bool = True
     """Particle-particle contacts (soft-particle DEM with exact ellipsoid overlaps)."""
+    wire_colliders: bool = True
+    """Treat each wire source as a solid capsule of its ``radius`` (the wires pierce the plate)."""
     drag: bool = True
     magnetism: bool = True
     """Magnetize the particles in the sources' field; torque m x B and force grad(m.B)."""
@@ -278,6 +319,9 @@ class MagneticsSection(_Strict):
     per-cell virtual dipoles summed directly ("cells"), or the same by FFT convolution."""
     cell_size: NonNegFloat = 0.0
     """Cell edge of the near-field grid [m]; 0 picks 4 x the largest semi-axis."""
+    softening: bool = True
+    """Bound the point-dipole field between close pairs: a pair closer than the sum of their
+    equivalent-sphere radii (abc)^(1/3) feels the field at that distance."""
     sweeps: Annotated[int, Field(gt=0)] = 2
     """Jacobi sweeps of magnetization and near field per update (mutual induction)."""
     relaxation: Annotated[float, Field(gt=0.0, le=1.0)] = 1.0
@@ -306,6 +350,8 @@ class Scene(_Strict):
     magnetics: MagneticsSection = MagneticsSection()
     output: OutputSection = OutputSection()
     sources: list[Source] = Field(default_factory=list)
+    colliders: list[Collider] = Field(default_factory=list)
+    """Solid obstacles; wires are added as capsule colliders when ``physics.wire_colliders`` is on."""
 
     # provenance, not part of the file
     text: str = Field(default="", exclude=True)
@@ -351,7 +397,7 @@ def _model_at(loc: tuple) -> type[BaseModel] | None:
     for part in loc[:-1]:
         if isinstance(part, int):
             continue
-        if model is Scene and part == "sources":
+        if model is Scene and part in ("sources", "colliders"):
             return None
         field = getattr(model, "model_fields", {}).get(part)
         if field is None:
@@ -373,7 +419,7 @@ def _format_errors(err: ValidationError, path: str, data: dict) -> str:
         # drop pydantic's union-member tags such as 'cuboid' after a list index of sources
         clean = []
         for i, p in enumerate(loc):
-            if i > 0 and loc[0] == "sources" and isinstance(loc[i - 1], int) and p in SOURCE_TYPES:
+            if i > 0 and loc[0] in ("sources", "colliders") and isinstance(loc[i - 1], int) and p in SOURCE_TYPES + COLLIDER_TYPES:
                 continue
             clean.append(p)
         # pydantic names the members of a union (constrained-float, tuple[...]) in the location
@@ -389,10 +435,10 @@ def _format_errors(err: ValidationError, path: str, data: dict) -> str:
         msg = e["msg"]
         if e["type"] == "extra_forbidden":
             allowed = None
-            if clean and clean[0] == "sources" and len(clean) >= 3:
+            if clean and clean[0] in ("sources", "colliders") and len(clean) >= 3:
                 src = _lookup(data, clean[:2])
                 t = src.get("type") if isinstance(src, dict) else None
-                cls = _source_class(t)
+                cls = _source_class(t) if clean[0] == "sources" else _collider_class(t)
                 if cls is not None:
                     allowed = [k for k in cls.model_fields]
             else:
@@ -401,7 +447,9 @@ def _format_errors(err: ValidationError, path: str, data: dict) -> str:
                     allowed = [k for k, f in model.model_fields.items() if not f.exclude]
             msg = "unknown key" + (f"; allowed keys here: {', '.join(allowed)}" if allowed else "")
         elif e["type"] in ("union_tag_invalid", "union_tag_not_found"):
-            msg = f"unknown or missing source type; allowed types: {', '.join(SOURCE_TYPES)}"
+            kinds = COLLIDER_TYPES if clean and clean[0] == "colliders" else SOURCE_TYPES
+            what = "collider" if kinds is COLLIDER_TYPES else "source"
+            msg = f"unknown or missing {what} type; allowed types: {', '.join(kinds)}"
         elif "input" in e and e["type"] not in ("missing",):
             inp = e["input"]
             if not isinstance(inp, dict):
@@ -417,6 +465,10 @@ def _source_class(t):
         if cls.model_fields["type"].annotation.__args__[0] == t:
             return cls
     return None
+
+
+def _collider_class(t):
+    return {"capsule": CapsuleCollider, "cylinder": CylinderCollider, "box": BoxCollider}.get(t)
 
 
 def _lookup(data, loc):
