@@ -94,3 +94,35 @@ def test_nonfinite_state_is_reported(device, tmp_path):
     sim.wp_state.particle_pos.assign(pos)
     with pytest.raises(warpmag.SimulationError, match="non-finite positions"):
         sim.run(steps=5, progress=False, out_dir=tmp_path, frames=1)
+
+
+def test_observables_are_written_per_frame(device, tmp_path):
+    """Store the alignment metrics per frame in /observables, matching warpmag.metrics on the frames."""
+    from warpmag.metrics import fidelity
+
+    scene = warpmag.load_scene("bar_magnet")
+    sim = warpmag.Simulation(scene, particles=N, device=device, seed=0)
+    sim.run(steps=20, progress=False, out_dir=tmp_path, frames=2)
+    traj = read_trajectory(tmp_path / "trajectory.h5")
+    with h5py.File(tmp_path / "trajectory.h5", "r") as f:
+        med = f["observables/alignment_median_deg/value"][:]
+        steps = f["observables/alignment_median_deg/step"][:]
+        on = f["observables/on_plate/value"][:]
+    assert list(steps) == [0, 10, 20]
+    for k in range(3):
+        ref = fidelity(traj["position"][k], traj["orientation"][k], traj["semi_axes"], scene)
+        assert med[k] == pytest.approx(ref.median_angle_deg, rel=1e-6) and on[k] == ref.on_plate
+    # random initial orientations: the median angle of a random axis to any direction is 60 deg
+    assert 40.0 < med[0] < 80.0
+
+
+def test_alignment_angle_is_sign_agnostic_and_exact():
+    """Measure 0 deg for a long axis along or against B and 90 deg across it."""
+    from warpmag.metrics import alignment_angles
+
+    s = np.sqrt(0.5)
+    q = np.array([[0, 0, 0, 1.0], [0, 0, 1.0, 0], [0, 0, s, s], [0, s, 0, s]])  # x, -x, y, -z... long axes
+    b = np.tile([1.0, 0.0, 0.0], (4, 1))
+    np.testing.assert_allclose(alignment_angles(q, b), [0.0, 0.0, 90.0, 90.0], atol=1e-6)
+    q30 = np.array([[0, 0, np.sin(np.pi / 12), np.cos(np.pi / 12)]])  # 30 deg about z
+    np.testing.assert_allclose(alignment_angles(q30, b[:1]), [30.0], atol=1e-6)

@@ -10,6 +10,8 @@ Trajectory layout (``trajectory.h5``)::
     /particles/filings/semi_axes    (N, 3) float32 [m], fixed
     /parameters/scene          the scene's TOML text
     /parameters/run            attrs seed, particles, dt, device, ...
+    /observables/<name>        {value (T,), step (T,), time (T,)}: alignment_median_deg,
+                               alignment_p90_deg, chain_contacts, on_plate, off_plate, below_plate
 
 Frames are appended as the run goes and the file is flushed after each, so a crash loses at most
 the frame being written. The checkpoint (``checkpoint.h5``) holds the full state (velocities
@@ -62,6 +64,10 @@ class WriterH5MD:
             for name in TIME_SERIES:
                 for ds in ("value", "step", "time"):
                     grp[name][ds].resize(keep, axis=0)
+            for g in self.f.get("observables", {}).values():
+                k = int(np.searchsorted(g["step"][:], resume_step, side="right"))
+                for ds in ("value", "step", "time"):
+                    g[ds].resize(k, axis=0)
             self.f.flush()
             return
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -113,6 +119,24 @@ class WriterH5MD:
             g["value"][t] = arr
             g["step"][t] = snap.step
             g["time"][t] = snap.time
+        self.f.flush()
+
+    def write_observables(self, step: int, time: float, values: dict):
+        """Append scalar observables (H5MD ``/observables/<name>/{value, step, time}``) and flush."""
+        obs = self.f.require_group("observables")
+        for name, v in values.items():
+            if name not in obs:
+                g = obs.create_group(name)
+                g.create_dataset("value", shape=(0,), maxshape=(None,), dtype=np.float64, chunks=(256,))
+                g.create_dataset("step", shape=(0,), maxshape=(None,), dtype=np.int64, chunks=(256,))
+                g.create_dataset("time", shape=(0,), maxshape=(None,), dtype=np.float64, chunks=(256,))
+            g = obs[name]
+            t = g["step"].shape[0]
+            for ds in ("value", "step", "time"):
+                g[ds].resize(t + 1, axis=0)
+            g["value"][t] = float(v)
+            g["step"][t] = step
+            g["time"][t] = time
         self.f.flush()
 
     def close(self):

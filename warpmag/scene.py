@@ -335,6 +335,8 @@ class OutputSection(_Strict):
     """Frames written after the initial one, evenly spaced over the run."""
     checkpoint_every: Annotated[int, Field(gt=0)] = 10
     """Write the restart checkpoint every this many frames (and at the end)."""
+    observables: bool = True
+    """Store the fidelity metrics (alignment with B, chains, lost particles) per frame in H5MD /observables."""
 
 
 class Scene(_Strict):

@@ -252,8 +252,33 @@ class Simulation:
                 raise SimulationError(f"step {snap.step}: non-finite {name} (first at particle {bad}); the time step may be too large")
         return snap
 
+    def fidelity(self, snap: Snapshot | None = None):
+        """Illustration fidelity of the current (or given) state; ``None`` without sources."""
+        if not self.scene.sources or self.particle_count == 0:
+            return None
+        from .metrics import fidelity
+
+        snap = snap or self.state
+        return fidelity(snap.positions, snap.orientations, snap.semi_axes, self.scene)
+
     def _write(self, writer: WriterH5MD, out_dir: Path, run_info: dict, checkpoint: bool):
         snap = self._check_finite()
         writer.write_frame(snap)
+        if self.scene.output.observables:
+            fid = self.fidelity(snap)
+            if fid is not None:
+                self.last_fidelity = fid
+                writer.write_observables(
+                    snap.step,
+                    snap.time,
+                    {
+                        "alignment_median_deg": fid.median_angle_deg,
+                        "alignment_p90_deg": fid.p90_angle_deg,
+                        "chain_contacts": fid.chain_contacts,
+                        "on_plate": fid.on_plate,
+                        "off_plate": fid.off_plate,
+                        "below_plate": fid.below_plate,
+                    },
+                )
         if checkpoint:
             save_checkpoint(out_dir / "checkpoint.h5", snap, run_info, self.scene.text)

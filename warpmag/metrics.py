@@ -1,0 +1,117 @@
+"""Illustration fidelity: how well the filings show the field lines.
+
+* **Alignment**: for each particle, the angle between its long axis (body x) and the applied
+  field's direction at its centre, sign-agnostic (0 to 90 degrees), summarised by the median and
+  90th percentile over the particles on the plate where |B| is not negligible (at least
+  ``field_floor`` times the median |B| of the particles on the plate).
+* **Chains**: the mean number of touching neighbours per particle that lie along the field,
+  i.e. whose centre-to-centre direction is within ``chain_cone_deg`` of the field direction at
+  the pair's midpoint. Touching is decided by the exact ellipsoid test of ``warpmag.geometry``
+  with a small tolerance (the soft contact's overlaps are tiny, settled neighbours sit within it).
+* **Accounting**: particles under the plate, off it (beyond its edge or fallen), non-finite.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .strew import quat_rotate_np
+
+__all__ = ["Fidelity", "fidelity", "alignment_angles"]
+
+
+@dataclass
+class Fidelity:
+    median_angle_deg: float
+    p90_angle_deg: float
+    counted: int
+    """Particles on the plate in a non-negligible field (the angle statistics' population)."""
+    chain_contacts: float
+    """Mean touching neighbours along the field per particle on the plate."""
+    on_plate: int
+    below_plate: int
+    off_plate: int
+    nonfinite: int
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    def summary(self) -> str:
+        return (
+            f"alignment with B: median {self.median_angle_deg:.1f} deg, 90th percentile {self.p90_angle_deg:.1f} deg "
+            f"({self.counted:,d} particles); {self.chain_contacts:.2f} contacts per particle along B; "
+            f"{self.on_plate:,d} on the plate, {self.off_plate:,d} off it, {self.below_plate:,d} below it"
+        )
+
+
+def alignment_angles(orientations: np.ndarray, field: np.ndarray) -> np.ndarray:
+    """Angle [deg] between each long axis (body x) and the field direction, in [0, 90]."""
+    q = np.asarray(orientations, dtype=np.float64)
+    ex = quat_rotate_np(q, np.broadcast_to([1.0, 0.0, 0.0], (len(q), 3)))
+    b = np.asarray(field, dtype=np.float64)
+    bn = np.linalg.norm(b, axis=1)
+    c = np.abs(np.einsum("ij,ij->i", ex, b)) / np.maximum(bn * np.linalg.norm(ex, axis=1), 1e-300)
+    return np.degrees(np.arccos(np.clip(c, 0.0, 1.0)))
+
+
+def fidelity(positions, orientations, semi_axes, scene, field_floor: float = 0.05, chain_cone_deg: float = 30.0, touch_tol: float = 0.02) -> Fidelity:
+    """Fidelity metrics of one frame (numpy inputs; the field comes from ``scene.field``).
+
+    ``touch_tol`` inflates each ellipsoid by this fraction of its minor axis for the touching
+    test, so resting neighbours whose contact overlap is sub-micrometre count as touching.
+    """
+    pos = np.asarray(positions, dtype=np.float64)
+    quat = np.asarray(orientations, dtype=np.float64)
+    axes = np.asarray(semi_axes, dtype=np.float64)
+    n = len(pos)
+    finite = np.all(np.isfinite(pos), axis=1) & np.all(np.isfinite(quat), axis=1)
+    hx, hy = scene.plate.size[0] / 2, scene.plate.size[1] / 2
+    z0 = scene.plate.z
+    inside = finite & (np.abs(pos[:, 0]) <= hx) & (np.abs(pos[:, 1]) <= hy)
+    below = finite & (pos[:, 2] < z0)
+    on = inside & ~below & (pos[:, 2] < z0 + 4.0 * axes[:, 0])
+    median = p90 = float("nan")
+    counted = 0
+    chain = 0.0
+    idx = np.nonzero(on)[0]
+    if idx.size:
+        b = scene.field.field(pos[idx])
+        bn = np.linalg.norm(b, axis=1)
+        keep = bn >= field_floor * np.median(bn) if np.median(bn) > 0 else np.zeros(idx.size, bool)
+        ang = alignment_angles(quat[idx][keep], b[keep])
+        counted = int(keep.sum())
+        if counted:
+            median = float(np.median(ang))
+            p90 = float(np.percentile(ang, 90))
+        chain = _chain_contacts(pos[idx], quat[idx], axes[idx], scene, chain_cone_deg, touch_tol)
+    return Fidelity(median, p90, counted, chain, int(on.sum()), int(below.sum()), int((finite & ~inside).sum()), int((~finite).sum()))
+
+
+def _chain_contacts(pos, quat, axes, scene, cone_deg, touch_tol) -> float:
+    from .geometry import ellipsoid_separated
+
+    n = len(pos)
+    if n < 2:
+        return 0.0
+    pairs = cKDTree(pos).query_pairs(2.0 * float(axes[:, 0].max()) * (1 + touch_tol), output_type="ndarray")
+    if len(pairs) == 0:
+        return 0.0
+    i, j = pairs[:, 0], pairs[:, 1]
+    d = np.linalg.norm(pos[i] - pos[j], axis=1)
+    near = d < (axes[i, 0] + axes[j, 0]) * (1 + touch_tol)
+    i, j = i[near], j[near]
+    if i.size == 0:
+        return 0.0
+    grow = 1.0 + touch_tol * (axes[:, 2:3] / axes)  # inflate every axis by touch_tol of the minor axis
+    sep = ellipsoid_separated(pos[i], quat[i], axes[i] * grow[i], pos[j], quat[j], axes[j] * grow[j], device="cpu")
+    i, j = i[~sep], j[~sep]
+    if i.size == 0:
+        return 0.0
+    r = pos[j] - pos[i]
+    b = scene.field.field(0.5 * (pos[i] + pos[j]))
+    c = np.abs(np.einsum("ij,ij->i", r, b)) / np.maximum(np.linalg.norm(r, axis=1) * np.linalg.norm(b, axis=1), 1e-300)
+    along = c >= np.cos(np.radians(cone_deg))
+    return 2.0 * float(along.sum()) / n
