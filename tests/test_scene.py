@@ -151,3 +151,15 @@ def test_colliders_validate(tmp_path):
     assert "colliders[0]" in msg and "capsule" in msg and "box" in msg and "collider type" in msg
     msg, _ = _err(GOOD + '\n[[colliders]]\ntype = "capsule"\nstart = [0,0,0]\nend = [0,0,1]\nradius = 1e-3\nlength = 2\n', tmp_path)
     assert "colliders[0].length" in msg and "radius" in msg
+
+
+def test_scene_format_reference_is_current():
+    """Keep docs/scene-format.md equal to the reference generated from the schema."""
+    from pathlib import Path
+
+    from warpmag.scene import scene_reference
+
+    doc = Path(__file__).resolve().parents[1] / "docs" / "scene-format.md"
+    assert doc.read_text().strip() == scene_reference().strip(), "regenerate: python -m warpmag.scene > docs/scene-format.md"
+    for key in ("dt", "youngs_modulus", "far_field", "polarization", "wire_colliders", "observables"):
+        assert f"`{key}`" in doc.read_text()

@@ -36,7 +36,7 @@ LengthSpec = Union[PositiveFloat, tuple[PositiveFloat, PositiveFloat]]
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, use_attribute_docstrings=True)
 
 
 # --------------------------------------------------------------------------------------------
@@ -54,6 +54,7 @@ class CuboidSource(_Strict):
     """Uniformly magnetized box (a bar magnet)."""
 
     type: Literal["cuboid"]
+    """Type tag."""
     center: Vec3
     """Centre [m]."""
     dimensions: tuple[PositiveFloat, PositiveFloat, PositiveFloat]
@@ -75,11 +76,15 @@ class CylinderSource(_Strict):
     """Axially magnetized cylinder."""
 
     type: Literal["cylinder"]
+    """Type tag."""
     center: Vec3
+    """Centre [m]."""
     axis: Vec3
     """Cylinder axis (normalised on load)."""
     diameter: PositiveFloat
+    """Diameter [m]."""
     height: PositiveFloat
+    """Height along the axis [m]."""
     polarization: FiniteFloat
     """Polarization along ``axis`` [T]."""
 
@@ -90,9 +95,13 @@ class LoopSource(_Strict):
     """Circular current loop; positive current circulates right-handed about ``normal``."""
 
     type: Literal["loop"]
+    """Type tag."""
     center: Vec3
+    """Centre [m]."""
     normal: Vec3
+    """Normal of the loop plane (any length)."""
     radius: PositiveFloat
+    """Radius [m]."""
     current: FiniteFloat
     """Current [A]."""
 
@@ -103,12 +112,19 @@ class SolenoidSource(_Strict):
     """Air-core coil of ``turns`` turns, right-handed about ``axis``."""
 
     type: Literal["solenoid"]
+    """Type tag."""
     center: Vec3
+    """Centre [m]."""
     axis: Vec3
+    """Axis direction (any length; normalised on load)."""
     radius: PositiveFloat
+    """Radius [m]."""
     length: PositiveFloat
+    """Length along the axis [m]."""
     turns: Annotated[int, Field(gt=0)]
+    """Number of turns."""
     current: FiniteFloat
+    """Current [A]."""
 
     _axis = field_validator("axis")(lambda cls, v: _nonzero(v, "axis"))
 
@@ -117,9 +133,13 @@ class WireSource(_Strict):
     """Straight conductor from ``start`` to ``end`` carrying ``current`` [A] in that direction."""
 
     type: Literal["wire"]
+    """Type tag."""
     start: Vec3
+    """Start point [m]."""
     end: Vec3
+    """End point [m]."""
     current: FiniteFloat
+    """Current [A]."""
     radius: PositiveFloat = 1.0e-3
     """Conductor radius [m]: drawn, and a collider where contacts are on."""
 
@@ -134,7 +154,9 @@ class DipoleSource(_Strict):
     """Point dipole."""
 
     type: Literal["dipole"]
+    """Type tag."""
     center: Vec3
+    """Centre [m]."""
     moment: Vec3
     """Moment [A m^2]."""
 
@@ -143,6 +165,7 @@ class UniformSource(_Strict):
     """Uniform applied field."""
 
     type: Literal["uniform"]
+    """Type tag."""
     B: Vec3
     """Flux density [T]."""
 
@@ -156,19 +179,28 @@ class CapsuleCollider(_Strict):
     """A capsule (a wire or rod): the points within ``radius`` of the segment start-end."""
 
     type: Literal["capsule"]
+    """Type tag."""
     start: Vec3
+    """Start point [m]."""
     end: Vec3
+    """End point [m]."""
     radius: PositiveFloat
+    """Radius [m]."""
 
 
 class CylinderCollider(_Strict):
     """A solid finite cylinder with flat ends."""
 
     type: Literal["cylinder"]
+    """Type tag."""
     center: Vec3
+    """Centre [m]."""
     axis: Vec3
+    """Axis direction (any length; normalised on load)."""
     radius: PositiveFloat
+    """Radius [m]."""
     height: PositiveFloat
+    """Height along the axis [m]."""
 
     _axis = field_validator("axis")(lambda cls, v: _nonzero(v, "axis"))
 
@@ -177,10 +209,13 @@ class BoxCollider(_Strict):
     """A solid box (e.g. a magnet lying on the plate)."""
 
     type: Literal["box"]
+    """Type tag."""
     center: Vec3
+    """Centre [m]."""
     dimensions: tuple[PositiveFloat, PositiveFloat, PositiveFloat]
     """Full edge lengths along the box's local x, y, z [m]."""
     rotation: Quat | None = None
+    """Orientation (x, y, z, w), local to world; none is the identity."""
 
 
 Collider = Annotated[Union[CapsuleCollider, CylinderCollider, BoxCollider], Field(discriminator="type")]
@@ -199,7 +234,9 @@ SOURCE_TYPES = ("cuboid", "cylinder", "loop", "solenoid", "wire", "dipole", "uni
 
 class SceneInfo(_Strict):
     name: str = ""
+    """Scene name (default: the file name without .toml); also the default output folder out/<name>."""
     description: str = ""
+    """One line shown by `warpmag scenes`."""
 
 
 class SimulationSection(_Strict):
@@ -230,8 +267,11 @@ class ShapeSpec(_Strict):
     weight: PositiveFloat = 1.0
     """Relative share of the population."""
     a: LengthSpec
+    """Longest semi-axis [m] (along body x); after drawing, each particle's axes are sorted a >= b >= c."""
     b: LengthSpec
+    """Middle semi-axis [m]."""
     c: LengthSpec
+    """Shortest semi-axis [m]."""
 
     @field_validator("a", "b", "c")
     @classmethod
@@ -243,6 +283,7 @@ class ShapeSpec(_Strict):
 
 class ParticlesSection(_Strict):
     count: Annotated[int, Field(ge=0)] = 1000
+    """Number of filings (`warpmag run --particles` overrides it)."""
     density: PositiveFloat = 7870.0
     """Mass density [kg/m^3] (iron: 7870)."""
     saturation_magnetization: PositiveFloat = 1.7e6
@@ -258,6 +299,7 @@ class StrewSection(_Strict):
     x: Range | None = None
     """Range of particle centres in x [m]; default: the plate's extent less the largest semi-axis."""
     y: Range | None = None
+    """Range of particle centres in y [m]; default: the plate's extent less the largest semi-axis."""
     height: Range = (0.5e-3, 2.0e-3)
     """Range of centre heights above the plate's top surface [m]."""
     max_rounds: Annotated[int, Field(gt=0)] = 200
@@ -276,10 +318,13 @@ class ContactSection(_Strict):
     """Young's modulus E [Pa]. Soft-particle DEM runs at reduced stiffness (iron is 2e11) to
     allow a practical time step; overlaps stay well under 1% of the particle size."""
     poisson_ratio: Annotated[float, Field(ge=0.0, lt=0.5)] = 0.29
+    """Poisson's ratio [-]; E* = E / (2 (1 - nu^2)) for two bodies of the same material."""
     restitution: Annotated[float, Field(gt=0.0, le=1.0)] = 0.3
     """Normal coefficient of restitution [-] (sets the Hertz damping)."""
     friction_static: NonNegFloat = 0.5
+    """Static Coulomb friction coefficient [-] (the peak at low slip)."""
     friction_dynamic: NonNegFloat = 0.4
+    """Dynamic Coulomb friction coefficient [-] (sliding)."""
     friction_velocity: PositiveFloat = 1.0e-4
     """Regularisation speed of Coulomb friction [m/s]."""
     rolling_friction: NonNegFloat = 0.0
@@ -288,8 +333,11 @@ class ContactSection(_Strict):
     """Overlap measure of particle-particle contacts: the true penetration depth along the common
     normal, the Perram-Wertheim contact function, or the paper's steepest-descent walk."""
     pw_iter_max: Annotated[int, Field(gt=0)] = 8
+    """Iteration cap of the Perram-Wertheim Newton iteration (also the seed of "depth")."""
     newton_iter_max: Annotated[int, Field(gt=0)] = 4
+    """Iteration cap of the common-normal Newton refinement of "depth"."""
     descent_iter_max: Annotated[int, Field(gt=0)] = 200
+    """Step cap of the paper's steepest-descent walk ("descent")."""
 
     @model_validator(mode="after")
     def _mu(self):
@@ -300,6 +348,7 @@ class ContactSection(_Strict):
 
 class PhysicsSection(_Strict):
     gravity: bool = True
+    """Gravity (simulation.gravity)."""
     plate: bool = True
     """Contact with the plate's top surface."""
     contacts: bool = True
@@ -307,6 +356,7 @@ class PhysicsSection(_Strict):
     wire_colliders: bool = True
     """Treat each wire source as a solid capsule of its ``radius`` (the wires pierce the plate)."""
     drag: bool = True
+    """Linear and angular settling drag (simulation.linear_drag, angular_drag)."""
     magnetism: bool = True
     """Magnetize the particles in the sources' field; torque m x B and force grad(m.B)."""
 
@@ -545,3 +595,102 @@ def load_scene(name_or_path: str | Path, overrides: dict | None = None) -> Scene
     except (OSError, UnicodeDecodeError) as exc:
         raise SceneError(f"scene file '{name}': cannot be read: {exc}") from None
     return parse_scene(text, path=str(p), overrides=overrides)
+
+
+_SECTION_DOCS = {
+    "scene": "Name and description shown by `warpmag scenes`.",
+    "simulation": "Time step, run length, gravity and settling drag.",
+    "plate": "The plate the filings lie on (its top surface is the contact plane).",
+    "particles": "The filings: how many, what they are made of, how they are magnetized.",
+    "particles.shapes": "Species (an array of tables `[[particles.shapes]]`); a semi-axis is a length or a `[min, max]` range.",
+    "strew": "Where the filings are strewn at the start (uniform in the box, random orientations, no overlaps).",
+    "contact": "The contact law of every contact (particle-particle, plate, colliders).",
+    "physics": "Switches: a physics a scene turns off is not built and costs nothing.",
+    "magnetics": "Particle-particle magnetic interactions and the magnetization update.",
+    "output": "Frames, checkpoints and observables.",
+    "sources": "Field sources (an array of tables `[[sources]]`), selected by `type`.",
+    "colliders": "Solid obstacles (an array of tables `[[colliders]]`), selected by `type`.",
+}
+
+
+def _type_name(ann) -> str:
+    if ann == LengthSpec:
+        return "length or [min, max]"
+    if ann == (Range | None):
+        return "[min, max] or none"
+    s = str(ann).replace("typing.", "").replace("Annotated[", "").replace("<class '", "").replace("'>", "")
+    s = s.replace("NoneType", "none")
+    if "Literal" in s:
+        return "one of " + ", ".join(f"`{a!s}`" if not isinstance(a, str) else f'`"{a}"`' for a in getattr(ann, "__args__", ()))
+    if ann is bool:
+        return "bool"
+    if ann is int or "int," in s and "Gt" in s:
+        return "int"
+    if "tuple[" in s:
+        n = s.count("float") or s.count("int")
+        return f"array of {n} numbers" if "|" not in s or "none" in s else "number or [min, max]"
+    if "float" in s and "tuple" not in s:
+        return "number"
+    if s.startswith("str") or ann is str:
+        return "string"
+    return s
+
+
+def scene_reference() -> str:
+    """Markdown reference of every scene key with its type, default and meaning (docs/scene-format.md)."""
+    out = [
+        "# Scene format reference",
+        "",
+        "Generated from `warpmag/scene.py` by `python -m warpmag.scene > docs/scene-format.md`; a test keeps it current.",
+        "Units are SI: metres, seconds, kilograms, tesla, A/m. Every key is optional unless marked *required*.",
+        "",
+    ]
+
+    def table(title, model, key):
+        out.append(f"## `{title}`")
+        out.append("")
+        if key in _SECTION_DOCS:
+            out.append(_SECTION_DOCS[key])
+            out.append("")
+        out.append("| key | type | default | meaning |")
+        out.append("| --- | --- | --- | --- |")
+        for name, f in model.model_fields.items():
+            if f.exclude or name == "shapes":
+                continue
+            if f.is_required():
+                default = "*required*"
+            else:
+                d = f.get_default(call_default_factory=True)
+                default = f"`{list(d) if isinstance(d, tuple) else d}`" if d is not None else "none"
+            if name == "type":
+                default = "*required*"
+            doc = (f.description or "").replace("\n", " ").replace("|", "\\|")
+            doc = " ".join(doc.split())
+            out.append(f"| `{name}` | {_type_name(f.annotation)} | {default} | {doc} |")
+        out.append("")
+
+    for key, model in [
+        ("scene", SceneInfo),
+        ("simulation", SimulationSection),
+        ("plate", PlateSection),
+        ("particles", ParticlesSection),
+        ("particles.shapes", ShapeSpec),
+        ("strew", StrewSection),
+        ("contact", ContactSection),
+        ("physics", PhysicsSection),
+        ("magnetics", MagneticsSection),
+        ("output", OutputSection),
+    ]:
+        table(f"[{key}]" if key != "particles.shapes" else "[[particles.shapes]]", model, key)
+    for cls in (CuboidSource, CylinderSource, LoopSource, SolenoidSource, WireSource, DipoleSource, UniformSource):
+        t = cls.model_fields["type"].annotation.__args__[0]
+        table(f'[[sources]] type = "{t}"', cls, "sources" if t == "cuboid" else "")
+        out.insert(len(out) - len(cls.model_fields) - 3, (cls.__doc__ or "").strip() + "\n")
+    for cls in (CapsuleCollider, CylinderCollider, BoxCollider):
+        t = cls.model_fields["type"].annotation.__args__[0]
+        table(f'[[colliders]] type = "{t}"', cls, "colliders" if t == "capsule" else "")
+    return "\n".join(out)
+
+
+if __name__ == "__main__":
+    print(scene_reference())
