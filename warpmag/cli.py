@@ -68,6 +68,12 @@ def create_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", help="output .png (or folder for --all, or .gif/.mp4)")
     d.add_argument("--device", help="cpu, cuda or cuda:K")
 
+    fg = sub.add_parser("figure", help="rendered filings beside the field lines of the same source, and the settling curve")
+    fg.add_argument("trajectory", help="trajectory .h5 file written by 'warpmag run'")
+    fg.add_argument("--out", help="output .png (default: next to the trajectory)")
+    fg.add_argument("--frame", type=int, default=-1)
+    fg.add_argument("--device", help="cpu, cuda or cuda:K")
+
     e = sub.add_parser("export", help="export an H5MD trajectory to USD for Blender, Houdini, Omniverse and usdview")
     e.add_argument("trajectory", help="trajectory .h5 file written by 'warpmag run'")
     e.add_argument("--usd", required=True, help="output .usd, .usdc (binary) or .usda (text)")
@@ -241,6 +247,27 @@ def cmd_render(args) -> int:
     return 0
 
 
+def cmd_figure(args) -> int:
+    from .simulation import DeviceError, resolve_device
+
+    traj = Path(args.trajectory)
+    if not traj.is_file():
+        return _error(f"trajectory '{traj}': no such file")
+    try:
+        device = resolve_device(args.device)
+    except DeviceError as exc:
+        return _error(str(exc))
+    from .figures import comparison_figure
+
+    out = Path(args.out) if args.out else traj.with_name(traj.stem + "_figure.png")
+    try:
+        comparison_figure(traj, out, frame=args.frame, device=device)
+    except (OSError, KeyError) as exc:
+        return _error(f"trajectory '{traj}': {exc}")
+    print(f"wrote {out}")
+    return 0
+
+
 def cmd_export(args) -> int:
     traj = Path(args.trajectory)
     if not traj.is_file():
@@ -283,7 +310,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     if os.environ.get("WARPMAG_QUIET"):
         args.quiet = True if hasattr(args, "quiet") else None
-    handler = {"scenes": cmd_scenes, "run": cmd_run, "render": cmd_render, "export": cmd_export}[args.command]
+    handler = {"scenes": cmd_scenes, "run": cmd_run, "render": cmd_render, "export": cmd_export, "figure": cmd_figure}[args.command]
     return handler(args)
 
 
