@@ -1,0 +1,298 @@
+"""Close-range magnetic interaction of elongated particles: magnetic charge pairs, softened dipoles.
+
+Conventions (see ``warpmag.kernels`` for the package-wide ones): SI units; fields are flux
+density B [T] (H = B / mu0 in free space); quaternions ``(x, y, z, w)`` body to world; semi-axes
+``(a, b, c)`` along body x, y, z; for a pair (i, j), ``r_ij = x_i - x_j`` [m] points from j to
+i, and functions return the force on i [N] and the torque on i about x_i [N·m].
+
+**Charge pair.** Particle i with moment m [A·m²] is a magnetic charge +Q [A·m] at x + d and -Q
+at x - d, with d = l u along the moment direction u = m / |m| and Q = |m| / (2 l), so 2 Q d = m
+exactly. The half-length l is fixed by matching the next (octupole) term of the multipole
+expansion of a uniformly magnetised ellipsoid magnetised along u (docs/design/close_range.md):
+
+    l² = 9/10 (u_bᵀ diag(a², b², c²) u_b - (a² + b² + c²) / 3),   u_b = body-frame u,
+
+which is 3 (a² - b²) / 5 for a prolate spheroid magnetised along its axis (then the charge pair
+is the two-point Gauss rule of the spheroid's exact focal line charge). Where the formula gives
+l² < (CHARGE_PAIR_L_FLOOR a)² (spheres, moments far off the long axis) l is clamped to that
+floor: the pair is then a point dipole to within (floor a / r)².
+
+Pair force and torque are the four Coulomb interactions ``mu0 Q_s Q_t p / (4 pi |p|³)`` between
+the charges, ``p = r_ij + s d_i - t d_j``; each is central, so F_ji = -F_ij and
+tau_i + tau_j + r_ij x F_ij = 0 hold to rounding.
+
+**Softened dipole.** The point-dipole pair energy with 1/r replaced by 1/s, s² = r² + eps²
+(a Plummer-smoothed dipole): ``U = k [m_i·m_j / s³ - 3 (m_i·r)(m_j·r) / s⁵]``, force -grad U,
+torque m_i x B_soft. eps = 0 gives the point dipole of ``warpmag.kernels.dipole`` exactly.
+
+Precision: the four charge terms cancel down to the dipole force, a fraction ~(l / r)² of each
+term, so float32 rounding of each term is amplified by (r / l)²: evaluated all in float32 the
+force is off by 1.5e-4 (relative) at r = 40 a for 10:1 needles and by 35 % already at contact
+for a sphere (l at the floor) (benchmarks/bench_close_range.py). The charge-pair sums are
+therefore formed in float64 (inputs and outputs stay float32); the charge-pair evaluation then
+costs ~61 ns per pair on one CPU thread against ~15 ns for the point dipole. The softened dipole does not cancel and stays float32,
+normalising first as ``kernels/dipole.py`` does.
+"""
+
+import warp as wp
+
+from warpmag.kernels import dipole as kdip
+
+wp.set_module_options({"enable_backward": False})
+
+MU0_OVER_4PI = wp.constant(1.0e-7)  # mu0 / (4 pi) [T·m/A]
+CHARGE_PAIR_L_FLOOR = wp.constant(1.0e-3)  # minimum half-length l as a fraction of the long semi-axis a [-]
+CHARGE_R_MIN = wp.constant(1.0e-12)  # [m] charge-charge separations below this contribute nothing
+
+MODEL_POINT_DIPOLE = wp.constant(0)
+MODEL_CHARGE_PAIR = wp.constant(1)
+MODEL_SOFTENED_DIPOLE = wp.constant(2)
+
+
+# ---------------------------------------------------------------------------------------------
+# Charge pair geometry
+# ---------------------------------------------------------------------------------------------
+
+
+@wp.func
+def charge_pair_half_length(u_body: wp.vec3, axes: wp.vec3):
+    """Half-length l [m] of the charge pair of an ellipsoid magnetised along unit ``u_body`` (body frame).
+
+    l² = 9/10 (sum_k a_k² u_k² - (a² + b² + c²)/3), clamped below at (CHARGE_PAIR_L_FLOOR a)².
+    """
+    a2 = wp.cw_mul(axes, axes)
+    l2 = 0.9 * (wp.dot(wp.cw_mul(u_body, u_body), a2) - (a2[0] + a2[1] + a2[2]) / 3.0)
+    floor = CHARGE_PAIR_L_FLOOR * axes[0]
+    return wp.sqrt(wp.max(l2, floor * floor))
+
+
+@wp.func
+def charge_pair_offset(m: wp.vec3, q: wp.quat, axes: wp.vec3):
+    """Half-separation vector d [m] (world) of a particle's charge pair: +Q at x + d, -Q at x - d.
+
+    d = l u with u = m / |m| (the body x axis when m = 0) and l from :func:`charge_pair_half_length`.
+    """
+    mag = wp.length(m)
+    u = wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
+    if mag > 0.0:
+        u = m / mag
+    return charge_pair_half_length(wp.quat_rotate_inv(q, u), axes) * u
+
+
+@wp.func
+def _coulomb_d(p: wp.vec3d):
+    """p / |p|³ [1/m²] in float64; zero for |p| < CHARGE_R_MIN."""
+    d = wp.length(p)
+    if d < wp.float64(CHARGE_R_MIN):
+        return wp.vec3d(0.0)
+    inv = wp.float64(1.0) / d
+    return p * (inv * inv * inv)
+
+
+@wp.func
+def _coulomb_grad_d(p: wp.vec3d):
+    """d(p_a / |p|³)/dp_b = (delta_ab - 3 n_a n_b) / |p|³ [1/m³] in float64."""
+    d = wp.length(p)
+    if d < wp.float64(CHARGE_R_MIN):
+        return wp.mat33d(0.0)
+    inv = wp.float64(1.0) / d
+    n = p * inv
+    return (wp.identity(n=3, dtype=wp.float64) - wp.float64(3.0) * wp.outer(n, n)) * (inv * inv * inv)
+
+
+@wp.func
+def _charge(m: wp.vec3, d: wp.vec3):
+    """Charge Q = |m| / (2 |d|) [A·m] of a pair with moment ``m`` and half-separation ``d``, float64."""
+    return wp.float64(wp.length(m)) / (wp.float64(2.0) * wp.float64(wp.length(d)))
+
+
+# ---------------------------------------------------------------------------------------------
+# Charge pair: field at a point, pair force and torque
+# ---------------------------------------------------------------------------------------------
+
+
+@wp.func
+def charge_pair_field(m: wp.vec3, d: wp.vec3, r: wp.vec3):
+    """Flux density B [T] at offset ``r`` [m] from the centre of a charge pair (moment m, offset d).
+
+    B = mu0/(4 pi) Q [(r - d)/|r - d|³ - (r + d)/|r + d|³], Q = |m| / (2 |d|).
+    """
+    rd = wp.vec3d(r)
+    dd = wp.vec3d(d)
+    c = wp.float64(MU0_OVER_4PI) * _charge(m, d)
+    return wp.vec3(c * (_coulomb_d(rd - dd) - _coulomb_d(rd + dd)))
+
+
+@wp.func
+def charge_pair_field_gradient(m: wp.vec3, d: wp.vec3, r: wp.vec3):
+    """Field gradient G[a, b] = dB_a/dx_b [T/m] at offset ``r`` from a charge pair (symmetric, traceless)."""
+    rd = wp.vec3d(r)
+    dd = wp.vec3d(d)
+    c = wp.float64(MU0_OVER_4PI) * _charge(m, d)
+    return wp.mat33(c * (_coulomb_grad_d(rd - dd) - _coulomb_grad_d(rd + dd)))
+
+
+@wp.func
+def charge_pair_interaction(r_ij: wp.vec3, m_i: wp.vec3, d_i: wp.vec3, m_j: wp.vec3, d_j: wp.vec3):
+    """Force on i [N] and torque on i about x_i [N·m] between two charge pairs, as a tuple.
+
+    F = k Q_i Q_j sum_{s,t = ±1} s t p_st / |p_st|³, p_st = r_ij + s d_i - t d_j,
+    tau_i = sum_{s,t} s d_i x (k Q_i Q_j s t p_st / |p_st|³); k = mu0 / (4 pi). Float64 inside
+    (see the module docstring for the measured float32 error).
+    """
+    r = wp.vec3d(r_ij)
+    di = wp.vec3d(d_i)
+    dj = wp.vec3d(d_j)
+    kqq = wp.float64(MU0_OVER_4PI) * _charge(m_i, d_i) * _charge(m_j, d_j)
+    c_pp = _coulomb_d(r + di - dj)  # s = +1, t = +1
+    c_pm = _coulomb_d(r + di + dj)  # s = +1, t = -1
+    c_mp = _coulomb_d(r - di - dj)  # s = -1, t = +1
+    c_mm = _coulomb_d(r - di + dj)  # s = -1, t = -1
+    force = kqq * ((c_pp + c_mm) - (c_pm + c_mp))
+    torque = kqq * wp.cross(di, (c_pp + c_mp) - (c_pm + c_mm))
+    return wp.vec3(force), wp.vec3(torque)
+
+
+@wp.func
+def charge_pair_energy(r_ij: wp.vec3, m_i: wp.vec3, d_i: wp.vec3, m_j: wp.vec3, d_j: wp.vec3):
+    """Interaction energy U [J] of two charge pairs: k Q_i Q_j sum_{s,t} s t / |p_st| (float64)."""
+    r = wp.vec3d(r_ij)
+    di = wp.vec3d(d_i)
+    dj = wp.vec3d(d_j)
+    kqq = wp.float64(MU0_OVER_4PI) * _charge(m_i, d_i) * _charge(m_j, d_j)
+    one = wp.float64(1.0)
+    e = one / wp.length(r + di - dj) + one / wp.length(r - di + dj)
+    e = e - one / wp.length(r + di + dj) - one / wp.length(r - di - dj)
+    return float(kqq * e)
+
+
+@wp.func
+def charge_pair_force_torque(
+    r_ij: wp.vec3, m_i: wp.vec3, q_i: wp.quat, axes_i: wp.vec3, m_j: wp.vec3, q_j: wp.quat, axes_j: wp.vec3
+):
+    """Charge-pair force on i [N] and torque on i [N·m] from particle shapes, orientations, moments."""
+    return charge_pair_interaction(
+        r_ij, m_i, charge_pair_offset(m_i, q_i, axes_i), m_j, charge_pair_offset(m_j, q_j, axes_j)
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Softened (Plummer) dipole
+# ---------------------------------------------------------------------------------------------
+
+
+@wp.func
+def softened_dipole_field(m: wp.vec3, r: wp.vec3, eps: float):
+    """Softened dipole flux density [T]: B = k (3 (m·r) r / s⁵ - m / s³), s² = |r|² + eps²."""
+    s = wp.sqrt(wp.dot(r, r) + eps * eps)
+    if s < CHARGE_R_MIN:
+        return wp.vec3(0.0)
+    inv = 1.0 / s
+    n = r * inv  # |n| <= 1
+    c = MU0_OVER_4PI * inv * inv * inv
+    return c * (3.0 * wp.dot(m, n) * n - m)
+
+
+@wp.func
+def softened_dipole_field_gradient(m: wp.vec3, r: wp.vec3, eps: float):
+    """G[a, b] = dB_a/dx_b [T/m] of the softened dipole: 3k/s⁵ (r mᵀ + m rᵀ + (m·r) I) - 15k (m·r) r rᵀ / s⁷.
+
+    Symmetric; its trace 15 k (m·r) eps² / s⁷ is the smeared source (not a vacuum field).
+    """
+    s = wp.sqrt(wp.dot(r, r) + eps * eps)
+    if s < CHARGE_R_MIN:
+        return wp.mat33(0.0)
+    inv = 1.0 / s
+    n = r * inv
+    mn = wp.dot(m, n)
+    c = 3.0 * MU0_OVER_4PI * inv * inv * inv * inv
+    return c * (wp.outer(n, m) + wp.outer(m, n) + wp.diag(wp.vec3(mn)) - (5.0 * mn) * wp.outer(n, n))
+
+
+@wp.func
+def softened_dipole_pair_force(m_i: wp.vec3, m_j: wp.vec3, r_ij: wp.vec3, eps: float):
+    """Force on i [N]: F = 3k/s⁵ [(m_i·m_j) r + (m_j·r) m_i + (m_i·r) m_j - 5 (m_i·r)(m_j·r) r / s²]."""
+    s = wp.sqrt(wp.dot(r_ij, r_ij) + eps * eps)
+    if s < CHARGE_R_MIN:
+        return wp.vec3(0.0)
+    inv = 1.0 / s
+    n = r_ij * inv
+    c = 3.0 * MU0_OVER_4PI * inv * inv * inv * inv
+    a = wp.dot(m_i, n)
+    b = wp.dot(m_j, n)
+    return c * (a * m_j + b * m_i + (wp.dot(m_i, m_j) - 5.0 * a * b) * n)
+
+
+@wp.func
+def softened_dipole_pair_torque(m_i: wp.vec3, m_j: wp.vec3, r_ij: wp.vec3, eps: float):
+    """Torque on i about x_i [N·m]: m_i x B_soft,j(r_ij)."""
+    return wp.cross(m_i, softened_dipole_field(m_j, r_ij, eps))
+
+
+@wp.func
+def softening_length(q_i: wp.quat, axes_i: wp.vec3, m_i: wp.vec3, q_j: wp.quat, axes_j: wp.vec3, m_j: wp.vec3, kappa: float):
+    """Pair softening eps = kappa sqrt(l_i² + l_j²) [m] from the charge-pair half-lengths (0 for spheres)."""
+    di = charge_pair_offset(m_i, q_i, axes_i)
+    dj = charge_pair_offset(m_j, q_j, axes_j)
+    return kappa * wp.sqrt(wp.dot(di, di) + wp.dot(dj, dj))
+
+
+# ---------------------------------------------------------------------------------------------
+# Kernels
+# ---------------------------------------------------------------------------------------------
+
+
+@wp.kernel
+def compute_charge_offsets(
+    # Model:
+    particle_axes: wp.array[wp.vec3],
+    # State in:
+    particle_quat: wp.array[wp.quat],
+    particle_moment: wp.array[wp.vec3],
+    # out:
+    charge_offset_out: wp.array[wp.vec3],
+):
+    """Charge-pair half-separation d [m] of every particle (charge Q = |m| / (2 |d|))."""
+    i = wp.tid()
+    charge_offset_out[i] = charge_pair_offset(particle_moment[i], particle_quat[i], particle_axes[i])
+
+
+@wp.kernel
+def eval_pair_model(
+    # Model switch:
+    model: int,
+    kappa: float,
+    # Body i:
+    pos_i: wp.array[wp.vec3],
+    quat_i: wp.array[wp.quat],
+    axes_i: wp.array[wp.vec3],
+    moment_i: wp.array[wp.vec3],
+    # Body j:
+    pos_j: wp.array[wp.vec3],
+    quat_j: wp.array[wp.quat],
+    axes_j: wp.array[wp.vec3],
+    moment_j: wp.array[wp.vec3],
+    # out:
+    force_out: wp.array[wp.vec3],
+    torque_out: wp.array[wp.vec3],
+):
+    """Force on i [N] and torque on i [N·m] for a batch of independent pairs (i_k, j_k), one model.
+
+    ``model``: MODEL_POINT_DIPOLE, MODEL_CHARGE_PAIR or MODEL_SOFTENED_DIPOLE (softening
+    eps = kappa sqrt(l_i² + l_j²)); uniform across the launch.
+    """
+    k = wp.tid()
+    r = pos_i[k] - pos_j[k]
+    m_i = moment_i[k]
+    m_j = moment_j[k]
+    if model == MODEL_CHARGE_PAIR:
+        f, t = charge_pair_force_torque(r, m_i, quat_i[k], axes_i[k], m_j, quat_j[k], axes_j[k])
+        force_out[k] = f
+        torque_out[k] = t
+    elif model == MODEL_SOFTENED_DIPOLE:
+        eps = softening_length(quat_i[k], axes_i[k], m_i, quat_j[k], axes_j[k], m_j, kappa)
+        force_out[k] = softened_dipole_pair_force(m_i, m_j, r, eps)
+        torque_out[k] = softened_dipole_pair_torque(m_i, m_j, r, eps)
+    else:
+        force_out[k] = kdip.dipole_pair_force(m_i, m_j, r)
+        torque_out[k] = kdip.dipole_pair_torque(m_i, m_j, r)
