@@ -92,7 +92,7 @@ def cmd_scenes(args) -> int:
 
     for name in scenes.scene_names():
         s = load_scene(name)
-        print(f"{name:16s} {s.particles.count:>8,d} particles  {s.scene.description}")
+        print(f"{name:20s} {s.particles.count:>8,d} particles  {s.scene.description}")
     return 0
 
 
