@@ -49,6 +49,7 @@ CELL_SOURCE_LATTICE = wp.constant(2)  # virtual dipole at cell centre + one glob
 
 FAR_ASSIGN_CONSTANT = wp.constant(0)  # each particle takes its cell's far field
 FAR_ASSIGN_TAYLOR = wp.constant(1)  # B_far(x_i) = B_cell + G_cell (x_i - x_cell)
+CELL_COORD_NONE = wp.constant(-(2**30))  # cell coordinate of the zero-moment run of particles outside the lattice
 
 
 # ---------------------------------------------------------------------------------------------
@@ -130,6 +131,27 @@ def dipole_cells_adjacent(a: wp.vec3i, b: wp.vec3i):
 # ---------------------------------------------------------------------------------------------
 
 
+@wp.func
+def dipole_softened_field_gradient(m: wp.vec3, r: wp.vec3, r_min: float):
+    """Field [T] and gradient [T/m] of dipole ``m`` at offset ``r``, softened below ``r_min`` [m].
+
+    The softened field is B_s(r) = B(f(r)) with f(r) = r_min r/|r| for |r| < r_min (the field
+    at distance r_min along the same direction) and f(r) = r beyond. Its gradient is the chain
+    rule G_s = G(f) df/dr = (r_min/|r|) G(f) (I - n n^T), n = r/|r|, so the pair force
+    G_s^T m_i is the exact gradient of the softened pair energy -m_i·B_s(r_ij): no work is
+    created in a cycle through the softened core (a plain G(f) would push radially with a
+    force that no energy accounts for). G_s is not symmetric (B_s is not a vacuum field).
+    """
+    rl = wp.length(r)
+    if rl < r_min and rl > DIPOLE_R_MIN:
+        s = r_min / rl
+        n = r / rl
+        r_s = r * s
+        g = dipole_field_gradient(m, r_s)
+        return dipole_field(m, r_s), s * (g - wp.outer(g * n, n))
+    return dipole_field(m, r), dipole_field_gradient(m, r)
+
+
 @wp.kernel
 def eval_dipole_near(
     # Neighbors:
@@ -140,6 +162,7 @@ def eval_dipole_near(
     cutoff: float,
     softening: int,
     particle_radius: wp.array[float],
+    want_grad: int,
     # State in:
     particle_pos: wp.array[wp.vec3],
     particle_moment: wp.array[wp.vec3],
@@ -148,12 +171,13 @@ def eval_dipole_near(
     field_grad_out: wp.array[wp.mat33],
     neighbor_count_out: wp.array[wp.int32],
 ):
-    """Field and gradient at each particle from the particles of its near set Omega_i.
+    """Field and (if ``want_grad``) gradient at each particle from its near set Omega_i.
 
     With ``softening`` on, a pair closer than r_min = R_i + R_j (``particle_radius``, the
     particles' equivalent-sphere radii) sees the field at distance r_min along the same
-    direction: the point-dipole 1/r^4 force between touching or overlapping filings is an
-    artefact of the point model and would otherwise diverge as centres approach.
+    direction (``dipole_softened_field_gradient``): the point-dipole 1/r^4 force between
+    touching or overlapping filings is an artefact of the point model and would otherwise
+    diverge as centres approach. ``want_grad = 0`` (magnetisation sweeps) skips the gradient.
     """
     i = wp.tid()
     x_i = particle_pos[i]
@@ -174,15 +198,17 @@ def eval_dipole_near(
         else:
             if wp.length(r) >= cutoff:
                 continue
-        if softening != 0:
-            r_min = particle_radius[i] + particle_radius[j]
-            rl = wp.length(r)
-            if rl < r_min and rl > 0.0:
-                r = r * (r_min / rl)
         m_j = particle_moment[j]
-        b += wp.vec3d(dipole_field(m_j, r))
-        g += wp.mat33d(dipole_field_gradient(m_j, r))
         count += 1
+        if softening != 0:
+            bf, gf = dipole_softened_field_gradient(m_j, r, particle_radius[i] + particle_radius[j])
+            b += wp.vec3d(bf)
+            if want_grad != 0:
+                g += wp.mat33d(gf)
+        else:
+            b += wp.vec3d(dipole_field(m_j, r))
+            if want_grad != 0:
+                g += wp.mat33d(dipole_field_gradient(m_j, r))
     field_out[i] = wp.vec3(b)
     field_grad_out[i] = wp.mat33(g)
     neighbor_count_out[i] = count
@@ -250,20 +276,23 @@ def compute_particle_cells(
     # State in:
     particle_pos: wp.array[wp.vec3],
     inv_h: float,
+    track_bounds: int,
     # out:
     particle_cell_out: wp.array[wp.vec3i],
     cell_bounds_out: wp.array[wp.int32],
 ):
-    """Integer cell per particle, and the cell bounding box (min xyz, max xyz) by integer atomics.
+    """Integer cell per particle, and (``track_bounds``) the cell bounding box (min xyz, max xyz).
 
-    Integer min/max atomics are order-independent, so the bounds are deterministic.
+    The bounds use integer atomic min/max, which are order-independent (deterministic); with a
+    fixed domain they are not needed and ``track_bounds = 0`` skips the atomics.
     """
     i = wp.tid()
     c = dipole_cell_coord(particle_pos[i], inv_h)
     particle_cell_out[i] = c
-    for a in range(3):
-        wp.atomic_min(cell_bounds_out, a, c[a])
-        wp.atomic_max(cell_bounds_out, 3 + a, c[a])
+    if track_bounds != 0:
+        for a in range(3):
+            wp.atomic_min(cell_bounds_out, a, c[a])
+            wp.atomic_max(cell_bounds_out, 3 + a, c[a])
 
 
 @wp.kernel
@@ -275,10 +304,18 @@ def compute_cell_keys(
     key_out: wp.array[wp.int32],
     index_out: wp.array[wp.int32],
 ):
-    """Dense linear cell index ix + nx (iy + ny iz) per particle (sort key) and the particle index."""
+    """Dense linear cell index ix + nx (iy + ny iz) per particle (sort key) and the particle index.
+
+    A particle outside the lattice gets the key nx ny nz (one past the last cell), so it sorts
+    after every cell and ``compute_cell_dipoles`` leaves it out of the virtual dipoles.
+    """
     i = wp.tid()
     c = particle_cell[i] - cell_origin
-    key_out[i] = c[0] + cell_dims[0] * (c[1] + cell_dims[1] * c[2])
+    inside = c[0] >= 0 and c[1] >= 0 and c[2] >= 0 and c[0] < cell_dims[0] and c[1] < cell_dims[1] and c[2] < cell_dims[2]
+    if inside:
+        key_out[i] = c[0] + cell_dims[0] * (c[1] + cell_dims[1] * c[2])
+    else:
+        key_out[i] = cell_dims[0] * cell_dims[1] * cell_dims[2]
     index_out[i] = i
 
 
@@ -312,12 +349,22 @@ def compute_cell_dipoles(
     be negative when moments oppose, so x_c is clamped to the cell; it falls back to the centroid
     when |M| < 1e-6 sum_j |m_j| (cancelling moments: the dipole term is then negligible anyway).
     For ``CELL_SOURCE_LATTICE`` x_c is the cell centre here; ``compute_lattice_cell_pos`` then
-    adds the global offset. ``cell_offset_out`` is the centroid minus the cell centre.
+    adds the global offset. ``cell_offset_out`` is the centroid minus the cell centre. The run of
+    particles outside the lattice (key nx ny nz) gets a zero moment and cell index -1.
     """
     t = wp.tid()
     if t >= run_count[0]:
         return
     key = run_key[t]
+    if key >= cell_dims[0] * cell_dims[1] * cell_dims[2]:
+        # the run of particles outside the lattice: no virtual dipole, no far field for them
+        for k in range(run_start[t], run_start[t] + run_length[t]):
+            particle_cell_index_out[sorted_index[k]] = -1
+        cell_coord_out[t] = wp.vec3i(CELL_COORD_NONE, CELL_COORD_NONE, CELL_COORD_NONE)
+        cell_pos_out[t] = wp.vec3(0.0)
+        cell_offset_out[t] = wp.vec3(0.0)
+        cell_moment_out[t] = wp.vec3(0.0)
+        return
     ix = key % cell_dims[0]
     iy = (key / cell_dims[0]) % cell_dims[1]
     iz = key / (cell_dims[0] * cell_dims[1])
@@ -361,9 +408,11 @@ def compute_cell_dipoles(
 
 @wp.kernel
 def compute_lattice_offset(
+    run_key: wp.array[wp.int32],
     run_length: wp.array[wp.int32],
     cell_offset: wp.array[wp.vec3],
     run_count: wp.array[wp.int32],
+    key_end: int,
     # out:
     lattice_offset_out: wp.array[wp.vec3],
 ):
@@ -375,6 +424,8 @@ def compute_lattice_offset(
     s = wp.vec3d(0.0)
     w = wp.float64(0.0)
     for t in range(run_count[0]):
+        if run_key[t] >= key_end:
+            continue  # particles outside the lattice
         n_t = wp.float64(run_length[t])
         s += n_t * wp.vec3d(cell_offset[t])
         w += n_t
@@ -411,6 +462,7 @@ def eval_far_cells_direct(
     cell_pos: wp.array[wp.vec3],
     cell_moment: wp.array[wp.vec3],
     run_count: wp.array[wp.int32],
+    want_grad: int,
     # out:
     cell_field_out: wp.array[wp.vec3],
     cell_field_grad_out: wp.array[wp.mat33],
@@ -435,7 +487,8 @@ def eval_far_cells_direct(
         r = x_t - cell_pos[s]
         m_s = cell_moment[s]
         b += wp.vec3d(dipole_field(m_s, r))
-        g += wp.mat33d(dipole_field_gradient(m_s, r))
+        if want_grad != 0:
+            g += wp.mat33d(dipole_field_gradient(m_s, r))
     cell_field_out[t] = wp.vec3(b)
     cell_field_grad_out[t] = wp.mat33(g)
 
@@ -458,6 +511,8 @@ def add_far_field(
 ):
     """Total field = near + far, with the far field taken from the particle's own cell.
 
+    A particle outside the far-field lattice (cell index -1) keeps its near field only.
+
     Taylor assignment, B_far(x_i) = B_c + G_c (x_i - x_c) about the cell's point x_c, is first
     order inside the cell; it
     stays consistent with the near/far split because every particle of a cell excludes the same
@@ -465,6 +520,11 @@ def add_far_field(
     """
     i = wp.tid()
     t = particle_cell_index[i]
+    if t < 0:
+        # outside the far-field lattice: near field only
+        field_out[i] = near_field[i]
+        field_grad_out[i] = near_field_grad[i]
+        return
     b_far = cell_field[t]
     g_far = cell_field_grad[t]
     if far_assign == FAR_ASSIGN_TAYLOR:

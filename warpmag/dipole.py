@@ -50,6 +50,11 @@ class DipoleInteractions:
                      + \\mathbf B_{grid}(\\mathbf x_i), \\qquad
         \\mathbf F_i = G_i^T \\mathbf m_i, \\qquad \\boldsymbol\\tau_i = \\mathbf m_i \\times \\mathbf B_i
 
+    Two ways to call it: ``compute(positions, moments)`` (bin, build, evaluate), or, when the
+    positions stay fixed for several evaluations (the magnetisation sweeps of one step),
+    ``bind(positions)`` once and then ``evaluate(moments)`` as often as needed: the hash grid and
+    the cell sort are built once.
+
     Args:
         cell_size: Cell edge h [m] of the hash grid and of the far-field cells. Omega_i is the
             3x3x3 block of cells around particle i's cell, c = floor(x / h).
@@ -66,6 +71,12 @@ class DipoleInteractions:
         grid_dim_max: Upper bound on the hash grid's cells per axis (cells beyond alias,
             which only adds candidates that the near rule then rejects).
         profile: Synchronise after every stage and record wall times [s] in ``stage_times``.
+        domain: ``None``, or a fixed box ``(lo, hi)`` [m] (two 3-vectors) that fixes the cell
+            lattice once: no per-call bounding box and no host read-back, so the near field and
+            ``"cells"`` run inside a CUDA graph. A particle outside the box still gets its exact
+            near field (the hash grid aliases, the integer cell rule filters); it is left out of
+            the virtual dipoles and receives no far field. With ``None`` the lattice is the
+            particles' bounding box, read back to the host (6 ints) on every ``bind``.
     """
 
     def __init__(
@@ -78,6 +89,7 @@ class DipoleInteractions:
         device=None,
         grid_dim_max: int = 128,
         profile: bool = False,
+        domain=None,
     ):
         if far_field not in FAR_FIELD_MODES:
             raise ValueError(f"far_field must be one of {FAR_FIELD_MODES}, got {far_field!r}")
@@ -96,6 +108,10 @@ class DipoleInteractions:
         self.grid_dim_max = int(grid_dim_max)
         self.profile = profile
         self.softening_radius = None
+        self.charge_offsets = None
+        """Optional per-particle charge-pair half-separations d [m] (wp.array of vec3): the near
+        field then comes from charge pairs +-|m|/(2|d|) at x +- d (``kernels.near_charges``)
+        instead of point dipoles; the far field is unchanged. ``None``: point dipoles."""
         """Optional per-particle radii [m] (wp.array of float): pairs closer than R_i + R_j see
         the field at R_i + R_j (see ``kernels.dipole.eval_dipole_near``). ``None``: exact point dipoles."""
         # inv_h exactly as wp.HashGrid computes it (1.0f / float(h)), so cell coordinates agree
@@ -104,14 +120,41 @@ class DipoleInteractions:
         self._grid_dims = None
         self._capacity = -1
         self._fft_cache: dict = {}
+        self._positions = None
+        self._origin = None
+        self._dims = None
+        self.domain = None
+        if domain is not None:
+            lo, hi = (np.asarray(v, dtype=np.float64).reshape(3) for v in domain)
+            if np.any(hi <= lo):
+                raise ValueError(f"domain: hi must exceed lo on every axis, got {lo} .. {hi}")
+            self.domain = (lo, hi)
+            inv = np.float32(self._inv_h)
+            self._origin = np.floor(lo.astype(np.float32) * inv).astype(np.int64)
+            self._dims = np.floor(hi.astype(np.float32) * inv).astype(np.int64) - self._origin + 1
+            self._check_lattice(self._dims)
         self.stage_times: dict[str, float] = {}
         self.neighbor_count: wp.array | None = None
         """Near-set size |Omega_i| of the last call, shape (particle_count,), dtype int32."""
         self.cell_count: int | None = None
         """Occupied cells M of the last far-field call (read back only for ``"fft"`` or on demand)."""
 
+    @property
+    def capturable(self) -> bool:
+        """True when ``bind``/``evaluate`` do no host synchronisation (fixed domain, no FFT)."""
+        return self.domain is not None and self.far_field != "fft"
+
+    @staticmethod
+    def _check_lattice(dims):
+        if int(np.prod(dims)) >= 2**31 - 1:
+            raise ValueError(f"far-field cell lattice {tuple(int(v) for v in dims)} exceeds int32 keys; increase cell_size")
+
     # ------------------------------------------------------------------ buffers and timing
-    def _reserve(self, n: int):
+    def reserve(self, n: int):
+        """Allocate every buffer for ``n`` particles (and, with a fixed domain, the hash grid).
+
+        Called by the first ``bind``; call it beforehand to keep allocations out of a graph capture.
+        """
         if n == self._capacity:
             return
         d = self.device
@@ -125,6 +168,7 @@ class DipoleInteractions:
         self._torque = wp.zeros(n, dtype=wp.vec3, device=d)
         self._particle_cell = wp.zeros(n, dtype=wp.vec3i, device=d)
         self._bounds = wp.zeros(6, dtype=wp.int32, device=d)
+        self._zero_radius = wp.zeros(max(n, 1), dtype=float, device=d)
         if self.far_field != "none":
             self._keys = wp.zeros(2 * n, dtype=wp.int32, device=d)  # radix sort needs 2n
             self._index = wp.zeros(2 * n, dtype=wp.int32, device=d)
@@ -140,6 +184,9 @@ class DipoleInteractions:
             self._cell_moment = wp.zeros(n, dtype=wp.vec3, device=d)
             self._cell_field = wp.zeros(n, dtype=wp.vec3, device=d)
             self._cell_grad = wp.zeros(n, dtype=wp.mat33, device=d)
+        if self.domain is not None and n > 0:
+            # build once on placeholder points so the grid's buffers exist before any capture
+            self._build_grid(wp.zeros(n, dtype=wp.vec3, device=d), self._dims)
 
     def _mark(self, name: str, t0: float) -> float:
         if not self.profile:
@@ -150,20 +197,24 @@ class DipoleInteractions:
         return t1
 
     # ------------------------------------------------------------------ stages
-    def _bin_particles(self, positions: wp.array) -> tuple[np.ndarray, np.ndarray]:
-        """Integer cells of all particles and their bounding box (one 6-int host read-back)."""
+    def _bin_particles(self, positions: wp.array):
+        """Integer cells of all particles; without a fixed domain also their bounding box (host read)."""
         n = positions.shape[0]
-        big = np.iinfo(np.int32).max
-        self._bounds.assign(np.array([big, big, big, -big, -big, -big], dtype=np.int32))
+        track = int(self.domain is None)
+        if track:
+            big = np.iinfo(np.int32).max
+            self._bounds.assign(np.array([big, big, big, -big, -big, -big], dtype=np.int32))
         wp.launch(
             kd.compute_particle_cells,
             dim=n,
-            inputs=[positions, self._inv_h],
+            inputs=[positions, self._inv_h, track],
             outputs=[self._particle_cell, self._bounds],
             device=self.device,
         )
-        b = self._bounds.numpy()
-        return b[:3].astype(np.int64), (b[3:] - b[:3] + 1).astype(np.int64)
+        if track:
+            b = self._bounds.numpy()
+            self._origin = b[:3].astype(np.int64)
+            self._dims = (b[3:] - b[:3] + 1).astype(np.int64)
 
     def _build_grid(self, positions: wp.array, dims: np.ndarray):
         # >= 4 cells per axis: a padded query spans up to 4 cells, which must not alias
@@ -173,7 +224,19 @@ class DipoleInteractions:
             self._grid_dims = gd
         self._grid.build(positions, self.cell_size)
 
-    def _near(self, positions: wp.array, moments: wp.array):
+    def _near(self, moments: wp.array, want_grad: bool):
+        positions = self._positions
+        if self.charge_offsets is not None:
+            from warpmag.kernels import near_charges as knc
+
+            wp.launch(
+                knc.eval_charge_near,
+                dim=positions.shape[0],
+                inputs=[self._grid.id, self.cell_size * (1.0 + _QUERY_PAD), self._inv_h, int(want_grad), positions, moments, self.charge_offsets],
+                outputs=[self._near_field, self._near_grad, self.neighbor_count],
+                device=self.device,
+            )
+            return
         rule = 0 if self.cutoff is None else 1
         wp.launch(
             kd.eval_dipole_near,
@@ -185,7 +248,8 @@ class DipoleInteractions:
                 rule,
                 float(self.cutoff or 0.0),
                 int(self.softening_radius is not None),
-                self.softening_radius if self.softening_radius is not None else self._no_radius(positions.shape[0]),
+                self.softening_radius if self.softening_radius is not None else self._zero_radius,
+                int(want_grad),
                 positions,
                 moments,
             ],
@@ -193,17 +257,12 @@ class DipoleInteractions:
             device=self.device,
         )
 
-    def _no_radius(self, n: int) -> wp.array:
-        if getattr(self, "_zero_radius", None) is None or self._zero_radius.shape[0] < max(n, 1):
-            self._zero_radius = wp.zeros(max(n, 1), dtype=float, device=self.device)
-        return self._zero_radius
-
-    def _cells(self, positions, moments, origin, dims):
-        n = positions.shape[0]
-        if int(np.prod(dims)) >= 2**31:
-            raise ValueError(f"far-field cell lattice {tuple(dims)} exceeds int32 keys; increase cell_size")
-        o = wp.vec3i(*[int(v) for v in origin])
-        nd = wp.vec3i(*[int(v) for v in dims])
+    def _sort_cells(self):
+        """Sort particles by dense cell key and find the runs (positions only, once per bind)."""
+        n = self._positions.shape[0]
+        self._check_lattice(self._dims)
+        o = wp.vec3i(*[int(v) for v in self._origin])
+        nd = wp.vec3i(*[int(v) for v in self._dims])
         wp.launch(
             kd.compute_cell_keys,
             dim=n,
@@ -216,6 +275,12 @@ class DipoleInteractions:
             self._keys, self._run_key, self._run_length, run_count=self._run_count, value_count=n
         )
         wp.utils.array_scan(self._run_length, self._run_start, inclusive=False)
+
+    def _cell_dipoles(self, moments):
+        positions = self._positions
+        n = positions.shape[0]
+        o = wp.vec3i(*[int(v) for v in self._origin])
+        nd = wp.vec3i(*[int(v) for v in self._dims])
         wp.launch(
             kd.compute_cell_dipoles,
             dim=n,
@@ -245,7 +310,7 @@ class DipoleInteractions:
             wp.launch(
                 kd.compute_lattice_offset,
                 dim=1,
-                inputs=[self._run_length, self._cell_offset, self._run_count],
+                inputs=[self._run_key, self._run_length, self._cell_offset, self._run_count, int(np.prod(self._dims))],
                 outputs=[self._lattice_offset],
                 device=self.device,
             )
@@ -257,63 +322,83 @@ class DipoleInteractions:
                 device=self.device,
             )
 
-    def _far_direct(self, n: int):
+    def _far_direct(self, n: int, want_grad: bool):
         wp.launch(
             kd.eval_far_cells_direct,
             dim=n,
-            inputs=[self._cell_coord, self._cell_pos, self._cell_moment, self._run_count],
+            inputs=[self._cell_coord, self._cell_pos, self._cell_moment, self._run_count, int(want_grad)],
             outputs=[self._cell_field, self._cell_grad],
             device=self.device,
         )
 
-    def _far_fft(self, dims: np.ndarray):
+    def _far_fft(self):
         m_count = int(self._run_count.numpy()[0])
-        self.cell_count = m_count
         keys = self._run_key.numpy()[:m_count]
+        inside = keys < int(np.prod(self._dims))  # drop the run of particles outside the lattice
+        self.cell_count = int(inside.sum())
         moment = self._cell_moment.numpy()[:m_count].astype(np.float64)
-        field, grad = far_field_fft_lattice(keys, moment, dims, self.cell_size, cache=self._fft_cache)
-        self._cell_field.assign(np.concatenate([field, np.zeros((self._capacity - m_count, 3))]).astype(np.float32))
+        field, grad = far_field_fft_lattice(keys[inside], moment[inside], self._dims, self.cell_size, cache=self._fft_cache)
+        f = np.zeros((self._capacity, 3), dtype=np.float32)
         g = np.zeros((self._capacity, 3, 3), dtype=np.float32)
-        g[:m_count] = grad
+        f[:m_count][inside] = field
+        g[:m_count][inside] = grad
+        self._cell_field.assign(f)
         self._cell_grad.assign(g)
 
     # ------------------------------------------------------------------ public
-    def compute(self, positions: wp.array, moments: wp.array) -> tuple[wp.array, wp.array]:
-        """Field and field gradient at every particle from all the other particles.
+    def bind(self, positions: wp.array):
+        """Bin ``positions`` [m] (shape (N,), vec3), build the hash grid and sort the cells.
+
+        The array is kept by reference: later ``evaluate`` calls read it, so it must not change
+        between ``bind`` and ``evaluate``.
+        """
+        n = positions.shape[0]
+        self.reserve(n)
+        self._positions = positions
+        if n == 0:
+            return
+        t0 = time.perf_counter()
+        self._bin_particles(positions)
+        t0 = self._mark("bin", t0)
+        self._build_grid(positions, self._dims)
+        t0 = self._mark("grid_build", t0)
+        if self.far_field != "none":
+            self._sort_cells()
+            self._mark("sort", t0)
+
+    def evaluate(self, moments: wp.array, want_grad: bool = True) -> tuple[wp.array, wp.array]:
+        """Field and (``want_grad``) gradient at the bound positions from all the other particles.
 
         Args:
-            positions: Particle centres [m], shape (N,), dtype vec3.
             moments: Magnetic moments [A·m²], shape (N,), dtype vec3.
+            want_grad: ``False`` skips the gradient (the returned gradient array is then stale).
 
         Returns:
             ``(field, field_grad)``: B [T], shape (N,), vec3, and G = dB/dx [T/m], shape (N,),
             mat33. Arrays are owned by this object and overwritten by the next call.
         """
-        n = positions.shape[0]
-        self._reserve(n)
+        if self._positions is None:
+            raise RuntimeError("evaluate() needs a previous bind(positions)")
+        n = self._positions.shape[0]
         if n == 0:
             return self._field, self._grad
         t0 = time.perf_counter()
-        origin, dims = self._bin_particles(positions)
-        t0 = self._mark("bin", t0)
-        self._build_grid(positions, dims)
-        t0 = self._mark("grid_build", t0)
-        self._near(positions, moments)
+        self._near(moments, want_grad)
         t0 = self._mark("near", t0)
         if self.far_field == "none":
             return self._near_field, self._near_grad
-        self._cells(positions, moments, origin, dims)
+        self._cell_dipoles(moments)
         t0 = self._mark("cells", t0)
         if self.far_field == "cells":
-            self._far_direct(n)
+            self._far_direct(n, want_grad)
         else:
-            self._far_fft(dims)
+            self._far_fft()
         t0 = self._mark("far", t0)
         wp.launch(
             kd.add_far_field,
             dim=n,
             inputs=[
-                positions,
+                self._positions,
                 self._particle_cell_index,
                 self._near_field,
                 self._near_grad,
@@ -328,6 +413,20 @@ class DipoleInteractions:
         self._mark("assign", t0)
         return self._field, self._grad
 
+    def compute(self, positions: wp.array, moments: wp.array) -> tuple[wp.array, wp.array]:
+        """Field and field gradient at every particle from all the other particles.
+
+        Args:
+            positions: Particle centres [m], shape (N,), dtype vec3.
+            moments: Magnetic moments [A·m²], shape (N,), dtype vec3.
+
+        Returns:
+            ``(field, field_grad)``: B [T], shape (N,), vec3, and G = dB/dx [T/m], shape (N,),
+            mat33. Arrays are owned by this object and overwritten by the next call.
+        """
+        self.bind(positions)
+        return self.evaluate(moments)
+
     def cells(self) -> dict[str, np.ndarray]:
         """Host copy of the last call's occupied cells (far-field modes only), for diagnostics.
 
@@ -335,17 +434,19 @@ class DipoleInteractions:
             Dict of arrays over the M occupied cells, in dense-index order: ``coord`` (M, 3)
             int, ``pos`` (M, 3) [m] virtual dipole / expansion point, ``moment`` (M, 3) [A·m²],
             ``field`` (M, 3) [T] and ``field_grad`` (M, 3, 3) [T/m] far field at ``pos``.
+            Particles outside a fixed domain are not part of any cell.
         """
         if self.far_field == "none" or self._capacity <= 0:
             raise RuntimeError("cells() needs a far-field mode and a previous compute() call")
         count = int(self._run_count.numpy()[0])
-        self.cell_count = count
+        keep = self._run_key.numpy()[:count] < int(np.prod(self._dims))
+        self.cell_count = int(keep.sum())
         return {
-            "coord": self._cell_coord.numpy()[:count],
-            "pos": self._cell_pos.numpy()[:count],
-            "moment": self._cell_moment.numpy()[:count],
-            "field": self._cell_field.numpy()[:count],
-            "field_grad": self._cell_grad.numpy()[:count],
+            "coord": self._cell_coord.numpy()[:count][keep],
+            "pos": self._cell_pos.numpy()[:count][keep],
+            "moment": self._cell_moment.numpy()[:count][keep],
+            "field": self._cell_field.numpy()[:count][keep],
+            "field_grad": self._cell_grad.numpy()[:count][keep],
         }
 
     def forces(self, positions: wp.array, moments: wp.array) -> tuple[wp.array, wp.array]:

@@ -22,11 +22,26 @@ from .kernels import fields as kfields
 from .kernels import magnetic_forces as kmag
 from .particles import demag_factors
 
-__all__ = ["MagneticStage"]
+__all__ = ["MagneticStage", "build_magnetic_stage", "magnetic_domain", "total_moment"]
 
 
 class MagneticStage:
-    """Magnetization and magnetic forces for a :class:`~warpmag.model.Model`."""
+    """Magnetization and magnetic forces for a :class:`~warpmag.model.Model`.
+
+    Args:
+        model: The model (particles, plate, scene).
+        device_field: The scene's sources on the model's device (``Superposition.to_device``).
+        config: The scene's ``[magnetics]`` section.
+
+    Attributes:
+        capturable: True when ``eval`` launches kernels only (no host read or copy), so the
+            solver may capture it in a CUDA graph: with dipoles off, or with the near field /
+            ``"cells"`` far field on the fixed plate domain and ``update_every = 1`` (a graph
+            would freeze the update pattern of its captured steps). ``far_field = "fft"`` runs
+            its FFT on the host and is not capturable.
+        dipoles: The :class:`~warpmag.dipole.DipoleInteractions` (``None`` without dipoles).
+        domain: ``(lo, hi)`` [m] of the fixed far-field lattice (see :func:`magnetic_domain`).
+    """
 
     name = "magnetics"
 
@@ -38,34 +53,66 @@ class MagneticStage:
         self.config = config
         n = model.particle_count
         dev = model.device
-        self.demag = wp.array(demag_factors(model.semi_axes_np), dtype=wp.vec3, device=dev)
+        axes = model.semi_axes_np
+        self.demag = wp.array(demag_factors(axes), dtype=wp.vec3, device=dev)
         self.b_ext = wp.zeros(n, dtype=wp.vec3, device=dev)
         self.g_ext = wp.zeros(n, dtype=wp.mat33, device=dev)
+        r_eq = np.cbrt(np.prod(axes, axis=1)) if n else np.zeros(0)  # equivalent-sphere radius [m]
+        self.radius = wp.array(r_eq, dtype=float, device=dev)
+        self._rate_sq = wp.zeros(n, dtype=float, device=dev)
         self.use_dip = bool(config.dipole) and n > 1
         self.model_kind = kmag.MODEL_SATURATED if model.scene.particles.magnetization == "saturated" else kmag.MODEL_SOFT
+        self.domain = None
         if self.use_dip:
-            cell = config.cell_size or 4.0 * float(model.semi_axes_np[:, 0].max())
-            self.dipoles = DipoleInteractions(cell_size=cell, far_field=config.far_field, device=dev)
-            if config.softening:
-                r_eq = np.cbrt(np.prod(model.semi_axes_np, axis=1))  # equivalent-sphere radius
-                self.dipoles.softening_radius = wp.array(r_eq, dtype=float, device=dev)
+            cell = config.cell_size or 4.0 * float(axes[:, 0].max())
+            self.domain = magnetic_domain(model, cell)
+            self.dipoles = DipoleInteractions(cell_size=cell, far_field=config.far_field, device=dev, domain=self.domain)
+            self.charges = config.close_range == "charges"
+            if self.charges:
+                self.offsets = wp.zeros(n, dtype=wp.vec3, device=dev)
+                self.dipoles.charge_offsets = self.offsets
+            elif config.softening:
+                self.dipoles.softening_radius = self.radius
+            self.dipoles.reserve(n)
+            self._b_dip, self._g_dip = self.dipoles._field, self.dipoles._grad
         else:
             self.dipoles = None
-            self._zero3 = wp.zeros(max(n, 1), dtype=wp.vec3, device=dev)
-            self._zero33 = wp.zeros(max(n, 1), dtype=wp.mat33, device=dev)
-        # the dipole pass reads the particles' bounding box back to the host each call
-        self.capturable = not self.use_dip
+            self.charges = False
+            self._b_dip = wp.zeros(max(n, 1), dtype=wp.vec3, device=dev)
+            self._g_dip = wp.zeros(max(n, 1), dtype=wp.mat33, device=dev)
+        self.capturable = (not self.use_dip) or (self.dipoles.capturable and config.update_every == 1)
         self._calls = 0
 
-    def _particle_fields(self, state):
-        if self.dipoles is None:
-            return self._zero3, self._zero33
-        return self.dipoles.compute(state.particle_pos, state.particle_moment)
+    def _sweep(self, model, state, b_dip):
+        p = model.scene.particles
+        wp.launch(
+            kmag.update_moments,
+            dim=model.particle_count,
+            inputs=[
+                model.particle_axes,
+                self.demag,
+                p.saturation_magnetization,
+                p.susceptibility,
+                self.model_kind,
+                self.config.relaxation,
+                state.particle_quat,
+                self.b_ext,
+                b_dip,
+                int(self.use_dip),
+            ],
+            outputs=[state.particle_moment],
+            device=model.device,
+        )
 
     def eval(self, model, state):
+        """Add the magnetic forces and torques to ``state.particle_f`` / ``particle_tau``.
+
+        Updates ``state.particle_moment`` (``sweeps`` Jacobi sweeps every ``update_every``
+        calls). Launches only: the hash grid and cell sort are built once per call, on the
+        step's positions, and reused by every sweep.
+        """
         n = model.particle_count
         dev = model.device
-        p = model.scene.particles
         cfg = self.config
         wp.launch(
             kfields.eval_field_points,
@@ -74,37 +121,118 @@ class MagneticStage:
             outputs=[self.b_ext, self.g_ext],
             device=dev,
         )
+        if self.use_dip:
+            self.dipoles.bind(state.particle_pos)
         if self._calls % cfg.update_every == 0:
-            sweeps = cfg.sweeps if self.use_dip else 1
-            for _ in range(sweeps):
-                b_dip, _ = self._particle_fields(state)
-                wp.launch(
-                    kmag.update_moments,
-                    dim=n,
-                    inputs=[
-                        model.particle_axes,
-                        self.demag,
-                        p.saturation_magnetization,
-                        p.susceptibility,
-                        self.model_kind,
-                        cfg.relaxation,
-                        state.particle_quat,
-                        self.b_ext,
-                        b_dip,
-                        int(self.use_dip),
-                    ],
-                    outputs=[state.particle_moment],
-                    device=dev,
-                )
+            for _ in range(cfg.sweeps if self.use_dip else 1):
+                if self.charges:
+                    self._update_offsets(model, state)
+                b_dip = self.dipoles.evaluate(state.particle_moment, want_grad=False)[0] if self.use_dip else self._b_dip
+                self._sweep(model, state, b_dip)
         self._calls += 1
-        b_dip, g_dip = self._particle_fields(state)
+        if self.charges:
+            self._update_offsets(model, state)
+            self._charge_wrench(model, state)
+            return
+        if self.use_dip:
+            self._b_dip, self._g_dip = self.dipoles.evaluate(state.particle_moment, want_grad=True)
         wp.launch(
             kmag.apply_field_wrench,
             dim=n,
-            inputs=[state.particle_moment, self.b_ext, self.g_ext, b_dip, g_dip, int(self.use_dip)],
+            inputs=[state.particle_moment, self.b_ext, self.g_ext, self._b_dip, self._g_dip, int(self.use_dip)],
             outputs=[state.particle_f, state.particle_tau],
             device=dev,
         )
+
+    def _update_offsets(self, model, state):
+        from .kernels import dipole_charges as kdc
+
+        wp.launch(
+            kdc.compute_charge_offsets,
+            dim=model.particle_count,
+            inputs=[model.particle_axes, state.particle_quat, state.particle_moment],
+            outputs=[self.offsets],
+            device=model.device,
+        )
+
+    def _charge_wrench(self, model, state):
+        """Near pairs by the charge model, external and far field on the centred moment."""
+        from .kernels import near_charges as knc
+
+        d = self.dipoles
+        use_far = d.far_field != "none"
+        if use_far:
+            self._b_dip, self._g_dip = d.evaluate(state.particle_moment, want_grad=True)
+        else:
+            self._b_dip, self._g_dip = d._near_field, d._near_grad
+        wp.launch(
+            knc.eval_charge_wrench,
+            dim=model.particle_count,
+            inputs=[
+                d._grid.id,
+                d.cell_size * (1.0 + 1.0e-3),
+                d._inv_h,
+                state.particle_pos,
+                state.particle_moment,
+                self.offsets,
+                self.b_ext,
+                self.g_ext,
+                self._b_dip,
+                self._g_dip,
+                d._near_field,
+                d._near_grad,
+                int(use_far),
+            ],
+            outputs=[state.particle_f, state.particle_tau],
+            device=model.device,
+        )
+
+    def stable_time_step(self, model, state) -> float:
+        """Estimate of the largest stable time step [s] of the magnetic forces of the last ``eval``.
+
+        1 / max_i w_i with w_i^2 = max(|m||B| / I_min, |m||G|_F / (M R)) per particle
+        (``kernels.magnetic_forces.compute_magnetic_rates``): half the symplectic limit w dt < 2.
+        Reads one array back to the host, so call it between steps (e.g. once per frame), not
+        inside a captured graph. ``inf`` when no particle feels a field.
+        """
+        n = model.particle_count
+        if n == 0:
+            return float("inf")
+        wp.launch(
+            kmag.compute_magnetic_rates,
+            dim=n,
+            inputs=[
+                model.particle_mass,
+                model.particle_inertia,
+                self.radius,
+                state.particle_moment,
+                self.b_ext,
+                self.g_ext,
+                self._b_dip,
+                self._g_dip,
+                int(self.use_dip),
+            ],
+            outputs=[self._rate_sq],
+            device=model.device,
+        )
+        w2 = float(np.max(self._rate_sq.numpy()))
+        return 1.0 / np.sqrt(w2) if w2 > 0.0 else float("inf")
+
+
+def magnetic_domain(model, cell_size: float) -> tuple[np.ndarray, np.ndarray]:
+    """Fixed box [m] of the far-field lattice: the plate's extent, and a height bound above it.
+
+    x, y: the plate, [-size/2, size/2]; z: one cell below the plate's top surface up to the top
+    of the strewing range plus two largest semi-axes and one cell (filings settle on the plate;
+    a pile higher than that, or a particle off the plate, keeps its exact near field and is left
+    out of the far field). Returns ``(lo, hi)``.
+    """
+    scene = model.scene
+    a_max = float(model.semi_axes_np[:, 0].max()) if model.particle_count else 0.0
+    hx, hy = (0.5 * float(s) for s in scene.plate.size)
+    z0 = float(scene.plate.z)
+    top = z0 + float(scene.strew.height[1]) + 2.0 * a_max + cell_size
+    return np.array([-hx, -hy, z0 - cell_size]), np.array([hx, hy, top])
 
 
 def build_magnetic_stage(model) -> MagneticStage | None:

@@ -261,6 +261,19 @@ class PlateSection(_Strict):
     """Plate thickness [m] (drawn; the contact is with the top surface)."""
 
 
+class TappingSection(_Strict):
+    """Gentle tapping: the plate vibrates vertically, z = z0 + A sin(2 pi f (t - start)), during [start, stop]."""
+
+    amplitude: NonNegFloat = 0.0
+    """Vibration amplitude A [m]; 0 switches tapping off (and costs nothing)."""
+    frequency: PositiveFloat = 50.0
+    """Vibration frequency f [Hz]."""
+    start: NonNegFloat = 0.0
+    """Time the vibration starts [s]."""
+    stop: NonNegFloat = 0.0
+    """Time it stops [s]; 0 means never (until the end of the run)."""
+
+
 class ShapeSpec(_Strict):
     """One particle species: each semi-axis a fixed length or a [min, max] range (uniform)."""
 
@@ -369,8 +382,11 @@ class MagneticsSection(_Strict):
     per-cell virtual dipoles summed directly ("cells"), or the same by FFT convolution."""
     cell_size: NonNegFloat = 0.0
     """Cell edge of the near-field grid [m]; 0 picks 4 x the largest semi-axis."""
+    close_range: Literal["charges", "point"] = "charges"
+    """Near-field model: each filing as a pair of magnetic charges along its moment (finite, and
+    close to the true force between touching magnetized ellipsoids), or the paper's point dipole."""
     softening: bool = True
-    """Bound the point-dipole field between close pairs: a pair closer than the sum of their
+    """Point model only: bound the point-dipole field between close pairs: a pair closer than the sum of their
     equivalent-sphere radii (abc)^(1/3) feels the field at that distance."""
     sweeps: Annotated[int, Field(gt=0)] = 2
     """Jacobi sweeps of magnetization and near field per update (mutual induction)."""
@@ -399,6 +415,7 @@ class Scene(_Strict):
     strew: StrewSection = StrewSection()
     contact: ContactSection = ContactSection()
     physics: PhysicsSection = PhysicsSection()
+    tapping: TappingSection = TappingSection()
     magnetics: MagneticsSection = MagneticsSection()
     output: OutputSection = OutputSection()
     sources: list[Source] = Field(default_factory=list)
@@ -606,6 +623,7 @@ _SECTION_DOCS = {
     "strew": "Where the filings are strewn at the start (uniform in the box, random orientations, no overlaps).",
     "contact": "The contact law of every contact (particle-particle, plate, colliders).",
     "physics": "Switches: a physics a scene turns off is not built and costs nothing.",
+    "tapping": "Vertical vibration of the plate, how the real experiment helps filings overcome friction.",
     "magnetics": "Particle-particle magnetic interactions and the magnetization update.",
     "output": "Frames, checkpoints and observables.",
     "sources": "Field sources (an array of tables `[[sources]]`), selected by `type`.",
@@ -678,6 +696,7 @@ def scene_reference() -> str:
         ("strew", StrewSection),
         ("contact", ContactSection),
         ("physics", PhysicsSection),
+        ("tapping", TappingSection),
         ("magnetics", MagneticsSection),
         ("output", OutputSection),
     ]:

@@ -1,0 +1,187 @@
+"""Magnetics stage: per-part times of one step (external field, sweeps, dipole fields, forces).
+
+Command: python benchmarks/bench_magnetics.py --device cpu --n 2000 5000 10000 [--json out.json]
+
+For each N the particles (soft iron needles 0.5 x 0.1 x 0.1 mm, random in-plane directions) sit
+in a plate-like layer (``warpmag.dipole.sample_plate_layer``, pitch ``--spacing``) over a
+cuboid magnet, built through ``warpmag.Simulation.from_arrays``. The stage runs one untimed
+step (JIT, allocation), then ``--repeat`` timed evaluations of its parts, each bracketed by
+``wp.synchronize_device``:
+
+* ``ext``: applied field and gradient at the particles (all sources, one kernel);
+* ``bind``: binning, hash grid build and cell sort (once per step, shared by all sweeps);
+* ``sweeps``: ``sweeps`` x (dipole field without gradient + moment update);
+* ``final``: dipole field and gradient with the final moments (near + far);
+* ``forces``: F = G^T m, tau = m x B.
+
+Errors: relative RMS of the stage's dipole field B and force F (dipole part) against the
+float64 numpy O(N^2) sum at the same moments, over at most ``--sample`` particles (softening off,
+so both are point-dipole sums).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import time
+
+import numpy as np
+import warp as wp
+
+import warpmag
+from warpmag.dipole import dipole_fields_direct, sample_plate_layer
+from warpmag.kernels import magnetic_forces as kmag
+from warpmag.scene import parse_scene
+
+SCENE = """
+[simulation]
+dt = 5e-6
+[plate]
+size = [{size}, {size}]
+[particles]
+count = 0
+magnetization = "soft"
+[[particles.shapes]]
+a = 0.5e-3
+b = 0.1e-3
+c = 0.1e-3
+[strew]
+height = [0.1e-3, 0.6e-3]
+[physics]
+contacts = false
+plate = false
+[magnetics]
+far_field = "{far}"
+sweeps = {sweeps}
+cell_size = {cell}
+softening = false
+[[sources]]
+type = "cuboid"
+center = [0.0, 0.0, -0.008]
+dimensions = [0.06, 0.012, 0.01]
+polarization = [0.38, 0.0, 0.0]
+"""
+
+
+def _rel_rms(a, b):
+    return float(np.sqrt(np.sum((a - b) ** 2) / np.sum(b**2)))
+
+
+def _git_commit():
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
+def _timed(device, fn, repeat):
+    wp.synchronize_device(device)
+    t0 = time.perf_counter()
+    for _ in range(repeat):
+        fn()
+    wp.synchronize_device(device)
+    return 1e3 * (time.perf_counter() - t0) / repeat
+
+
+def bench_one(n, far, sweeps, spacing, cell, repeat, sample, device, rng):
+    x, _ = sample_plate_layer(n, spacing, rng)
+    size = np.ceil(np.sqrt(n)) * spacing
+    x[:, :2] -= 0.5 * size
+    x[:, 2] += 0.1e-3
+    ang = rng.uniform(0.0, 2.0 * np.pi, n)
+    quat = np.column_stack([np.zeros(n), np.zeros(n), np.sin(ang / 2), np.cos(ang / 2)])
+    axes = np.tile([0.5e-3, 0.1e-3, 0.1e-3], (n, 1))
+    scene = parse_scene(SCENE.format(size=1.02 * size, far=far, sweeps=sweeps, cell=cell * spacing), path="<bench>")
+    sim = warpmag.Simulation.from_arrays(scene, x, quat, axes, device=device)
+    stage = next(s for s in sim.solver.stages if s.name == "magnetics")
+    model, st = sim.model, sim.wp_state
+    sim.step(2)  # JIT, allocation, moments near their converged state
+    dip = stage.dipoles
+
+    def ext():
+        wp.launch(
+            kmag_fields.eval_field_points,
+            dim=n,
+            inputs=[stage.field.source_kind, stage.field.source_data, stage.field.source_count, st.particle_pos],
+            outputs=[stage.b_ext, stage.g_ext],
+            device=model.device,
+        )
+
+    def sweep_all():
+        for _ in range(sweeps):
+            b = dip.evaluate(st.particle_moment, want_grad=False)[0]
+            stage._sweep(model, st, b)
+
+    def final():
+        stage._b_dip, stage._g_dip = dip.evaluate(st.particle_moment, want_grad=True)
+
+    def forces():
+        wp.launch(
+            kmag.apply_field_wrench,
+            dim=n,
+            inputs=[st.particle_moment, stage.b_ext, stage.g_ext, stage._b_dip, stage._g_dip, 1],
+            outputs=[st.particle_f, st.particle_tau],
+            device=model.device,
+        )
+
+    row = dict(n=n, far_field=far, sweeps=sweeps, capturable=stage.capturable)
+    row["ext_ms"] = _timed(device, ext, repeat)
+    row["bind_ms"] = _timed(device, lambda: dip.bind(st.particle_pos), repeat)
+    row["sweeps_ms"] = _timed(device, sweep_all, repeat)
+    row["final_ms"] = _timed(device, final, repeat)
+    row["forces_ms"] = _timed(device, forces, repeat)
+    row["stage_ms"] = _timed(device, lambda: stage.eval(model, st), repeat)
+    row["neighbors_mean"] = float(dip.neighbor_count.numpy().mean())
+    # errors of the final dipole field / force against the float64 direct sum at the same moments
+    final()
+    pos = st.particle_pos.numpy().astype(np.float64)
+    m = st.particle_moment.numpy().astype(np.float64)
+    targets = np.sort(rng.choice(n, size=min(n, sample), replace=False))
+    b_ref, g_ref = dipole_fields_direct(pos, m, targets=targets)
+    b = stage._b_dip.numpy()[targets].astype(np.float64)
+    g = stage._g_dip.numpy()[targets].astype(np.float64)
+    f = np.einsum("tba,tb->ta", g, m[targets])
+    f_ref = np.einsum("tba,tb->ta", g_ref, m[targets])
+    row["err_B"] = _rel_rms(b, b_ref)
+    row["err_F"] = _rel_rms(f, f_ref)
+    return row
+
+
+from warpmag.kernels import fields as kmag_fields  # noqa: E402
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--n", type=int, nargs="+", default=[2000, 5000, 10000])
+    p.add_argument("--far", nargs="+", default=["none", "cells", "fft"])
+    p.add_argument("--sweeps", type=int, default=2)
+    p.add_argument("--spacing", type=float, default=1.2e-3, help="lattice pitch of the layer [m]")
+    p.add_argument("--cell", type=float, default=2.0, help="cell size in units of the pitch")
+    p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--sample", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=42)
+    p.add_argument("--json", default=None)
+    args = p.parse_args(argv)
+    wp.config.quiet = True
+    wp.init()
+    rng = np.random.default_rng(args.seed)
+    rows = [bench_one(n, far, args.sweeps, args.spacing, args.cell, args.repeat, args.sample, args.device, rng) for n in args.n for far in args.far]
+    print(f"device {wp.get_device(args.device).name}, pitch {args.spacing} m, cell {args.cell} pitches, sweeps {args.sweeps}")
+    keys = ("ext_ms", "bind_ms", "sweeps_ms", "final_ms", "forces_ms", "stage_ms")
+    print(f"{'N':>6} {'far':>6} {'graph':>5} " + " ".join(f"{k[:-3]:>8}" for k in keys) + f" {'|Omega|':>7} {'err B':>8} {'err F':>8}")
+    for r in rows:
+        print(
+            f"{r['n']:>6} {r['far_field']:>6} {str(r['capturable'])[0]:>5} "
+            + " ".join(f"{r[k]:8.2f}" for k in keys)
+            + f" {r['neighbors_mean']:7.1f} {r['err_B']:8.4f} {r['err_F']:8.4f}"
+        )
+    if args.json:
+        meta = dict(commit=_git_commit(), warp=wp.config.version, device=wp.get_device(args.device).name, precision="float32 pairs, float64 sums")
+        with open(args.json, "w") as fh:
+            json.dump(dict(meta=meta, rows=rows), fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()
