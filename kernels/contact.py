@@ -1,28 +1,92 @@
 """Particle-particle contact forces: hash-grid broad phase, exact narrow phase, shared contact law.
 
-Each thread i gathers the contacts of particle i with every neighbour j found in the hash grid
-(no atomics: a run repeats bit for bit). The pair (i, j) is evaluated by
-``warpmag.kernels.ellipsoid.ellipsoid_contact`` (capsule prefilter, Wang-Wang-Kim separation test,
-then the chosen overlap measure), whose normal ``n`` points from i to j; i is pushed along -n.
-The contact point is the midpoint of the two contact points; the law is
-``warpmag.kernels.contact_law`` with R* = R_i R_j / (R_i + R_j) from the Gaussian curvature radii
-at the two contact points and m* = m_i m_j / (m_i + m_j).
+Each thread gathers the contacts of one particle i with every neighbour j found in the hash grid
+(no atomics: a run repeats bit for bit). Threads run in the grid's cell order
+(``hash_grid_point_id``), so that on a GPU neighbouring threads read neighbouring particles.
+
+**Canonical pair order.** The i-thread and the j-thread both evaluate the pair, but always as
+(A, B) = (min(i, j), max(i, j)) with the same inputs, so both get bit-identical results and apply them with opposite signs:
+F_ij = -F_ji exactly, and tau_i + tau_j + (x_i - x_j) x F_ij = 0 to float32 rounding of the
+cross products. Evaluating (i, j) in each thread's own order instead leaves the narrow phase's
+iteration tolerance in the balance (measured in benchmarks/bench_contacts.py).
+
+The pair is evaluated by ``warpmag.kernels.ellipsoid.ellipsoid_contact`` (bounding spheres, then
+its capsule prefilter, float64 separation test and the chosen overlap measure), whose normal
+``n`` points from A to B; A is pushed along -n. The contact point is the midpoint of the two
+contact points (for "depth" the lever arms then give exactly the torques of the potential
+U(depth): the midpoint differs from each support point only along n). The law is
+``warpmag.kernels.contact_law`` with R* = R_A R_B / (R_A + R_B) from the Gaussian curvature radii
+at the two contact points, and the effective mass of the contact point along n (translation and
+rotation of both bodies).
 """
 
 import warp as wp
 
-from .contact_law import ContactMaterial, contact_friction_force, contact_normal_force, contact_rolling_torque
-from .ellipsoid import ellipsoid_contact
+from .contact_law import ContactMaterial, contact_friction_force, contact_normal_force, contact_rolling_torque, inv_inertia_along
+from .ellipsoid import capsule_gap, ellipsoid_contact
 from .math import ellipsoid_gaussian_radius, safe_normalize
 
 wp.set_module_options({"enable_backward": False})
 
 
 @wp.func
-def inv_inertia_along(q: wp.quat, inertia: wp.vec3, axis_world: wp.vec3):
-    """a . I_w^-1 a for a world-frame vector ``a`` (I_w = R diag(I) R^T)."""
-    ab = wp.quat_rotate_inv(q, axis_world)
-    return ab[0] * ab[0] / inertia[0] + ab[1] * ab[1] / inertia[1] + ab[2] * ab[2] / inertia[2]
+def pair_contact_wrench(
+    xa: wp.vec3,
+    qa: wp.quat,
+    ha: wp.vec3,
+    va: wp.vec3,
+    wa: wp.vec3,
+    ma: float,
+    ia: wp.vec3,
+    xb: wp.vec3,
+    qb: wp.quat,
+    hb: wp.vec3,
+    vb: wp.vec3,
+    wb: wp.vec3,
+    mb: float,
+    ib: wp.vec3,
+    mat: ContactMaterial,
+    method: int,
+    lam0: float,
+    pw_iter_max: int,
+    newton_iter_max: int,
+    descent_iter_max: int,
+):
+    """Contact of ellipsoids A and B (A pushed along -n, n from A to B).
+
+    Returns:
+        (touching, f_a, tau_a, tau_b, lam, depth): the force on A [N] (B gets -f_a), the torques on
+        A and on B about their centres [N m], the Perram-Wertheim lambda, the overlap [m].
+    """
+    f_a = wp.vec3(0.0)
+    tau_a = wp.vec3(0.0)
+    tau_b = wp.vec3(0.0)
+    separated, depth, n, pa, pb, dist, lam, iters = ellipsoid_contact(
+        xa, qa, ha, xb, qb, hb, method, lam0, pw_iter_max, descent_iter_max, newton_iter_max, False
+    )
+    if separated or depth <= 0.0:
+        return False, f_a, tau_a, tau_b, lam, 0.0
+    p = 0.5 * (pa + pb)
+    arm_a = p - xa
+    arm_b = p - xb
+    v_rel = (va + wp.cross(wa, arm_a)) - (vb + wp.cross(wb, arm_b))
+    v_app = wp.dot(v_rel, n)  # > 0: A moves toward B
+    r_a = ellipsoid_gaussian_radius(ha, wp.quat_rotate_inv(qa, pa - xa))
+    r_b = ellipsoid_gaussian_radius(hb, wp.quat_rotate_inv(qb, pb - xb))
+    r_eff = r_a * r_b / (r_a + r_b)
+    inv_m_n = 1.0 / ma + 1.0 / mb + inv_inertia_along(qa, ia, wp.cross(arm_a, n)) + inv_inertia_along(qb, ib, wp.cross(arm_b, n))
+    fn = contact_normal_force(mat, depth, r_eff, inv_m_n, v_app)
+    v_t = v_rel - v_app * n
+    t_dir = safe_normalize(v_t, wp.vec3(1.0, 0.0, 0.0))
+    inv_m_t = 1.0 / ma + 1.0 / mb + inv_inertia_along(qa, ia, wp.cross(arm_a, t_dir)) + inv_inertia_along(qb, ib, wp.cross(arm_b, t_dir))
+    f_a = -fn * n + contact_friction_force(mat, fn, v_t, inv_m_t)
+    w_rel = wa - wb
+    w_dir = safe_normalize(w_rel - wp.dot(w_rel, n) * n, wp.vec3(1.0, 0.0, 0.0))
+    inv_i_r = inv_inertia_along(qa, ia, w_dir) + inv_inertia_along(qb, ib, w_dir)
+    roll = contact_rolling_torque(mat, fn, r_eff, w_rel, n, inv_i_r)
+    tau_a = wp.cross(arm_a, f_a) + roll
+    tau_b = wp.cross(arm_b, -f_a) - roll
+    return True, f_a, tau_a, tau_b, lam, depth
 
 
 @wp.kernel
@@ -48,7 +112,8 @@ def eval_contact_ellipsoid(
     particle_tau: wp.array[wp.vec3],
     contact_count: wp.array[wp.int32],
 ):
-    i = wp.tid()
+    tid = wp.tid()
+    i = wp.hash_grid_point_id(grid, tid)
     xi = particle_pos[i]
     qi = particle_quat[i]
     hi = particle_axes[i]
@@ -70,34 +135,69 @@ def eval_contact_ellipsoid(
         reach = hi[0] + hj[0]
         if wp.dot(r, r) >= reach * reach:
             continue
-        qj = particle_quat[j]
-        separated, depth, n, pa, pb, dist, lam, iters = ellipsoid_contact(
-            xi, qi, hi, xj, qj, hj, method, -1.0, pw_iter_max, descent_iter_max, newton_iter_max, False
-        )
-        if separated or depth <= 0.0:
-            continue
-        count += 1
-        p = 0.5 * (pa + pb)
-        arm_i = p - xi
-        arm_j = p - xj
-        v_rel = (vi + wp.cross(wi, arm_i)) - (particle_vel[j] + wp.cross(particle_omega[j], arm_j))
-        v_app = wp.dot(v_rel, n)  # > 0: i moves toward j
-        mj = particle_mass[j]
-        ij = particle_inertia[j]
-        r_i = ellipsoid_gaussian_radius(hi, wp.quat_rotate_inv(qi, pa - xi))
-        r_j = ellipsoid_gaussian_radius(hj, wp.quat_rotate_inv(qj, pb - xj))
-        r_eff = r_i * r_j / (r_i + r_j)
-        m_eff = mi * mj / (mi + mj)
-        fn = contact_normal_force(material, depth, r_eff, m_eff, v_app)
-        v_t = v_rel - v_app * n
-        t_dir = safe_normalize(v_t, wp.vec3(1.0, 0.0, 0.0))
-        inv_m_t = 1.0 / mi + 1.0 / mj + inv_inertia_along(qi, ii, wp.cross(arm_i, t_dir)) + inv_inertia_along(qj, ij, wp.cross(arm_j, t_dir))
-        fc = -fn * n + contact_friction_force(material, fn, v_t, inv_m_t)
-        w_rel = wi - particle_omega[j]
-        w_dir = safe_normalize(w_rel - wp.dot(w_rel, n) * n, wp.vec3(1.0, 0.0, 0.0))
-        inv_i_r = inv_inertia_along(qi, ii, w_dir) + inv_inertia_along(qj, ij, w_dir)
-        f += fc
-        t += wp.cross(arm_i, fc) + contact_rolling_torque(material, fn, r_eff, w_rel, n, inv_i_r)
+        # cold Perram-Wertheim start (a stored lambda per contact did not pay: docs/design/contacts.md)
+        lam0 = float(-1.0)
+        if i < j:
+            touching, fa, ta, tb, lam, depth = pair_contact_wrench(
+                xi, qi, hi, vi, wi, mi, ii,
+                xj, particle_quat[j], hj, particle_vel[j], particle_omega[j], particle_mass[j], particle_inertia[j],
+                material, method, lam0, pw_iter_max, newton_iter_max, descent_iter_max,
+            )  # fmt: skip
+            if touching:
+                f += fa
+                t += ta
+        else:
+            touching, fa, ta, tb, lam, depth = pair_contact_wrench(
+                xj, particle_quat[j], hj, particle_vel[j], particle_omega[j], particle_mass[j], particle_inertia[j],
+                xi, qi, hi, vi, wi, mi, ii,
+                material, method, lam0, pw_iter_max, newton_iter_max, descent_iter_max,
+            )  # fmt: skip
+            if touching:
+                f -= fa
+                t += tb
+        if touching:
+            count += 1
     particle_f[i] = particle_f[i] + f
     particle_tau[i] = particle_tau[i] + t
     contact_count[i] = count
+
+
+@wp.kernel
+def count_contact_candidates(
+    # Model:
+    grid: wp.uint64,
+    query_radius: float,
+    particle_axes: wp.array[wp.vec3],
+    # State in:
+    particle_pos: wp.array[wp.vec3],
+    particle_quat: wp.array[wp.quat],
+    # Outputs:
+    candidate_count: wp.array[wp.int32],
+    capsule_count: wp.array[wp.int32],
+):
+    """Broad phase only (benchmark): neighbours within the bounding spheres, and those the capsule
+    prefilter keeps, per particle. Same loop as ``eval_contact_ellipsoid`` without the narrow phase."""
+    tid = wp.tid()
+    i = wp.hash_grid_point_id(grid, tid)
+    xi = particle_pos[i]
+    qi = particle_quat[i]
+    hi = particle_axes[i]
+    n_sphere = int(0)
+    n_capsule = int(0)
+    query = wp.hash_grid_query(grid, xi, query_radius)
+    j = int(0)
+    while wp.hash_grid_query_next(query, j):
+        if j == i:
+            continue
+        xj = particle_pos[j]
+        hj = particle_axes[j]
+        r = xj - xi
+        reach = hi[0] + hj[0]
+        if wp.dot(r, r) >= reach * reach:
+            continue
+        n_sphere += 1
+        gap, sa, sb = capsule_gap(xi, qi, hi, xj, particle_quat[j], hj)
+        if gap <= 0.0:
+            n_capsule += 1
+    candidate_count[i] = n_sphere
+    capsule_count[i] = n_capsule

@@ -4,12 +4,14 @@ The plate's top surface is the plane z = plate_z over |x| <= hx, |y| <= hy (its 
 pointing into the particle). The lowest point of an ellipsoid with M = R diag(a, b, c) is
 c - M M^T e_z / |M^T e_z|, so its depth below the plane is plate_z - (c_z - |M^T e_z|): exact,
 no iteration. A particle whose centre is beyond the plate's edge feels no plate (it falls off).
+The plate is static: the law (``static_contact_wrench``) uses the particle's own effective mass at
+the contact point, rotation included.
 """
 
 import warp as wp
 
-from .contact_law import ContactMaterial, contact_friction_force, contact_normal_force, contact_rolling_torque
-from .math import ellipsoid_gaussian_radius, ellipsoid_support, safe_normalize
+from .contact_law import ContactMaterial, static_contact_wrench
+from .math import ellipsoid_gaussian_radius, ellipsoid_support
 
 wp.set_module_options({"enable_backward": False})
 
@@ -33,29 +35,14 @@ def plate_contact_wrench(
     if wp.abs(pos[0]) > plate_half[0] or wp.abs(pos[1]) > plate_half[1]:
         return f, t
     n = wp.vec3(0.0, 0.0, 1.0)
-    arm = ellipsoid_support(quat, axes, -n)  # centre -> lowest point
-    depth = plate_z - (pos[2] + arm[2])
+    low = ellipsoid_support(quat, axes, -n)  # centre -> lowest point
+    depth = plate_z - (pos[2] + low[2])
     if depth <= 0.0:
         return f, t
+    # flat plate: R* is the ellipsoid's Gaussian curvature radius at its lowest point
+    r_eff = ellipsoid_gaussian_radius(axes, wp.quat_rotate_inv(quat, low))
     # contact point half-way into the overlap; lever arm from the centre
-    arm = arm + 0.5 * depth * n
-    v_c = vel + wp.cross(omega, arm)
-    v_n = wp.dot(v_c, n)
-    r_eff = ellipsoid_gaussian_radius(axes, wp.quat_rotate_inv(quat, arm - 0.5 * depth * n))
-    fn = contact_normal_force(mat, depth, r_eff, mass, -v_n)
-    v_t = v_c - v_n * n
-    # effective inverse masses along the slip and about the rolling axis (body-frame inverse inertia)
-    t_dir = safe_normalize(v_t, wp.vec3(1.0, 0.0, 0.0))
-    rxt = wp.quat_rotate_inv(quat, wp.cross(arm, t_dir))
-    inv_i = wp.cw_div(wp.vec3(1.0), inertia)
-    inv_m_t = 1.0 / mass + wp.dot(rxt, wp.cw_mul(inv_i, rxt))
-    w_roll = safe_normalize(omega - wp.dot(omega, n) * n, wp.vec3(1.0, 0.0, 0.0))
-    wr_b = wp.quat_rotate_inv(quat, w_roll)
-    inv_i_r = wp.dot(wr_b, wp.cw_mul(inv_i, wr_b))
-    ft = contact_friction_force(mat, fn, v_t, inv_m_t)
-    f = fn * n + ft
-    t = wp.cross(arm, f) + contact_rolling_torque(mat, fn, r_eff, omega, n, inv_i_r)
-    return f, t
+    return static_contact_wrench(mat, depth, n, low + 0.5 * depth * n, r_eff, quat, vel, omega, mass, inertia)
 
 
 @wp.kernel

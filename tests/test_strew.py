@@ -92,6 +92,9 @@ def test_segment_distance_matches_brute_force():
     d1, d2 = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
     d2[:20] = d1[:20] * 0.7  # parallel segments
     d1[20:30] = 0.0  # a point against a segment
+    d2[30:40] = 0.0  # a segment against a point
+    d1[40:45] = 0.0
+    d2[40:45] = 0.0  # two points
     got = _segment_distance(p1, d1, p2, d2)
     s = np.linspace(-1, 1, 401)
     for k in range(n):

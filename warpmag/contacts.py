@@ -1,13 +1,15 @@
-"""The particle-particle contact stage: hash-grid neighbours and the contact-force kernel."""
+"""Contact stages: particle-particle contacts (hash grid + exact narrow phase) and static colliders."""
 
 from __future__ import annotations
 
+import numpy as np
 import warp as wp
 
+from .kernels import colliders as kcol
 from .kernels import contact as kcontact
 from .kernels import ellipsoid as kell
 
-__all__ = ["ContactStage", "CONTACT_METHODS"]
+__all__ = ["ContactStage", "ColliderStage", "CONTACT_METHODS", "collider_arrays", "build_collider_stage"]
 
 CONTACT_METHODS = {"descent": kell.CONTACT_METHOD_DESCENT, "perram_wertheim": kell.CONTACT_METHOD_PW, "depth": kell.CONTACT_METHOD_DEPTH}
 
@@ -18,6 +20,12 @@ class ContactStage:
     The hash grid's cells are 2 a_max wide (a_max the largest semi-axis), so the 3x3x3 cells
     around a particle hold every particle whose bounding sphere can touch its own; the grid is
     rebuilt every step (its cost is measured in benchmarks/bench_contacts.py).
+
+    Perram-Wertheim starts cold every step: a per-contact warm start measured no faster
+    (docs/design/contacts.md).
+
+    Attributes:
+        contact_count: touching contacts per particle after the last ``eval``, int32 (N,).
     """
 
     name = "contacts"
@@ -34,9 +42,13 @@ class ContactStage:
         self.grid = wp.HashGrid(128, 128, 16, device=dev)
         self.contact_count = wp.zeros(n, dtype=wp.int32, device=dev)
 
-    def eval(self, model, state):
-        n = model.particle_count
+    def build_grid(self, state):
+        """Bin the particle centres (the first half of :meth:`eval`)."""
         self.grid.build(state.particle_pos, self.cell)
+
+    def launch(self, model, state, method: int | None = None):
+        """The contact kernel on the current grid (the second half of :meth:`eval`)."""
+        n = model.particle_count
         cfg = model.scene.contact
         wp.launch(
             kcontact.eval_contact_ellipsoid,
@@ -48,7 +60,7 @@ class ContactStage:
                 model.particle_mass,
                 model.particle_inertia,
                 model.material,
-                self.method,
+                self.method if method is None else int(method),
                 cfg.pw_iter_max,
                 cfg.newton_iter_max,
                 cfg.descent_iter_max,
@@ -60,3 +72,121 @@ class ContactStage:
             outputs=[state.particle_f, state.particle_tau, self.contact_count],
             device=model.device,
         )
+
+    def eval(self, model, state):
+        self.build_grid(state)
+        self.launch(model, state)
+
+
+def collider_arrays(scene) -> dict[str, np.ndarray]:
+    """The scene's static colliders (and its wires, when ``physics.wire_colliders``) as flat arrays.
+
+    Returns:
+        dict with ``kind`` (int32 (K,): COLLIDER_CAPSULE / CYLINDER / BOX), ``center`` (K, 3) [m],
+        ``quat`` (K, 4) (x, y, z, w) body to world, ``size`` (K, 3) [m] (capsule: half-length,
+        radius, 0 along body z; cylinder: half-height, radius, 0 along body z; box: half extents).
+        K = 0 when the scene has none.
+    """
+    kinds, centers, quats, sizes = [], [], [], []
+
+    def capsule(start, end, radius):
+        p0, p1 = np.asarray(start, float), np.asarray(end, float)
+        kinds.append(int(kcol.COLLIDER_CAPSULE))
+        centers.append(0.5 * (p0 + p1))
+        quats.append(_quat_z_to(p1 - p0))
+        sizes.append([0.5 * np.linalg.norm(p1 - p0), radius, 0.0])
+
+    for c in scene.colliders:
+        if c.type == "capsule":
+            capsule(c.start, c.end, c.radius)
+        elif c.type == "cylinder":
+            kinds.append(int(kcol.COLLIDER_CYLINDER))
+            centers.append(np.asarray(c.center, float))
+            quats.append(_quat_z_to(np.asarray(c.axis, float)))
+            sizes.append([0.5 * c.height, c.radius, 0.0])
+        else:
+            kinds.append(int(kcol.COLLIDER_BOX))
+            centers.append(np.asarray(c.center, float))
+            q = np.array([0.0, 0.0, 0.0, 1.0]) if c.rotation is None else np.asarray(c.rotation, float)
+            quats.append(q / np.linalg.norm(q))
+            sizes.append(0.5 * np.asarray(c.dimensions, float))
+    if scene.physics.wire_colliders:
+        for s in scene.sources:
+            if s.type == "wire":
+                capsule(s.start, s.end, s.radius)
+    k = len(kinds)
+    return {
+        "kind": np.asarray(kinds, dtype=np.int32).reshape(k),
+        "center": np.asarray(centers, dtype=np.float64).reshape(k, 3),
+        "quat": np.asarray(quats, dtype=np.float64).reshape(k, 4),
+        "size": np.asarray(sizes, dtype=np.float64).reshape(k, 3),
+    }
+
+
+def _quat_z_to(axis: np.ndarray) -> np.ndarray:
+    """Unit quaternion (x, y, z, w) rotating body z onto ``axis``."""
+    d = np.asarray(axis, float) / np.linalg.norm(axis)
+    z = np.array([0.0, 0.0, 1.0])
+    c = float(np.dot(z, d))
+    if c < -1.0 + 1e-12:
+        return np.array([1.0, 0.0, 0.0, 0.0])  # half turn about x
+    v = np.cross(z, d)
+    q = np.array([v[0], v[1], v[2], 1.0 + c])
+    return q / np.linalg.norm(q)
+
+
+class ColliderStage:
+    """Contacts of every particle with the scene's static colliders (capsules, cylinders, boxes).
+
+    One thread per particle loops over the K colliders (a bounding-sphere test first) and adds
+    the contact law's force and torque: deterministic, no atomics. Built only when K > 0 (see
+    :func:`build_collider_stage`), so a scene without colliders pays nothing.
+
+    Attributes:
+        collider_count: K.
+        contact_count: collider contacts per particle after the last ``eval``, int32 (N,).
+    """
+
+    name = "colliders"
+    capturable = True
+
+    def __init__(self, model, arrays: dict[str, np.ndarray]):
+        dev = model.device
+        self.collider_count = int(len(arrays["kind"]))
+        self.kind = wp.array(arrays["kind"], dtype=wp.int32, device=dev)
+        self.center = wp.array(arrays["center"], dtype=wp.vec3, device=dev)
+        self.quat = wp.array(arrays["quat"], dtype=wp.quat, device=dev)
+        self.size = wp.array(arrays["size"], dtype=wp.vec3, device=dev)
+        self.contact_count = wp.zeros(model.particle_count, dtype=wp.int32, device=dev)
+
+    def eval(self, model, state):
+        wp.launch(
+            kcol.eval_collider_contact,
+            dim=model.particle_count,
+            inputs=[
+                self.collider_count,
+                self.kind,
+                self.center,
+                self.quat,
+                self.size,
+                model.particle_axes,
+                model.particle_mass,
+                model.particle_inertia,
+                model.material,
+                state.particle_pos,
+                state.particle_quat,
+                state.particle_vel,
+                state.particle_omega,
+            ],
+            outputs=[state.particle_f, state.particle_tau, self.contact_count],
+            device=model.device,
+        )
+
+
+def build_collider_stage(model) -> ColliderStage | None:
+    """The collider stage of ``model``'s scene, or ``None`` when it has no colliders (and no wire
+    colliders) or no particles."""
+    arrays = collider_arrays(model.scene)
+    if len(arrays["kind"]) == 0 or model.particle_count == 0:
+        return None
+    return ColliderStage(model, arrays)

@@ -6,6 +6,7 @@
     stage.eval(...)         each enabled force stage adds its forces and torques, in order:
                               magnetics   (magnetize; field torque m x B and force grad(m.B))
                               contacts    (particle-particle)
+                              colliders   (static capsules, cylinders, boxes; wires as capsules)
                               plate       (ellipsoid-plane contact)
     integrate_rigid         v, x, omega, q (quaternion renormalised)
 
@@ -76,6 +77,11 @@ class SolverSoftDEM:
                 from .contacts import ContactStage
 
                 stages.append(ContactStage(model))
+            from .contacts import build_collider_stage
+
+            col = build_collider_stage(model)  # None without colliders (or wires): no stage, no cost
+            if col is not None:
+                stages.append(col)
             if model.scene.physics.plate:
                 stages.append(PlateStage())
         self.stages = stages

@@ -72,6 +72,8 @@ def _segment_distance(p1, d1, p2, d2):
     s = np.where(t_lo, np.clip(-c / np.maximum(a, tiny), 0.0, 1.0), s)
     s = np.where(t_hi, np.clip((b - c) / np.maximum(a, tiny), 0.0, 1.0), s)
     s = np.where(a <= tiny, 0.0, s)
+    # second segment degenerate (a point, e.g. a disc's capsule): closest s on the first to it
+    s = np.where((e <= tiny) & (a > tiny), np.clip(-c / np.maximum(a, tiny), 0.0, 1.0), s)
     c1 = P1 + s[:, None] * D1
     c2 = P2 + t[:, None] * D2
     return np.linalg.norm(c1 - c2, axis=1)
