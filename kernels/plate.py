@@ -45,6 +45,70 @@ def plate_contact_wrench(
     return static_contact_wrench(mat, depth, n, low + 0.5 * depth * n, r_eff, quat, vel, omega, mass, inertia)
 
 
+@wp.func
+def plate_motion(t: float, plate_z: float, amplitude: float, omega: float, start: float, stop: float):
+    """Height [m] and vertical velocity [m/s] of the tapped plate at time ``t`` [s].
+
+    z = plate_z + A (1 - cos(omega (t - start))) for start <= t < stop (stop <= start: no end):
+    the plate starts and (after whole cycles) stops at rest, so switching the vibration on
+    applies no velocity jump, only the acceleration A omega^2.
+    """
+    if amplitude <= 0.0 or t < start or (stop > start and t >= stop):
+        return plate_z, 0.0
+    ph = omega * (t - start)
+    return plate_z + amplitude * (1.0 - wp.cos(ph)), amplitude * omega * wp.sin(ph)
+
+
+@wp.kernel
+def eval_plate_contact_tapped(
+    # Model:
+    particle_axes: wp.array[wp.vec3],
+    particle_mass: wp.array[float],
+    particle_inertia: wp.array[wp.vec3],
+    plate_z: float,
+    plate_half: wp.vec2,
+    material: ContactMaterial,
+    # Control (tapping):
+    clock: wp.array[wp.int32],
+    dt: float,
+    amplitude: float,
+    omega: float,
+    start: float,
+    stop: float,
+    # State in:
+    particle_pos: wp.array[wp.vec3],
+    particle_quat: wp.array[wp.quat],
+    particle_vel: wp.array[wp.vec3],
+    particle_omega: wp.array[wp.vec3],
+    # State out:
+    particle_f: wp.array[wp.vec3],
+    particle_tau: wp.array[wp.vec3],
+):
+    """Plate contact on a vertically vibrating plate (the contact law sees the relative velocity)."""
+    i = wp.tid()
+    z, vz = plate_motion(float(clock[0]) * dt, plate_z, amplitude, omega, start, stop)
+    f, t = plate_contact_wrench(
+        particle_pos[i],
+        particle_quat[i],
+        particle_axes[i],
+        particle_vel[i] - wp.vec3(0.0, 0.0, vz),
+        particle_omega[i],
+        particle_mass[i],
+        particle_inertia[i],
+        z,
+        plate_half,
+        material,
+    )
+    particle_f[i] = particle_f[i] + f
+    particle_tau[i] = particle_tau[i] + t
+
+
+@wp.kernel
+def advance_clock(clock: wp.array[wp.int32]):
+    """The device's step counter (read by time-dependent kernels inside captured graphs)."""
+    clock[0] = clock[0] + 1
+
+
 @wp.kernel
 def eval_plate_contact(
     # Model:

@@ -262,7 +262,11 @@ class PlateSection(_Strict):
 
 
 class TappingSection(_Strict):
-    """Gentle tapping: the plate vibrates vertically, z = z0 + A sin(2 pi f (t - start)), during [start, stop]."""
+    """Gentle tapping: the plate vibrates vertically, z = z0 + A (1 - cos(2 pi f (t - start))), during [start, stop].
+
+    Filings leave the plate when the peak acceleration A (2 pi f)^2 exceeds g: that is the
+    gentle tap that frees them from friction so the field can line them up.
+    """
 
     amplitude: NonNegFloat = 0.0
     """Vibration amplitude A [m]; 0 switches tapping off (and costs nothing)."""

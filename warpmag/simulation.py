@@ -102,9 +102,8 @@ class Simulation:
         self.model = build_model(scene, _initial.semi_axes, self.device)
         self.wp_state = State(n, self.device)
         self.wp_state.assign(_initial.positions, _initial.orientations, _initial.velocities, _initial.angular_velocities, _initial.moments)
-        self.wp_state.step = _initial.step
-        self.wp_state.time = _initial.time
         self.solver = SolverSoftDEM(self.model, scene.simulation.dt)
+        self.wp_state.set_step(_initial.step, self.solver.dt)
 
     @classmethod
     def from_arrays(cls, scene, positions, orientations, semi_axes, device=None, velocities=None, angular_velocities=None):

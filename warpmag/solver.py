@@ -30,11 +30,50 @@ __all__ = ["SolverSoftDEM", "PlateStage"]
 
 
 class PlateStage:
-    """Contact of every particle with the plate's top surface."""
+    """Contact of every particle with the plate's top surface, tapped when the scene says so.
+
+    Tapping (``[tapping] amplitude > 0``) vibrates the plate vertically; the plate's phase comes
+    from the state's device step counter ``state.clock``, which this stage advances once per
+    step, so captured graphs replay it correctly. Without tapping neither is launched.
+    """
 
     name = "plate"
+    capturable = True
+
+    def __init__(self, model: Model):
+        tap = model.scene.tapping
+        self.tapping = tap.amplitude > 0.0
+        self.omega = 2.0 * math.pi * tap.frequency
 
     def eval(self, model: Model, state: State):
+        if self.tapping:
+            tap = model.scene.tapping
+            wp.launch(
+                kplate.eval_plate_contact_tapped,
+                dim=model.particle_count,
+                inputs=[
+                    model.particle_axes,
+                    model.particle_mass,
+                    model.particle_inertia,
+                    model.plate_z,
+                    model.plate_half,
+                    model.material,
+                    state.clock,
+                    model.scene.simulation.dt,
+                    tap.amplitude,
+                    self.omega,
+                    tap.start,
+                    tap.stop,
+                    state.particle_pos,
+                    state.particle_quat,
+                    state.particle_vel,
+                    state.particle_omega,
+                ],
+                outputs=[state.particle_f, state.particle_tau],
+                device=model.device,
+            )
+            wp.launch(kplate.advance_clock, dim=1, inputs=[], outputs=[state.clock], device=model.device)
+            return
         wp.launch(
             kplate.eval_plate_contact,
             dim=model.particle_count,
@@ -83,7 +122,7 @@ class SolverSoftDEM:
             if col is not None:
                 stages.append(col)
             if model.scene.physics.plate:
-                stages.append(PlateStage())
+                stages.append(PlateStage(model))
         self.stages = stages
         self._graph = None
         self._graph_steps = 0

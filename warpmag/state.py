@@ -55,8 +55,16 @@ class State:
         """Force accumulator [N], dtype vec3."""
         self.particle_tau = z3()
         """Torque accumulator about the centre [N m], dtype vec3."""
+        self.clock = wp.zeros(1, dtype=wp.int32, device=self.device)
+        """The step counter on the device, for time-dependent kernels inside captured graphs."""
         self.step = 0
         self.time = 0.0
+
+    def set_step(self, step: int, dt: float):
+        """Set the host and device step counters (a new or resumed run)."""
+        self.step = int(step)
+        self.time = self.step * dt
+        self.clock.assign(wp.array([self.step], dtype=wp.int32, device=self.device))
 
     def assign(self, positions, orientations, velocities=None, angular_velocities=None, moments=None):
         """Copy host arrays into the state (missing ones are zeroed)."""
