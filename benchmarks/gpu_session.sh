@@ -28,6 +28,10 @@ else
     cp "$OUT/$s/final.png" "$OUT/${s}_final.png" 2>/dev/null
     rm -f "$OUT/$s/checkpoint.h5"
   done
+  # what tapping changes: the bar magnet again, tapped at 50 Hz and 2 g for the first 50 ms
+  t 120 python3 -m warpmag run bar_magnet --device $dev --out "$OUT/bar_magnet_tapped" --frames 50 --no-usd --quiet -o tapping.amplitude=2e-4 -o tapping.stop=0.05
+  cp "$OUT/bar_magnet_tapped/final.png" "$OUT/bar_magnet_tapped_final.png" 2>/dev/null
+  rm -rf "$OUT/bar_magnet_tapped"
 fi
 if [ "$part" = bench ]; then tar czf "$OUT/results_bench.tgz" -C "$OUT" json; fi
 # only small files come back from the lent machine: drop the trajectories
