@@ -60,7 +60,13 @@ def plate_motion(t: float, plate_z: float, amplitude: float, omega: float, start
 
 
 @wp.kernel
-def eval_plate_contact_tapped(
+def advance_clock(clock: wp.array[wp.int32]):
+    """The device's step counter (read by time-dependent kernels inside captured graphs)."""
+    clock[0] = clock[0] + 1
+
+
+@wp.kernel
+def eval_plate_contact(
     # Model:
     particle_axes: wp.array[wp.vec3],
     particle_mass: wp.array[float],
@@ -84,7 +90,7 @@ def eval_plate_contact_tapped(
     particle_f: wp.array[wp.vec3],
     particle_tau: wp.array[wp.vec3],
 ):
-    """Plate contact on a vertically vibrating plate (the contact law sees the relative velocity)."""
+    """Plate contact; with ``amplitude > 0`` the plate vibrates (the law sees the relative velocity)."""
     i = wp.tid()
     z, vz = plate_motion(float(clock[0]) * dt, plate_z, amplitude, omega, start, stop)
     f, t = plate_contact_wrench(
@@ -103,42 +109,3 @@ def eval_plate_contact_tapped(
     particle_tau[i] = particle_tau[i] + t
 
 
-@wp.kernel
-def advance_clock(clock: wp.array[wp.int32]):
-    """The device's step counter (read by time-dependent kernels inside captured graphs)."""
-    clock[0] = clock[0] + 1
-
-
-@wp.kernel
-def eval_plate_contact(
-    # Model:
-    particle_axes: wp.array[wp.vec3],
-    particle_mass: wp.array[float],
-    particle_inertia: wp.array[wp.vec3],
-    plate_z: float,
-    plate_half: wp.vec2,
-    material: ContactMaterial,
-    # State in:
-    particle_pos: wp.array[wp.vec3],
-    particle_quat: wp.array[wp.quat],
-    particle_vel: wp.array[wp.vec3],
-    particle_omega: wp.array[wp.vec3],
-    # State out:
-    particle_f: wp.array[wp.vec3],
-    particle_tau: wp.array[wp.vec3],
-):
-    i = wp.tid()
-    f, t = plate_contact_wrench(
-        particle_pos[i],
-        particle_quat[i],
-        particle_axes[i],
-        particle_vel[i],
-        particle_omega[i],
-        particle_mass[i],
-        particle_inertia[i],
-        plate_z,
-        plate_half,
-        material,
-    )
-    particle_f[i] = particle_f[i] + f
-    particle_tau[i] = particle_tau[i] + t

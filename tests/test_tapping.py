@@ -41,7 +41,7 @@ def test_filing_follows_or_leaves_a_vibrating_plate(device, accel_over_g):
 
 
 def test_no_tapping_costs_nothing(device):
-    """Build the plain plate kernel when the amplitude is zero."""
+    """Leave the device clock alone and the plate still when the amplitude is zero."""
     sim = warpmag.Simulation.from_arrays(make_scene(), [[0.0, 0.0, 1e-3]], [[0, 0, 0, 1]], [AXES], device=device)
     plate = next(s for s in sim.solver.stages if s.name == "plate")
     assert plate.tapping is False

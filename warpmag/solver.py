@@ -46,34 +46,7 @@ class PlateStage:
         self.omega = 2.0 * math.pi * tap.frequency
 
     def eval(self, model: Model, state: State):
-        if self.tapping:
-            tap = model.scene.tapping
-            wp.launch(
-                kplate.eval_plate_contact_tapped,
-                dim=model.particle_count,
-                inputs=[
-                    model.particle_axes,
-                    model.particle_mass,
-                    model.particle_inertia,
-                    model.plate_z,
-                    model.plate_half,
-                    model.material,
-                    state.clock,
-                    model.scene.simulation.dt,
-                    tap.amplitude,
-                    self.omega,
-                    tap.start,
-                    tap.stop,
-                    state.particle_pos,
-                    state.particle_quat,
-                    state.particle_vel,
-                    state.particle_omega,
-                ],
-                outputs=[state.particle_f, state.particle_tau],
-                device=model.device,
-            )
-            wp.launch(kplate.advance_clock, dim=1, inputs=[], outputs=[state.clock], device=model.device)
-            return
+        tap = model.scene.tapping
         wp.launch(
             kplate.eval_plate_contact,
             dim=model.particle_count,
@@ -84,6 +57,12 @@ class PlateStage:
                 model.plate_z,
                 model.plate_half,
                 model.material,
+                state.clock,
+                model.scene.simulation.dt,
+                tap.amplitude if self.tapping else 0.0,
+                self.omega,
+                tap.start,
+                tap.stop,
                 state.particle_pos,
                 state.particle_quat,
                 state.particle_vel,
@@ -92,6 +71,8 @@ class PlateStage:
             outputs=[state.particle_f, state.particle_tau],
             device=model.device,
         )
+        if self.tapping:
+            wp.launch(kplate.advance_clock, dim=1, inputs=[], outputs=[state.clock], device=model.device)
 
 
 class SolverSoftDEM:
