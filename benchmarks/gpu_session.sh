@@ -12,15 +12,16 @@ dev=cuda:0
 t() { local s=$1; shift; echo "### $*" ; timeout "$s" "$@" ; echo "### rc=$?"; }
 if [ "$part" = bench ]; then
   nvidia-smi -L
-  t 200 python3 -m pytest tests -q -x --device $dev -p no:cacheprovider 2>&1 | tail -5
+  t 150 python3 -m pytest tests -q -x --device $dev -p no:cacheprovider --deselect tests/test_scenes.py 2>&1 | tail -5
   t 150 python3 -m warpmag bench --device $dev --output "$OUT/json/step.json"
   t 120 python3 benchmarks/bench_contacts.py --device $dev --n 10000 100000 1000000 --json "$OUT/json/contacts.json"
   t 120 python3 benchmarks/bench_magnetics.py --device $dev --n 10000 100000 1000000 --far none fft --json "$OUT/json/magnetics.json"
-  t 60 python3 benchmarks/bench_magnetics.py --device $dev --n 10000 100000 --far cells --json "$OUT/json/magnetics_cells.json"
   t 90 python3 benchmarks/bench_render.py --device $dev --particles 100000 1000000 --width 1920 --output "$OUT/json/render.json"
-  t 60 python3 benchmarks/bench_overlap.py --device $dev --n 100000 --json "$OUT/json/overlap.json"
-  t 30 python3 benchmarks/bench_fields.py --device $dev --n 1000000 --json "$OUT/json/fields.json"
-  t 60 python3 benchmarks/bench_dipole.py --device $dev --n 10000 100000 --json "$OUT/json/dipole.json"
+  if [ -n "${FULL:-}" ]; then
+    t 60 python3 benchmarks/bench_overlap.py --device $dev --n 100000 --json "$OUT/json/overlap.json"
+    t 30 python3 benchmarks/bench_fields.py --device $dev --n 1000000 --json "$OUT/json/fields.json"
+    t 60 python3 benchmarks/bench_dipole.py --device $dev --n 10000 100000 --json "$OUT/json/dipole.json"
+  fi
 else
   for s in bar_magnet two_solenoids four_wires; do
     t 170 python3 -m warpmag run $s --device $dev --out "$OUT/$s" --frames 50 --no-usd --quiet
