@@ -29,6 +29,7 @@ else
     cp "$OUT/$s/final.png" "$OUT/${s}_final.png" 2>/dev/null
     rm -f "$OUT/$s/checkpoint.h5"
   done
+  t 200 python3 benchmarks/bench_settings.py --device $dev --particles 6000 --time 0.05
   # what tapping changes: the bar magnet again, tapped at 50 Hz and 2 g for the first 50 ms
   t 120 python3 -m warpmag run bar_magnet --device $dev --out "$OUT/bar_magnet_tapped" --frames 50 --no-usd --quiet -o tapping.amplitude=2e-4 -o tapping.stop=0.05
   cp "$OUT/bar_magnet_tapped/final.png" "$OUT/bar_magnet_tapped_final.png" 2>/dev/null

@@ -1,0 +1,69 @@
+"""Which settings are worth their cost: final alignment and wall time of bar_magnet against the
+time step, magnetization sweeps, far field and contact overlap measure.
+
+Each row runs the same strewn filings (same seed) for the same simulated time and reports the
+fidelity of the last frame and the wall time. Usage:
+
+    python benchmarks/bench_settings.py --device cuda:0 --particles 6000 --time 0.05 [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import warp as wp
+
+import warpmag
+
+ROWS = [
+    ("default", {}),
+    ("dt 2.5e-6", {"simulation.dt": 2.5e-6}),
+    ("dt 1e-5", {"simulation.dt": 1.0e-5}),
+    ("sweeps 2, w 0.5", {"magnetics.sweeps": 2, "magnetics.relaxation": 0.5}),
+    ("sweeps 1, w 1.0", {"magnetics.relaxation": 1.0}),
+    ("far field cells", {"magnetics.far_field": "cells"}),
+    ("no dipoles", {"magnetics.dipole": False}),
+    ("point dipoles", {"magnetics.close_range": "point"}),
+    ("contact Perram-Wertheim", {"contact.method": "perram_wertheim"}),
+    ("contact depth, 2+2 iterations", {"contact.pw_iter_max": 2, "contact.newton_iter_max": 2}),
+]
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--device")
+    p.add_argument("--scene", default="bar_magnet")
+    p.add_argument("--particles", type=int, default=1500)
+    p.add_argument("--time", type=float, default=0.015, help="simulated time of every row [s]")
+    p.add_argument("-f", "--filter", default="", help="only rows whose name contains this")
+    p.add_argument("--json")
+    a = p.parse_args(argv)
+    device = warpmag.resolve_device(a.device)
+    out = []
+    print(f"{'setting':32s} {'steps':>7s} {'wall s':>8s} {'ms/step':>8s} {'median':>7s} {'p90':>6s} {'chains':>6s} {'off':>4s}")
+    for name, ov in ROWS:
+        if a.filter not in name:
+            continue
+        scene = warpmag.load_scene(a.scene, overrides=ov or None)
+        steps = int(round(a.time / scene.simulation.dt))
+        sim = warpmag.Simulation(scene, particles=a.particles, device=device, seed=0)
+        sim.step(5)
+        wp.synchronize_device(device)
+        t0 = time.perf_counter()
+        sim.step(steps - 5)
+        wp.synchronize_device(device)
+        wall = time.perf_counter() - t0
+        fid = sim.fidelity()
+        row = {"setting": name, "overrides": ov, "steps": steps, "wall_s": wall, "ms_per_step": wall / (steps - 5) * 1e3, **fid.as_dict()}
+        out.append(row)
+        print(f"{name:32s} {steps:7d} {wall:8.2f} {row['ms_per_step']:8.3f} {fid.median_angle_deg:7.2f} {fid.p90_angle_deg:6.2f} {fid.chain_contacts:6.2f} {fid.off_plate:4d}", flush=True)
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump({"device": wp.get_device(device).name, "scene": a.scene, "particles": a.particles, "time": a.time, "rows": out}, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
