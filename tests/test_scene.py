@@ -163,3 +163,10 @@ def test_scene_format_reference_is_current():
     assert doc.read_text().strip() == scene_reference().strip(), "regenerate: python -m warpmag.scene > docs/scene-format.md"
     for key in ("dt", "youngs_modulus", "far_field", "polarization", "wire_colliders", "observables"):
         assert f"`{key}`" in doc.read_text()
+
+
+def test_builtin_name_wins_over_a_folder_of_that_name(tmp_path, monkeypatch):
+    """Load the built-in scene even when the working folder holds a run folder of that name."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "bar_magnet").mkdir()
+    assert load_scene("bar_magnet").name == "bar_magnet"

@@ -33,6 +33,7 @@ class Fidelity:
     """Mean touching neighbours along the field per particle on the plate."""
     on_plate: int
     below_plate: int
+    """Particles under the plate's top surface within its extent (through the plate)."""
     off_plate: int
     nonfinite: int
 
@@ -71,7 +72,7 @@ def fidelity(positions, orientations, semi_axes, scene, field_floor: float = 0.0
     hx, hy = scene.plate.size[0] / 2, scene.plate.size[1] / 2
     z0 = scene.plate.z
     inside = finite & (np.abs(pos[:, 0]) <= hx) & (np.abs(pos[:, 1]) <= hy)
-    below = finite & (pos[:, 2] < z0)
+    below = inside & (pos[:, 2] < z0)  # through the plate (past its edge they just fall: "off")
     on = inside & ~below & (pos[:, 2] < z0 + 4.0 * axes[:, 0])
     median = p90 = float("nan")
     counted = 0

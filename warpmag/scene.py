@@ -603,7 +603,7 @@ def load_scene(name_or_path: str | Path, overrides: dict | None = None) -> Scene
 
     name = str(name_or_path)
     p = Path(name)
-    if p.suffix != ".toml" and not p.exists() and name in builtin.scene_names():
+    if p.suffix != ".toml" and not p.is_file() and name in builtin.scene_names():
         res = builtin.scene_path(name)
         return parse_scene(res.read_text(encoding="utf-8"), path=f"{name} (built-in)", overrides=overrides)
     if not p.exists():
