@@ -11,7 +11,15 @@ mkdir -p "$OUT/json"
 export PYTHONUNBUFFERED=1
 dev=cuda:0
 t() { local s=$1; shift; echo "### $*" ; timeout "$s" "$@" ; echo "### rc=$?"; }
-if [ "$part" = short ]; then
+if [ "$part" = tiny ]; then
+  # the goals' numbers when only a few minutes of GPU are left
+  nvidia-smi -L
+  t 100 python3 -m warpmag bench --device $dev -f "bar_magnet$|two_solenoids|four_wires" --steps 100 --output "$OUT/json/step.json"
+  t 60 python3 benchmarks/bench_contacts.py --device $dev --n 10000 100000 1000000 --repeat 3 --json "$OUT/json/contacts.json"
+  t 60 python3 benchmarks/bench_render.py --device $dev --particles 100000 1000000 --width 1920 --frames 3 --output "$OUT/json/render.json"
+  t 60 python3 -m warpmag run bar_magnet --device $dev --out "$OUT/bar_magnet" --frames 30 --no-usd --quiet
+  cp "$OUT/bar_magnet/final.png" "$OUT/bar_magnet_final.png" 2>/dev/null
+elif [ "$part" = short ]; then
   # the goals' numbers in one call of under ten minutes
   nvidia-smi -L
   t 150 python3 -m pytest tests -q -x --device $dev -p no:cacheprovider --deselect tests/test_scenes.py 2>&1 | tail -5
