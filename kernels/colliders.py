@@ -47,7 +47,7 @@ sharp edges count as flat, like the plate.
 import warp as wp
 
 from .contact_law import ContactMaterial, static_contact_wrench
-from .math import ellipsoid_gaussian_radius, ellipsoid_support
+from .math import ellipsoid_gaussian_radius, ellipsoid_support, sphere_newton_step
 
 wp.set_module_options({"enable_backward": False})
 
@@ -226,26 +226,7 @@ def rim_newton(c: wp.vec3, q: wp.quat, h: wp.vec3, rc: wp.vec3, e: wp.vec3, radi
     phi, g, hess = _rim_gap_terms(m, rot, hs, d, e, rs)
     noise = 1.0e-6 * (wp.length(d) + hs[0] + rs)
     for _it in range(RIM_NEWTON_MAX):
-        helper2 = wp.vec3(1.0, 0.0, 0.0)
-        if wp.abs(m[0]) > 0.6:
-            helper2 = wp.vec3(0.0, 1.0, 0.0)
-        t1 = wp.normalize(wp.cross(m, helper2))
-        t2 = wp.cross(m, t1)
-        g1 = wp.dot(t1, g)
-        g2 = wp.dot(t2, g)
-        h11 = wp.dot(t1, hess * t1) - phi
-        h12 = wp.dot(t1, hess * t2)
-        h22 = wp.dot(t2, hess * t2) - phi
-        lmin = 0.5 * (h11 + h22) - wp.sqrt(0.25 * (h11 - h22) * (h11 - h22) + h12 * h12)
-        floor = 1.0e-3 * (wp.abs(h11) + wp.abs(h22)) + 1.0e-6
-        if lmin < floor:
-            h11 += floor - lmin
-            h22 += floor - lmin
-        det = h11 * h22 - h12 * h12
-        step = (-(h22 * g1 - h12 * g2) / det) * t1 + (-(h11 * g2 - h12 * g1) / det) * t2
-        sl = wp.length(step)
-        if sl > 0.5:
-            step = step * (0.5 / sl)
+        step = sphere_newton_step(m, g, hess, phi)
         accepted = bool(False)
         mn = m
         phin = phi

@@ -31,7 +31,7 @@ from typing import Any
 
 import warp as wp
 
-from .math import safe_normalize
+from .math import safe_normalize, sphere_newton_step
 
 wp.set_module_options({"enable_backward": False})
 
@@ -605,30 +605,7 @@ def _gap_newton(
     iters = int(0)
     for _it in range(max_iter):
         iters += 1
-        # tangent basis (t1, t2) of the sphere at m
-        e = wp.vec3(1.0, 0.0, 0.0)
-        if wp.abs(m[0]) > 0.6:
-            e = wp.vec3(0.0, 1.0, 0.0)
-        t1 = wp.normalize(wp.cross(m, e))
-        t2 = wp.cross(m, t1)
-        g1 = wp.dot(t1, g)
-        g2 = wp.dot(t2, g)
-        h11 = wp.dot(t1, hess * t1) - phi
-        h12 = wp.dot(t1, hess * t2)
-        h22 = wp.dot(t2, hess * t2) - phi
-        # Levenberg shift: smallest eigenvalue at least 1e-3 of the Hessian's size
-        lmin = 0.5 * (h11 + h22) - wp.sqrt(0.25 * (h11 - h22) * (h11 - h22) + h12 * h12)
-        floor = 1.0e-3 * (wp.abs(h11) + wp.abs(h22)) + 1.0e-6
-        if lmin < floor:
-            h11 += floor - lmin
-            h22 += floor - lmin
-        det = h11 * h22 - h12 * h12
-        x1 = -(h22 * g1 - h12 * g2) / det
-        x2 = -(h11 * g2 - h12 * g1) / det
-        step = x1 * t1 + x2 * t2
-        sl = wp.length(step)
-        if sl > 0.5:
-            step = step * (0.5 / sl)
+        step = sphere_newton_step(m, g, hess, phi)
         accepted = bool(False)
         mn = m
         phin = phi

@@ -69,3 +69,35 @@ def ellipsoid_gaussian_radius(axes: wp.vec3, pb: wp.vec3):
     c2 = axes[2] * axes[2]
     s = pb[0] * pb[0] / (a2 * a2) + pb[1] * pb[1] / (b2 * b2) + pb[2] * pb[2] / (c2 * c2)
     return axes[0] * axes[1] * axes[2] * s
+
+
+@wp.func
+def sphere_newton_step(m: wp.vec3, g: wp.vec3, hess: wp.mat33, phi: float):
+    """Levenberg-shifted Newton step, in the tangent plane, for minimising f(n) over unit n.
+
+    ``g`` and ``hess`` are the Euclidean gradient and Hessian of a function that is homogeneous
+    of degree one (a support-function gap), ``phi`` its value at ``m``; on the sphere the
+    Riemannian Hessian is the tangential Hessian minus phi. The smallest eigenvalue is lifted to
+    at least 1e-3 of the Hessian's size, so the step always descends. Capped at length 0.5.
+    """
+    e = wp.vec3(1.0, 0.0, 0.0)
+    if wp.abs(m[0]) > 0.6:
+        e = wp.vec3(0.0, 1.0, 0.0)
+    t1 = wp.normalize(wp.cross(m, e))
+    t2 = wp.cross(m, t1)
+    g1 = wp.dot(t1, g)
+    g2 = wp.dot(t2, g)
+    h11 = wp.dot(t1, hess * t1) - phi
+    h12 = wp.dot(t1, hess * t2)
+    h22 = wp.dot(t2, hess * t2) - phi
+    lmin = 0.5 * (h11 + h22) - wp.sqrt(0.25 * (h11 - h22) * (h11 - h22) + h12 * h12)
+    floor = 1.0e-3 * (wp.abs(h11) + wp.abs(h22)) + 1.0e-6
+    if lmin < floor:
+        h11 += floor - lmin
+        h22 += floor - lmin
+    det = h11 * h22 - h12 * h12
+    step = (-(h22 * g1 - h12 * g2) / det) * t1 + (-(h11 * g2 - h12 * g1) / det) * t2
+    sl = wp.length(step)
+    if sl > 0.5:
+        step = step * (0.5 / sl)
+    return step
