@@ -3,7 +3,18 @@
 #   part "bench":  the test suite on cuda:0 and every benchmark        (about 8 minutes on an H100)
 #   part "scenes": the paper's scenes at full size, pictures and figures (about 8 minutes)
 #   part "short":  tests, step, renderer and contact benchmarks, one full bar_magnet run (one call)
-# usage: OUT=/tmp/out benchmarks/gpu_session.sh short|bench|scenes
+#   part "tiny":   step, contact and renderer benchmarks and one bar_magnet run (a few minutes)
+# usage: OUT=/tmp/out benchmarks/gpu_session.sh tiny|short|bench|scenes
+#
+# The lent machine lacks warp-lang, usd-core and the small pure-Python dependencies; bundle them
+# (from the project root) with
+#   ../shared/device/prepare-wheels warp-lang==1.19.0 usd-core==26.11 pydantic==2.13.4 \
+#       pydantic-core==2.46.4 annotated-types==0.7.0 typing-inspection==0.4.2 \
+#       typing-extensions==4.15.0 tqdm==4.67.1 imageio==2.37.0 magpylib==6.3.0
+# and make its calls back to back; the last one runs
+#   .device/p4/install && export PYTHONPATH=/tmp/site && python3 -m pip install -q --no-deps \
+#       --no-build-isolation --no-index -e . && OUT=$OUT bash benchmarks/gpu_session.sh tiny
+# (`warpmag figure` in the "scenes" part also needs matplotlib's wheels.)
 set -u
 part=${1:-bench}
 OUT=${OUT:-out/gpu}
