@@ -144,7 +144,7 @@ def cmd_run(args) -> int:
     except KeyboardInterrupt:
         return _error("interrupted; the frames written so far and the last checkpoint are kept (continue with --resume)", 130)
     where = f"; wrote {out}/trajectory.h5" if (out is not None and not args.no_output) else ""
-    fid = getattr(sim, "last_fidelity", None) or (sim.fidelity() if args.no_output else None)
+    fid = sim.last_fidelity or (sim.fidelity() if args.no_output else None)
     if fid is not None:
         print(f"{sim.scene.name}: {fid.summary()}")
     if out is not None and not args.no_output:

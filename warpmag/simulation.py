@@ -104,6 +104,10 @@ class Simulation:
         self.wp_state.assign(_initial.positions, _initial.orientations, _initial.velocities, _initial.angular_velocities, _initial.moments)
         self.solver = SolverSoftDEM(self.model, scene.simulation.dt)
         self.wp_state.set_step(_initial.step, self.solver.dt)
+        self._resume_info: dict | None = None
+        """Run settings read from a checkpoint (total steps, frames) when resumed."""
+        self.last_fidelity = None
+        """The fidelity of the last frame written (``warpmag.metrics.Fidelity``), if any."""
 
     @classmethod
     def from_arrays(cls, scene, positions, orientations, semi_axes, device=None, velocities=None, angular_velocities=None):
@@ -181,7 +185,7 @@ class Simulation:
             stop_at: stop early at this step (rounded up to the next frame), leaving a checkpoint
                 there; the frame schedule still follows ``steps`` so ``resume`` continues it.
         """
-        info = getattr(self, "_resume_info", None)
+        info = self._resume_info
         total = int(steps if steps is not None else (info["total_steps"] if info else self.scene.simulation.steps))
         nframes = int(frames if frames is not None else (info["frames"] if info else self.scene.output.frames))
         interval = max(1, math.ceil(total / max(nframes, 1)))
