@@ -1,4 +1,4 @@
-"""Small device helpers: quaternions, ellipsoid shape matrices, safe normalisation.
+"""Small device helpers: ellipsoid support points and curvature, safe normalisation, a sphere Newton step.
 
 Quaternions are Warp's ``(x, y, z, w)``, body to world. See ``warpmag.kernels`` for all conventions.
 """
@@ -18,27 +18,6 @@ def safe_normalize(v: wp.vec3, fallback: wp.vec3):
 
 
 @wp.func
-def quat_to_matrix(q: wp.quat):
-    """Rotation matrix R (body to world) of a unit quaternion; columns are the body axes in world."""
-    return wp.quat_to_matrix(q)
-
-
-@wp.func
-def ellipsoid_axes_matrix(q: wp.quat, axes: wp.vec3):
-    """M = R diag(a, b, c): maps the unit sphere (body) onto the ellipsoid (world, centred)."""
-    r = wp.quat_to_matrix(q)
-    return r * wp.diag(axes)
-
-
-@wp.func
-def ellipsoid_shape_matrix(q: wp.quat, axes: wp.vec3):
-    """A = R diag(1/a^2, 1/b^2, 1/c^2) R^T, so that the surface is (x - c)^T A (x - c) = 1."""
-    r = wp.quat_to_matrix(q)
-    inv2 = wp.vec3(1.0 / (axes[0] * axes[0]), 1.0 / (axes[1] * axes[1]), 1.0 / (axes[2] * axes[2]))
-    return r * wp.diag(inv2) * wp.transpose(r)
-
-
-@wp.func
 def ellipsoid_support(q: wp.quat, axes: wp.vec3, d: wp.vec3):
     """Offset from the centre of the surface point farthest along direction ``d`` (world, unit).
 
@@ -49,13 +28,6 @@ def ellipsoid_support(q: wp.quat, axes: wp.vec3, d: wp.vec3):
     h = wp.length(s)
     pb = wp.vec3(axes[0] * s[0], axes[1] * s[1], axes[2] * s[2]) / wp.max(h, 1.0e-30)
     return wp.quat_rotate(q, pb)
-
-
-@wp.func
-def ellipsoid_extent(q: wp.quat, axes: wp.vec3, d: wp.vec3):
-    """Support distance h(d) = |M^T d| of the centred ellipsoid along unit direction ``d``."""
-    db = wp.quat_rotate_inv(q, d)
-    return wp.length(wp.vec3(axes[0] * db[0], axes[1] * db[1], axes[2] * db[2]))
 
 
 @wp.func

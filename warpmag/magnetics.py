@@ -22,7 +22,7 @@ from .kernels import fields as kfields
 from .kernels import magnetic_forces as kmag
 from .particles import demag_factors
 
-__all__ = ["MagneticStage", "build_magnetic_stage", "magnetic_domain", "total_moment"]
+__all__ = ["MagneticStage", "build_magnetic_stage", "magnetic_domain"]
 
 
 class MagneticStage:
@@ -241,8 +241,3 @@ def build_magnetic_stage(model) -> MagneticStage | None:
     if not scene.physics.magnetism or not scene.sources or model.particle_count == 0:
         return None
     return MagneticStage(model, scene.field.to_device(model.device), scene.magnetics)
-
-
-def total_moment(moments: np.ndarray) -> np.ndarray:
-    """Sum of the moments in float64 [A m^2]."""
-    return np.asarray(moments, dtype=np.float64).sum(axis=0)
