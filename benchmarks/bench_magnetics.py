@@ -55,6 +55,7 @@ plate = false
 far_field = "{far}"
 sweeps = {sweeps}
 cell_size = {cell}
+close_range = "point"
 softening = false
 [[sources]]
 type = "cuboid"

@@ -56,7 +56,7 @@ def _time(fn, frames: int, device) -> float:
     return 1e3 * (time.perf_counter() - t0) / frames
 
 
-def run(device: str, counts: list[int], width: int, frames: int, aa: int) -> list[dict]:
+def run(device: str, counts: list[int], width: int, frames: int, aa: int, height: int | None = None) -> list[dict]:
     """Time every case for every particle count; returns one row per (N, case)."""
     scene = RenderScene(
         plate_z=0.0,
@@ -64,7 +64,7 @@ def run(device: str, counts: list[int], width: int, frames: int, aa: int) -> lis
         plate_thickness=1e-3,
         sources=[{"type": "cuboid", "center": [0, 0, -0.008], "dimensions": [0.06, 0.012, 0.01], "polarization": [0.38, 0, 0]}],
     )
-    camera = Camera.top_down(scene.bounds(), width=width)
+    camera = Camera.top_down(scene.bounds(), width=width, height=height)
     renderer = Renderer(device)
     rows = []
     for n in counts:
@@ -96,7 +96,8 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--particles", type=int, nargs="+", default=[2000, 20000])
-    parser.add_argument("--width", type=int, default=640, help="image width [px]; height follows the plate")
+    parser.add_argument("--width", type=int, default=640, help="image width [px]")
+    parser.add_argument("--height", type=int, default=None, help="image height [px]; default: the plate's aspect")
     parser.add_argument("--aa", type=int, default=2, help="supersampling factor of the AA cases")
     parser.add_argument("--frames", type=int, default=3, help="timed frames per case")
     parser.add_argument("--output", default=None, help="write the rows and provenance as JSON")
@@ -104,8 +105,8 @@ def main(argv=None):
     wp.config.quiet = True
     wp.init()
     device = wp.get_device(args.device)
-    rows = run(args.device, args.particles, args.width, args.frames, args.aa)
-    camera = Camera.top_down(RenderScene(plate_size=(0.12, 0.08)).bounds(), width=args.width)
+    rows = run(args.device, args.particles, args.width, args.frames, args.aa, args.height)
+    camera = Camera.top_down(RenderScene(plate_size=(0.12, 0.08)).bounds(), width=args.width, height=args.height)
     print(f"device {device.name} ({device.alias}), image {camera.width}x{camera.height}, aa {args.aa} for vis_* cases")
     print(f"{'N':>8} {'case':<24} {'ms/frame':>10} {'fragments':>12} {'hits':>10}")
     for r in rows:

@@ -27,7 +27,7 @@ if [ "$part" = tiny ]; then
   nvidia-smi -L
   t 100 python3 -m warpmag bench --device $dev -f "bar_magnet$|two_solenoids|four_wires" --steps 100 --output "$OUT/json/step.json"
   t 60 python3 benchmarks/bench_contacts.py --device $dev --n 10000 100000 1000000 --repeat 3 --json "$OUT/json/contacts.json"
-  t 60 python3 benchmarks/bench_render.py --device $dev --particles 100000 1000000 --width 1920 --frames 3 --output "$OUT/json/render.json"
+  t 60 python3 benchmarks/bench_render.py --device $dev --particles 100000 1000000 --width 1920 --height 1080 --frames 3 --output "$OUT/json/render.json"
   t 60 python3 -m warpmag run bar_magnet --device $dev --out "$OUT/bar_magnet" --frames 30 --no-usd --quiet
   cp "$OUT/bar_magnet/final.png" "$OUT/bar_magnet_final.png" 2>/dev/null
 elif [ "$part" = short ]; then
@@ -35,23 +35,25 @@ elif [ "$part" = short ]; then
   nvidia-smi -L
   t 150 python3 -m pytest tests -q -x --device $dev -p no:cacheprovider --deselect tests/test_scenes.py 2>&1 | tail -5
   t 140 python3 -m warpmag bench --device $dev --output "$OUT/json/step.json"
-  t 80 python3 benchmarks/bench_render.py --device $dev --particles 100000 1000000 --width 1920 --frames 5 --output "$OUT/json/render.json"
+  t 80 python3 benchmarks/bench_render.py --device $dev --particles 100000 1000000 --width 1920 --height 1080 --frames 5 --output "$OUT/json/render.json"
   t 80 python3 benchmarks/bench_contacts.py --device $dev --n 10000 100000 1000000 --repeat 5 --json "$OUT/json/contacts.json"
   t 80 python3 -m warpmag run bar_magnet --device $dev --out "$OUT/bar_magnet" --frames 30 --no-usd --quiet
   cp "$OUT/bar_magnet/final.png" "$OUT/bar_magnet_final.png" 2>/dev/null
 elif [ "$part" = bench ]; then
   nvidia-smi -L
-  t 150 python3 -m pytest tests -q -x --device $dev -p no:cacheprovider --deselect tests/test_scenes.py 2>&1 | tail -5
-  t 150 python3 -m warpmag bench --device $dev --output "$OUT/json/step.json"
-  t 120 python3 benchmarks/bench_contacts.py --device $dev --n 10000 100000 1000000 --json "$OUT/json/contacts.json"
-  t 120 python3 benchmarks/bench_magnetics.py --device $dev --n 10000 100000 1000000 --far none fft --json "$OUT/json/magnetics.json"
-  t 90 python3 benchmarks/bench_render.py --device $dev --particles 100000 1000000 --width 1920 --output "$OUT/json/render.json"
+  t 120 python3 -m pytest tests -q -x --device $dev -p no:cacheprovider --deselect tests/test_scenes.py 2>&1 | tail -5
+  t 140 python3 -m warpmag bench --device $dev --output "$OUT/json/step.json"
+  t 100 python3 benchmarks/bench_contacts.py --device $dev --n 10000 100000 1000000 --json "$OUT/json/contacts.json"
+  t 100 python3 benchmarks/bench_magnetics.py --device $dev --n 10000 100000 1000000 --far none fft --json "$OUT/json/magnetics.json"
+  t 80 python3 benchmarks/bench_render.py --device $dev --particles 100000 1000000 --width 1920 --height 1080 --output "$OUT/json/render.json"
   if [ -n "${FULL:-}" ]; then
     t 60 python3 benchmarks/bench_overlap.py --device $dev --n 100000 --json "$OUT/json/overlap.json"
     t 30 python3 benchmarks/bench_fields.py --device $dev --n 1000000 --json "$OUT/json/fields.json"
     t 60 python3 benchmarks/bench_dipole.py --device $dev --n 10000 100000 --json "$OUT/json/dipole.json"
   fi
 else
+  # `warpmag figure` needs matplotlib: its wheels travel in .whl2 when carried
+  if [ -d .whl2 ]; then python3 -m pip install -q --no-index --no-deps --target /tmp/site .whl2/*.whl; fi
   for s in bar_magnet two_solenoids four_wires; do
     t 170 python3 -m warpmag run $s --device $dev --out "$OUT/$s" --frames 50 --no-usd --quiet
     t 40 python3 -m warpmag figure "$OUT/$s/trajectory.h5" --out "$OUT/${s}_figure.png" --device $dev
