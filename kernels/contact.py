@@ -18,6 +18,16 @@ U(depth): the midpoint differs from each support point only along n). The law is
 ``warpmag.kernels.contact_law`` with R* = R_A R_B / (R_A + R_B) from the Gaussian curvature radii
 at the two contact points, and the effective mass of the contact point along n (translation and
 rotation of both bodies).
+
+**R* per contact.** R* is taken at a contact's first touching step and kept while it touches: the
+normal force is then -dU/d(depth) grad(depth) of the fixed potential U = k(R*) depth^(5/2), which
+is conservative (an elastic bounce returns its kinetic energy), whereas R* following the moving
+contact points adds the ignored term dU/dR* grad(R*). Each particle keeps a list of up to
+``slots`` = ``history_partner.shape[1]`` touching partners and their R* from the previous step
+(``history_*``, read) and writes this step's list (``history_*_out``, partner -1 = free slot).
+Both particles of a pair compute R* from the same canonical (A, B) inputs at first touch, so
+both lists hold the same value. A particle with more than ``slots`` contacts recomputes R* for
+the ones beyond its list each step (still deterministic; the pair's two R* may then differ).
 """
 
 import warp as wp
@@ -51,12 +61,17 @@ def pair_contact_wrench(
     pw_iter_max: int,
     newton_iter_max: int,
     descent_iter_max: int,
+    r_fixed: float,
 ):
     """Contact of ellipsoids A and B (A pushed along -n, n from A to B).
 
+    ``r_fixed > 0`` is the contact's R* [m] stored at its first step (see the module docstring);
+    ``r_fixed <= 0`` computes R* from the curvature at the contact points (a new contact).
+
     Returns:
-        (touching, f_a, tau_a, tau_b, lam, depth): the force on A [N] (B gets -f_a), the torques on
-        A and on B about their centres [N m], the Perram-Wertheim lambda, the overlap [m].
+        (touching, f_a, tau_a, tau_b, lam, depth, r_eff): the force on A [N] (B gets -f_a), the
+        torques on A and on B about their centres [N m], the Perram-Wertheim lambda, the overlap
+        [m], the R* used [m].
     """
     f_a = wp.vec3(0.0)
     tau_a = wp.vec3(0.0)
@@ -65,15 +80,17 @@ def pair_contact_wrench(
         xa, qa, ha, xb, qb, hb, method, lam0, pw_iter_max, descent_iter_max, newton_iter_max, False
     )
     if separated or depth <= 0.0:
-        return False, f_a, tau_a, tau_b, lam, 0.0
+        return False, f_a, tau_a, tau_b, lam, 0.0, 0.0
     p = 0.5 * (pa + pb)
     arm_a = p - xa
     arm_b = p - xb
     v_rel = (va + wp.cross(wa, arm_a)) - (vb + wp.cross(wb, arm_b))
     v_app = wp.dot(v_rel, n)  # > 0: A moves toward B
-    r_a = ellipsoid_gaussian_radius(ha, wp.quat_rotate_inv(qa, pa - xa))
-    r_b = ellipsoid_gaussian_radius(hb, wp.quat_rotate_inv(qb, pb - xb))
-    r_eff = r_a * r_b / (r_a + r_b)
+    r_eff = r_fixed
+    if r_eff <= 0.0:
+        r_a = ellipsoid_gaussian_radius(ha, wp.quat_rotate_inv(qa, pa - xa))
+        r_b = ellipsoid_gaussian_radius(hb, wp.quat_rotate_inv(qb, pb - xb))
+        r_eff = r_a * r_b / (r_a + r_b)
     inv_m_n = 1.0 / ma + 1.0 / mb + inv_inertia_along(qa, ia, wp.cross(arm_a, n)) + inv_inertia_along(qb, ib, wp.cross(arm_b, n))
     fn = contact_normal_force(mat, depth, r_eff, inv_m_n, v_app)
     v_t = v_rel - v_app * n
@@ -86,7 +103,7 @@ def pair_contact_wrench(
     roll = contact_rolling_torque(mat, fn, r_eff, w_rel, n, inv_i_r)
     tau_a = wp.cross(arm_a, f_a) + roll
     tau_b = wp.cross(arm_b, -f_a) - roll
-    return True, f_a, tau_a, tau_b, lam, depth
+    return True, f_a, tau_a, tau_b, lam, depth, r_eff
 
 
 @wp.kernel
@@ -107,13 +124,18 @@ def eval_contact_ellipsoid(
     particle_quat: wp.array[wp.quat],
     particle_vel: wp.array[wp.vec3],
     particle_omega: wp.array[wp.vec3],
+    history_partner: wp.array2d[wp.int32],
+    history_radius: wp.array2d[float],
     # State out:
     particle_f: wp.array[wp.vec3],
     particle_tau: wp.array[wp.vec3],
     contact_count: wp.array[wp.int32],
+    history_partner_out: wp.array2d[wp.int32],
+    history_radius_out: wp.array2d[float],
 ):
     tid = wp.tid()
     i = wp.hash_grid_point_id(grid, tid)
+    slots = history_partner.shape[1]
     xi = particle_pos[i]
     qi = particle_quat[i]
     hi = particle_axes[i]
@@ -137,26 +159,36 @@ def eval_contact_ellipsoid(
             continue
         # cold Perram-Wertheim start (a stored lambda per contact did not pay: docs/design/contacts.md)
         lam0 = float(-1.0)
+        # R* of a contact that was touching at the previous step
+        r_fixed = float(0.0)
+        for k in range(slots):
+            if history_partner[i, k] == j:
+                r_fixed = history_radius[i, k]
         if i < j:
-            touching, fa, ta, tb, lam, depth = pair_contact_wrench(
+            touching, fa, ta, tb, lam, depth, r_eff = pair_contact_wrench(
                 xi, qi, hi, vi, wi, mi, ii,
                 xj, particle_quat[j], hj, particle_vel[j], particle_omega[j], particle_mass[j], particle_inertia[j],
-                material, method, lam0, pw_iter_max, newton_iter_max, descent_iter_max,
+                material, method, lam0, pw_iter_max, newton_iter_max, descent_iter_max, r_fixed,
             )  # fmt: skip
             if touching:
                 f += fa
                 t += ta
         else:
-            touching, fa, ta, tb, lam, depth = pair_contact_wrench(
+            touching, fa, ta, tb, lam, depth, r_eff = pair_contact_wrench(
                 xj, particle_quat[j], hj, particle_vel[j], particle_omega[j], particle_mass[j], particle_inertia[j],
                 xi, qi, hi, vi, wi, mi, ii,
-                material, method, lam0, pw_iter_max, newton_iter_max, descent_iter_max,
+                material, method, lam0, pw_iter_max, newton_iter_max, descent_iter_max, r_fixed,
             )  # fmt: skip
             if touching:
                 f -= fa
                 t += tb
         if touching:
+            if count < slots:
+                history_partner_out[i, count] = j
+                history_radius_out[i, count] = r_eff
             count += 1
+    for k in range(count, slots):
+        history_partner_out[i, k] = -1
     particle_f[i] = particle_f[i] + f
     particle_tau[i] = particle_tau[i] + t
     contact_count[i] = count

@@ -140,11 +140,9 @@ def test_ellipsoids_elastic_bounce_conserves_kinetic_energy(device):
             break
     assert touched and not stage_wrench(sim, "contacts")[0].any()
     # the force is -U'(depth) grad(depth) (envelope theorem) applied at the common-normal points,
-    # but R* (Gaussian curvature radii at the moving contact points) changes along the contact
-    # path and the Hertz law ignores dU/dR*: that is not conservative. Measured here: 1.8e-3, the
-    # same at dt = 5e-7 and 2.5e-7 (not a step error); with R* frozen it is below 1e-3. The task's
-    # 1e-3 needs R* stored per contact (docs/design/contacts.md, known limits).
-    ELASTIC_KE_TOL = 3.0e-3
+    # with R* kept from the contact's first step (kernels/contact.py): a conservative force, so
+    # only the integrator's error remains.
+    ELASTIC_KE_TOL = 1.0e-3
     assert abs(kinetic_energy(sim) - ke0) < ELASTIC_KE_TOL * ke0, (kinetic_energy(sim), ke0)
 
 
@@ -242,11 +240,69 @@ def _check_pile(sim, trace):
     assert np.all(np.isfinite(st.velocities)) and np.linalg.norm(st.velocities, axis=1).max() < 0.3  # free-fall speed from 2 mm is 0.2 m/s
 
 
+def _bounce_pair(device):
+    rng = np.random.default_rng(42)
+    axes = np.array([[0.4e-3, 0.2e-3, 0.1e-3], [0.3e-3, 0.25e-3, 0.12e-3]])
+    q = rng.normal(size=(2, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    pos = [[-0.45e-3, 0.05e-3, 0.02e-3], [0.45e-3, -0.05e-3, 0.0]]
+    return warpmag.Simulation.from_arrays(
+        make_scene(dt=5e-7, e=1.0, mu=0.0), pos, q, axes, device=device,
+        velocities=[[0.2, 0, 0], [-0.2, 0.04, 0]], angular_velocities=[[0, 0, 100.0], [80.0, 0, 0]],
+    )  # fmt: skip
+
+
+def test_contact_radius_is_kept_per_contact_and_survives_resume(device, tmp_path):
+    """R* is stored at first touch and kept; a checkpoint taken mid-contact resumes bit for bit."""
+    import h5py
+
+    from warpmag.io_h5md import read_trajectory
+
+    probe = _bounce_pair(device)
+    stage = probe.solver.stages[0]
+    while not stage.contact_count.numpy().any():
+        probe.step(10)
+    start = probe.wp_state.step
+    r_first = stage.history_radius.numpy()[:, 0].copy()
+    assert list(stage.history_partner.numpy()[:, 0]) == [1, 0] and r_first[0] == r_first[1] > 0.0
+    while stage.contact_count.numpy().any():
+        probe.step(10)
+        if stage.contact_count.numpy().any():
+            # the stored R* is the first step's, although the contact points have moved
+            assert np.array_equal(stage.history_radius.numpy()[:, 0], r_first)
+    end = probe.wp_state.step
+    assert end - start >= 40
+    total, every = end + 20, 10
+    stop = ((start + end) // 2) // every * every
+    full = _bounce_pair(device)
+    full.run(total, progress=False, out_dir=tmp_path / "full", frames=total // every)
+    part = _bounce_pair(device)
+    part.run(total, progress=False, out_dir=tmp_path / "part", frames=total // every, stop_at=stop)
+    with h5py.File(tmp_path / "part" / "checkpoint.h5", "r") as f:
+        assert list(f["stages/contacts/history_partner"][:, 0]) == [1, 0]  # mid-contact
+    import shutil
+
+    shutil.copytree(tmp_path / "part", tmp_path / "amnesia")
+    warpmag.Simulation.resume(tmp_path / "part", device=device).run(progress=False, out_dir=tmp_path / "part")
+    a = read_trajectory(tmp_path / "full" / "trajectory.h5")
+    b = read_trajectory(tmp_path / "part" / "trajectory.h5")
+    np.testing.assert_array_equal(a["position"], b["position"])
+    # without the stored contact the resumed run recomputes R* and departs from the original
+    with h5py.File(tmp_path / "amnesia" / "checkpoint.h5", "a") as f:
+        del f["stages"]
+    warpmag.Simulation.resume(tmp_path / "amnesia", device=device).run(progress=False, out_dir=tmp_path / "amnesia")
+    c = read_trajectory(tmp_path / "amnesia" / "trajectory.h5")
+    assert not np.array_equal(a["position"][-1], c["position"][-1])
+
+
 def test_dense_pile_settles_without_energy_gain(device):
     """Drop 300 mixed shapes (needles 5:1 and 20:1, discs) onto the plate: none falls through, energy never rises."""
     sim, trace = _pile(device, 300, 4000)
     _check_pile(sim, trace)
-    assert sim.solver.stages[0].contact_count.numpy().sum() > 100  # a real pile, many contacts
+    # a real pile, many contacts: that the drop was dense, not a physics result. The count is
+    # chaotic in the force details (94 with R* kept per contact, 114 with R* following the
+    # contact points, same strewing), hence the margin.
+    assert sim.solver.stages[0].contact_count.numpy().sum() > 60
 
 
 @pytest.mark.slow

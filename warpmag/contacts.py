@@ -24,12 +24,19 @@ class ContactStage:
     Perram-Wertheim starts cold every step: a per-contact warm start measured no faster
     (docs/design/contacts.md).
 
+    Each contact keeps the R* of its first touching step (``kernels.contact``: the normal force
+    is then conservative); the per-particle lists of touching partners are the stage's own state,
+    saved in checkpoints (:meth:`persistent_arrays`).
+
     Attributes:
         contact_count: touching contacts per particle after the last ``eval``, int32 (N,).
     """
 
     name = "contacts"
     capturable = True
+    history_slots = 16
+    """Touching partners remembered per particle (R* kept per contact); a dense pile of
+    ellipsoids touches at most about 12 neighbours."""
 
     def __init__(self, model):
         self.model = model
@@ -41,6 +48,15 @@ class ContactStage:
         self.method = CONTACT_METHODS[cfg.method]
         self.grid = wp.HashGrid(128, 128, 16, device=dev)
         self.contact_count = wp.zeros(n, dtype=wp.int32, device=dev)
+        k = self.history_slots
+        self.history_partner = wp.full((n, k), -1, dtype=wp.int32, device=dev)
+        self.history_radius = wp.zeros((n, k), dtype=float, device=dev)
+        self._partner_out = wp.full((n, k), -1, dtype=wp.int32, device=dev)
+        self._radius_out = wp.zeros((n, k), dtype=float, device=dev)
+
+    def persistent_arrays(self) -> dict[str, wp.array]:
+        """The stage's state that a resumed run needs to repeat bit for bit (by name)."""
+        return {"history_partner": self.history_partner, "history_radius": self.history_radius}
 
     def build_grid(self, state):
         """Bin the particle centres (the first half of :meth:`eval`)."""
@@ -68,10 +84,14 @@ class ContactStage:
                 state.particle_quat,
                 state.particle_vel,
                 state.particle_omega,
+                self.history_partner,
+                self.history_radius,
             ],
-            outputs=[state.particle_f, state.particle_tau, self.contact_count],
+            outputs=[state.particle_f, state.particle_tau, self.contact_count, self._partner_out, self._radius_out],
             device=model.device,
         )
+        wp.copy(self.history_partner, self._partner_out)
+        wp.copy(self.history_radius, self._radius_out)
 
     def eval(self, model, state):
         self.build_grid(state)

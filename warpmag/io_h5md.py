@@ -173,6 +173,8 @@ def save_checkpoint(path, snap: Snapshot, run_info: dict, scene_text: str):
     with h5py.File(tmp, "w") as f:
         for k in _CKPT_ARRAYS:
             f.create_dataset(k, data=getattr(snap, k))
+        for k, v in snap.stage_arrays.items():
+            f.create_dataset("stages/" + k, data=v)
         f.attrs["step"] = np.int64(snap.step)
         f.attrs["time"] = np.float64(snap.time)
         f.create_dataset("scene", data=scene_text, dtype=h5py.string_dtype("utf-8"))
@@ -185,6 +187,10 @@ def load_checkpoint(path) -> tuple[Snapshot, dict, str]:
     """Read a checkpoint: (snapshot, run_info, scene_text)."""
     with h5py.File(path, "r") as f:
         arrays = {k: f[k][:] for k in _CKPT_ARRAYS}
+        stages = {}
+        if "stages" in f:
+            f["stages"].visititems(lambda name, obj: stages.__setitem__(name, obj[:]) if isinstance(obj, h5py.Dataset) else None)
+        arrays["stage_arrays"] = stages
         step = int(f.attrs["step"])
         time = float(f.attrs["time"])
         raw = f["scene"][()]

@@ -103,6 +103,7 @@ class Simulation:
         self.wp_state = State(n, self.device)
         self.wp_state.assign(_initial.positions, _initial.orientations, _initial.velocities, _initial.angular_velocities, _initial.moments)
         self.solver = SolverSoftDEM(self.model, scene.simulation.dt)
+        self.solver.restore_persistent(_initial.stage_arrays)
         self.wp_state.set_step(_initial.step, self.solver.dt)
         self._resume_info: dict | None = None
         """Run settings read from a checkpoint (total steps, frames) when resumed."""
@@ -284,4 +285,5 @@ class Simulation:
                     },
                 )
         if checkpoint:
+            snap.stage_arrays = self.solver.persistent_arrays()
             save_checkpoint(out_dir / "checkpoint.h5", snap, run_info, self.scene.text)

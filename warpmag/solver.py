@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import warp as wp
 
 from .kernels import integrate as kint
@@ -107,6 +108,24 @@ class SolverSoftDEM:
         self.stages = stages
         self._graph = None
         self._graph_steps = 0
+
+    def persistent_arrays(self) -> dict[str, np.ndarray]:
+        """Host copies of the stages' own state (``"stage/name"`` -> array) for checkpoints."""
+        out = {}
+        for stage in self.stages:
+            for key, arr in getattr(stage, "persistent_arrays", dict)().items():
+                out[f"{stage.name}/{key}"] = arr.numpy().copy()
+        return out
+
+    def restore_persistent(self, arrays: dict[str, np.ndarray]):
+        """Load what :meth:`persistent_arrays` saved (a missing entry keeps the fresh state)."""
+        for stage in self.stages:
+            for key, arr in getattr(stage, "persistent_arrays", dict)().items():
+                src = arrays.get(f"{stage.name}/{key}")
+                if src is not None:
+                    if src.shape != arr.shape:
+                        raise ValueError(f"checkpoint: {stage.name}/{key} has shape {src.shape}, expected {arr.shape}")
+                    arr.assign(wp.array(src, dtype=arr.dtype, device=arr.device))
 
     def step(self, state: State):
         """Advance ``state`` by one time step (launches only; no host synchronisation)."""

@@ -5,7 +5,7 @@ Shapes are (particle_count,). Orientation quaternions are (x, y, z, w), body to 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import warp as wp
@@ -31,6 +31,8 @@ class Snapshot:
     """Magnetic moments [A m^2], (N, 3)."""
     semi_axes: np.ndarray
     """Semi-axes (a, b, c) [m], (N, 3)."""
+    stage_arrays: dict = field(default_factory=dict)
+    """The solver stages' own state (``"stage/name"`` -> array), filled only for checkpoints."""
 
 
 class State:
