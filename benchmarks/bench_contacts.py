@@ -13,7 +13,7 @@ degrees, sizes scaled by a factor log-uniform in [1/spread, spread]: a settled l
 overlaps (the overlaps of a settled pile are Hertz-small).
 
 Usage:
-    python benchmarks/bench_contacts.py --device cpu --n 2000 5000 10000 [--spread 2] [--json out.json]
+    python benchmarks/bench_contacts.py --device cpu --n 2000 5000 10000 [--spread 2] [--order lattice shuffled] [--json out.json]
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ def _time(fn, device, repeat):
     return float(np.median(best))
 
 
-def run_case(n: int, aspect: float, spread: float, device: str, repeat: int, seed: int = 42) -> dict:
+def run_case(n: int, aspect: float, spread: float, device: str, repeat: int, seed: int = 42, order: str = "lattice") -> dict:
     import warpmag
     from warpmag.contacts import CONTACT_METHODS
     from warpmag.geometry import ellipsoid_overlap
@@ -64,12 +64,15 @@ def run_case(n: int, aspect: float, spread: float, device: str, repeat: int, see
 
     rng = np.random.default_rng(seed)
     pos, quat, axes, extent = monolayer(n, aspect, spread, rng)
+    if order == "shuffled":  # memory order unrelated to space, as in a freshly strewn run
+        perm = rng.permutation(n)
+        pos, quat, axes = pos[perm], quat[perm], axes[perm]
     size = [2 * extent[0] + 0.01, 2 * extent[1] + 0.01]
     scene = parse_scene(f"[plate]\nsize = {size}\n[physics]\nmagnetism = false\n", path="<bench_contacts>")
     sim = warpmag.Simulation.from_arrays(scene, pos, quat, axes, device=device)
     model, state = sim.model, sim.wp_state
     stage = next(s for s in sim.solver.stages if s.name == "contacts")
-    out = {"n": n, "aspect": aspect, "spread": spread}
+    out = {"n": n, "aspect": aspect, "spread": spread, "order": order}
 
     out["grid_build_us"] = 1e6 * _time(lambda: stage.build_grid(state), device, repeat)
     cand = wp.zeros(n, dtype=wp.int32, device=device)
@@ -122,14 +125,16 @@ def main():
     p.add_argument("--aspect", type=float, default=5.0)
     p.add_argument("--spread", type=float, nargs="+", default=[1.0, 2.0], help="size spread factors (1: uniform sizes)")
     p.add_argument("--repeat", type=int, default=5)
+    p.add_argument("--order", nargs="+", default=["lattice"], choices=["lattice", "shuffled"], help="particle memory order: lattice rows, or a random permutation")
     p.add_argument("--json", default=None, help="write the results to this JSON file")
     args = p.parse_args()
     wp.config.quiet = True
     wp.init()
-    rows = [run_case(n, args.aspect, s, args.device, args.repeat) for s in args.spread for n in args.n]
+    rows = [run_case(n, args.aspect, s, args.device, args.repeat, order=o) for o in args.order for s in args.spread for n in args.n]
     cols = [
         ("N", "n", "{:d}"),
         ("spread", "spread", "{:.1f}"),
+        ("order", "order", "{}"),
         ("cand/p", "candidates_per_particle", "{:.1f}"),
         ("caps/p", "capsule_pass_per_particle", "{:.1f}"),
         ("touch/p", "touching_per_particle", "{:.2f}"),

@@ -44,6 +44,7 @@ elif [ "$part" = bench ]; then
   t 120 python3 -m pytest tests -q -x --device $dev -p no:cacheprovider --deselect tests/test_scenes.py 2>&1 | tail -5
   t 140 python3 -m warpmag bench --device $dev --output "$OUT/json/step.json"
   t 100 python3 benchmarks/bench_contacts.py --device $dev --n 10000 100000 1000000 --json "$OUT/json/contacts.json"
+  t 50 python3 benchmarks/bench_contacts.py --device $dev --n 1000000 --spread 1 --order shuffled --json "$OUT/json/contacts_shuffled.json"
   t 100 python3 benchmarks/bench_magnetics.py --device $dev --n 10000 100000 1000000 --far none fft --json "$OUT/json/magnetics.json"
   t 80 python3 benchmarks/bench_render.py --device $dev --particles 100000 1000000 --width 1920 --height 1080 --output "$OUT/json/render.json"
   if [ -n "${FULL:-}" ]; then

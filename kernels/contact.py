@@ -162,7 +162,10 @@ def eval_contact_ellipsoid(
         # R* of a contact that was touching at the previous step
         r_fixed = float(0.0)
         for k in range(slots):
-            if history_partner[i, k] == j:
+            partner = history_partner[i, k]
+            if partner < 0:  # the list is packed: the rest is free
+                break
+            if partner == j:
                 r_fixed = history_radius[i, k]
         if i < j:
             touching, fa, ta, tb, lam, depth, r_eff = pair_contact_wrench(
