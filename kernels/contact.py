@@ -167,22 +167,20 @@ def eval_contact_ellipsoid(
                 break
             if partner == j:
                 r_fixed = history_radius[i, k]
-        if i < j:
-            touching, fa, ta, tb, lam, depth, r_eff = pair_contact_wrench(
-                xi, qi, hi, vi, wi, mi, ii,
-                xj, particle_quat[j], hj, particle_vel[j], particle_omega[j], particle_mass[j], particle_inertia[j],
-                material, method, lam0, pw_iter_max, newton_iter_max, descent_iter_max, r_fixed,
-            )  # fmt: skip
-            if touching:
+        # one call site for both orders: the i-thread and the j-thread run the same instructions
+        # on the same (A, B) inputs (two inlined copies may be contracted into FMAs differently)
+        a = wp.min(i, j)
+        b = wp.max(i, j)
+        touching, fa, ta, tb, lam, depth, r_eff = pair_contact_wrench(
+            particle_pos[a], particle_quat[a], particle_axes[a], particle_vel[a], particle_omega[a], particle_mass[a], particle_inertia[a],
+            particle_pos[b], particle_quat[b], particle_axes[b], particle_vel[b], particle_omega[b], particle_mass[b], particle_inertia[b],
+            material, method, lam0, pw_iter_max, newton_iter_max, descent_iter_max, r_fixed,
+        )  # fmt: skip
+        if touching:
+            if i == a:
                 f += fa
                 t += ta
-        else:
-            touching, fa, ta, tb, lam, depth, r_eff = pair_contact_wrench(
-                xj, particle_quat[j], hj, particle_vel[j], particle_omega[j], particle_mass[j], particle_inertia[j],
-                xi, qi, hi, vi, wi, mi, ii,
-                material, method, lam0, pw_iter_max, newton_iter_max, descent_iter_max, r_fixed,
-            )  # fmt: skip
-            if touching:
+            else:
                 f -= fa
                 t += tb
         if touching:

@@ -515,3 +515,28 @@ def test_runs_repeat_bit_for_bit(device):
 
     for a, b in zip(run(), run()):
         np.testing.assert_array_equal(a, b)
+
+
+def test_hash_grid_dims_cover_the_plate_and_do_not_change_the_forces(device):
+    """The contact grid spans the plate (no aliasing); an aliased grid gives the same forces."""
+    from warpmag.contacts import hash_grid_dims
+
+    assert hash_grid_dims((0.1, 0.07), 1e-3)[:2] == (102, 72)
+    nx, ny, nz = hash_grid_dims((2.0, 2.0), 1e-4)  # 4e8 cells wanted: capped, still square
+    assert nx * ny * nz <= 1 << 23 and abs(nx - ny) <= 1
+    # a touching monolayer: needles 0.25 x 0.05 mm at 0.995 of the contact spacing, jittered
+    rng = np.random.default_rng(3)
+    ix, iy = np.meshgrid(np.arange(8), np.arange(20), indexing="ij")
+    pos = np.stack([ix.ravel() * 0.4975e-3 + 0.25e-3 * (iy.ravel() % 2), iy.ravel() * 0.0995e-3, np.full(ix.size, 0.05e-3)], 1)
+    ang = np.radians(rng.uniform(-10, 10, ix.size))
+    quat = np.stack([0 * ang, 0 * ang, np.sin(ang / 2), np.cos(ang / 2)], 1)
+    sim = warpmag.Simulation.from_arrays(make_scene(), pos, quat, np.tile([0.25e-3, 0.05e-3, 0.05e-3], (ix.size, 1)), device=device)
+    stage = sim.solver.stages[0]
+    f_fit, t_fit = stage_wrench(sim, "contacts")
+    assert stage.grid_dims == hash_grid_dims(sim.scene.plate.size, stage.cell)
+    stage.grid = wp.HashGrid(4, 4, 4, device=sim.device)  # every cell aliased many times
+    f_alias, t_alias = stage_wrench(sim, "contacts")
+    assert np.abs(f_fit).max() > 0
+    # same pairs, summed in another order: equal to float32 rounding of the sums
+    np.testing.assert_allclose(f_alias, f_fit, rtol=1e-5, atol=1e-6 * np.abs(f_fit).max())
+    np.testing.assert_allclose(t_alias, t_fit, rtol=1e-5, atol=1e-6 * np.abs(t_fit).max())

@@ -9,9 +9,27 @@ from .kernels import colliders as kcol
 from .kernels import contact as kcontact
 from .kernels import ellipsoid as kell
 
-__all__ = ["ContactStage", "ColliderStage", "CONTACT_METHODS", "collider_arrays", "build_collider_stage"]
+__all__ = ["hash_grid_dims", "ContactStage", "ColliderStage", "CONTACT_METHODS", "collider_arrays", "build_collider_stage"]
 
 CONTACT_METHODS = {"descent": kell.CONTACT_METHOD_DESCENT, "perram_wertheim": kell.CONTACT_METHOD_PW, "depth": kell.CONTACT_METHOD_DEPTH}
+
+
+def hash_grid_dims(plate_size, cell: float, layers: int = 8, max_cells: int = 1 << 23) -> tuple[int, int, int]:
+    """Hash-grid dimensions that cover the plate with cells of edge ``cell`` [m] without aliasing.
+
+    A ``wp.HashGrid`` folds space periodically onto its ``dim_x x dim_y x dim_z`` cells; a plate
+    wider than the grid makes distant cells share buckets, and every query then walks the
+    aliased particles too (with a fixed 128 x 128 x 16 grid the broad phase of a 1e6-needle
+    monolayer took 1.8x longer per particle than at 1e5: H100, benchmarks/bench_contacts.py,
+    2026-12-14). ``layers`` cells cover the height of a pile; the total is capped at
+    ``max_cells`` (8 bytes each), beyond which the plate's cells alias (still correct, slower).
+    """
+    if cell <= 0.0:
+        return (4, 4, 4)
+    nx = max(4, int(np.ceil(plate_size[0] / cell)) + 2)
+    ny = max(4, int(np.ceil(plate_size[1] / cell)) + 2)
+    shrink = max(1.0, (nx * ny * layers / max_cells) ** 0.5)
+    return (max(4, int(nx / shrink)), max(4, int(ny / shrink)), layers)
 
 
 class ContactStage:
@@ -46,7 +64,8 @@ class ContactStage:
         self.cell = 2.0 * self.a_max
         cfg = model.scene.contact
         self.method = CONTACT_METHODS[cfg.method]
-        self.grid = wp.HashGrid(128, 128, 16, device=dev)
+        self.grid_dims = hash_grid_dims(model.scene.plate.size, self.cell)
+        self.grid = wp.HashGrid(*self.grid_dims, device=dev)
         self.contact_count = wp.zeros(n, dtype=wp.int32, device=dev)
         k = self.history_slots
         self.history_partner = wp.full((n, k), -1, dtype=wp.int32, device=dev)
