@@ -312,6 +312,8 @@ class Renderer:
         self.device = wp.get_device(device)
         self.last_stats: dict = {}
         self._buffers: dict = {}
+        self._axes_key = None
+        self._axes_value = (0.0, 0.0)
         self._prims_cache = None
 
     # ---- buffers -----------------------------------------------------------------------
@@ -322,6 +324,21 @@ class Renderer:
             buf = wp.empty(shape, dtype=dtype, device=self.device)
             self._buffers[name] = buf
         return buf
+
+    def _axes_stats(self, semi_axes, axes: wp.array) -> tuple[float, float]:
+        """(smallest c, median a) [m] of the particles: the shadow-ray offset and the AO reach.
+
+        Kept for the last device array seen (its address and length), so a live simulation or
+        a benchmark re-rendering the same particles does no per-frame host work: semi-axes do not
+        change during a run. Host arrays are read directly.
+        """
+        key = (axes.ptr, axes.shape[0])
+        if not isinstance(semi_axes, np.ndarray) and self._axes_key == key:
+            return self._axes_value
+        a = np.asarray(semi_axes, dtype=np.float64).reshape(-1, 3) if isinstance(semi_axes, np.ndarray) else axes.numpy()
+        value = (float(a[:, 2].min()), float(np.median(a[:, 0])))
+        self._axes_key, self._axes_value = key, value
+        return value
 
     def _particles(self, positions, orientations, semi_axes):
         pos = _as_warp(positions, wp.vec3, self.device, 3)
@@ -503,7 +520,9 @@ class Renderer:
 
         if colors is None:
             colors = IRON_COLOR
-        col = np.broadcast_to(np.asarray(colors, dtype=np.float64), (n, 3))
+        col = np.asarray(colors, dtype=np.float64)
+        # one colour for all: a single entry (no per-particle host work or upload per frame)
+        col = col.reshape(1, 3) if col.size == 3 else np.broadcast_to(col, (n, 3))
         col_w = wp.array(srgb_to_linear(col).astype(np.float32), dtype=wp.vec3, device=self.device)
 
         part = splat.ParticleParams()
@@ -511,7 +530,7 @@ class Renderer:
         part.count = n
         part.bvh = wp.uint64(bvh.id if (shadows and bvh is not None) else 0)
 
-        axes_np = axes.numpy() if n else np.zeros((0, 3), np.float32)
+        c_min, a_typ = self._axes_stats(semi_axes, axes) if n else (0.0, 0.0)
         light = splat.LightParams()
         light.direction = tuple(float(v) for v in np.asarray(light_dir) / np.linalg.norm(light_dir))
         light.color = (2.3, 2.2, 2.05)
@@ -520,8 +539,8 @@ class Renderer:
         light.background = (0.05, 0.055, 0.06)
         light.soft_angle = 0.06
         scale = max(scene.plate_size) if scene is not None else 1.0
-        light.shadow_eps = float(0.01 * axes_np[:, 2].min()) if n else 1.0e-6 * scale
-        light.ao_distance = float(2.0 * np.median(axes_np[:, 0])) if (n and ambient_occlusion and shadows) else 0.0
+        light.shadow_eps = float(0.01 * c_min) if n else 1.0e-6 * scale
+        light.ao_distance = float(2.0 * a_typ) if (n and ambient_occlusion and shadows) else 0.0
         light.shadows = 1 if shadows else 0
         light.aa = aa
         light.seed = int(seed)

@@ -57,7 +57,7 @@ class ParticleParams:
     pos: wp.array[wp.vec3]  # centres [m], shape (particle_count,)
     quat: wp.array[wp.quat]  # orientations (x, y, z, w), body to world
     axes: wp.array[wp.vec3]  # semi-axes (a, b, c) [m]
-    color: wp.array[wp.vec3]  # linear RGB albedo
+    color: wp.array[wp.vec3]  # linear RGB albedo, one per particle or a single one for all
     count: int
     bvh: wp.uint64  # wp.Bvh id over the particles' world AABBs (0 when there is none)
 
@@ -737,7 +737,7 @@ def shade_pixels(
         n = ellipsoid_ray_normal(
             origin, direction, particles.pos[pid], particles.quat[pid], particles.axes[pid], t_part
         )
-        albedo = particles.color[pid]
+        albedo = particles.color[wp.min(pid, particles.color.shape[0] - 1)]
         material = particle_material
     else:
         albedo = prim_albedo(prims, k, origin + direction * t_prim)
