@@ -28,6 +28,21 @@ functions never form ``r^-5`` or ``r^-7`` products: they normalise ``r`` first a
 the constant by ``1/|r|`` one power at a time, so that with ``|r|`` in 1e-6..1 m and ``|m|``
 in 1e-12..1e-2 A·m² no intermediate leaves float32's normal range (tested at the extremes).
 
+Far-field order (``far_order``). Order 1 (the paper): cell s is one dipole M_s = sum_j m_j at
+its point x_s; the cell field B_t, G_t at x_t goes to particle i of cell t by B_t + G_t d_i,
+G_t, with d_i = x_i - x_t. Order 2 adds, on the source side, the first moment about x_s,
+Q_s = sum_j m_j (x_j - x_s)^T (only its symmetric traceless part Q' radiates, see
+``far_pair_order2``), and on the target side the next Taylor term with the
+second derivatives H_t[c][a, d] = d^2 B_a / dx_c dx_d of the far field at x_t:
+
+    B_far(x_i) = B_t + G_t d + 1/2 sum_c d_c H_t[c] d,   G_far(x_i) = G_t + sum_c d_c H_t[c],
+    B_t = sum_s T(R) M_s - dT/dR : Q_s,   G_t = sum_s dT/dR M_s - d2T/dR2 : Q_s,
+    H_t = sum_s d2T/dR2 M_s,   R = x_t - x_s,  T(R) = mu0/(4 pi) grad grad (1/|R|).
+
+B keeps every term of order <= 2 in (|x_j - x_s|, |d|) / |R| except the one with the second
+moment sum_j m_j (x_j - x_s)(x_j - x_s)^T (not implemented; docs/design/dipole.md measures it as
+the leading error left at order 2); G, one derivative further, every term of order <= 1.
+
 Variants (near rule, cell source position, far-field assignment) are runtime ``int`` flags,
 not ``wp.static`` factories: they are uniform across a launch (no divergence), and one module
 compiles once, which matters on the 2-core CPU CI (~2 s per module).
@@ -50,6 +65,9 @@ CELL_SOURCE_LATTICE = wp.constant(2)  # virtual dipole at cell centre + one glob
 FAR_ASSIGN_CONSTANT = wp.constant(0)  # each particle takes its cell's far field
 FAR_ASSIGN_TAYLOR = wp.constant(1)  # B_far(x_i) = B_cell + G_cell (x_i - x_cell)
 CELL_COORD_NONE = wp.constant(-(2**30))  # cell coordinate of the zero-moment run of particles outside the lattice
+
+FAR_ORDER_DIPOLE = wp.constant(1)  # one dipole per cell, first-order Taylor step to the particle (the paper)
+FAR_ORDER_QUADRUPOLE = wp.constant(2)  # + the cell's first moment, second-order Taylor step
 
 
 # ---------------------------------------------------------------------------------------------
@@ -111,6 +129,13 @@ def dipole_pair_force(m_i: wp.vec3, m_j: wp.vec3, r_ij: wp.vec3):
 def dipole_pair_torque(m_i: wp.vec3, m_j: wp.vec3, r_ij: wp.vec3):
     """Torque [N·m] on dipole ``m_i`` about its own centre from dipole ``m_j``: m_i x B_j(r_ij)."""
     return wp.cross(m_i, dipole_field(m_j, r_ij))
+
+
+@wp.func
+def symmetric_traceless(a: wp.mat33d):
+    """(A + A^T)/2 - tr(A)/3 I."""
+    s = wp.float64(0.5) * (a + wp.transpose(a))
+    return s - wp.diag(wp.vec3d(wp.trace(s) / wp.float64(3.0)))
 
 
 @wp.func
@@ -331,6 +356,7 @@ def compute_cell_dipoles(
     cell_dims: wp.vec3i,
     h: float,
     cell_source: int,
+    far_order: int,
     # State in:
     particle_pos: wp.array[wp.vec3],
     particle_moment: wp.array[wp.vec3],
@@ -339,6 +365,7 @@ def compute_cell_dipoles(
     cell_pos_out: wp.array[wp.vec3],
     cell_offset_out: wp.array[wp.vec3],
     cell_moment_out: wp.array[wp.vec3],
+    cell_quad_out: wp.array[wp.mat33],
     particle_cell_index_out: wp.array[wp.int32],
 ):
     """Virtual dipole of each occupied cell: moment sum and position x_c (see ``CELL_SOURCE_*``).
@@ -351,6 +378,12 @@ def compute_cell_dipoles(
     For ``CELL_SOURCE_LATTICE`` x_c is the cell centre here; ``compute_lattice_cell_pos`` then
     adds the global offset. ``cell_offset_out`` is the centroid minus the cell centre. The run of
     particles outside the lattice (key nx ny nz) gets a zero moment and cell index -1.
+
+    ``far_order = 2`` also writes the cell's first moment [A·m³] (``cell_quad_out``, not
+    touched at order 1): the symmetric traceless part of Q = sum_j m_j (x_j - x_c)^T, summed in
+    float64 about the cell centre and shifted, Q = Q_centre - M (x_c - centre)^T. For the
+    lattice source it is left about the centre, unreduced; ``compute_lattice_cell_pos`` shifts
+    and reduces it once the offset is known.
     """
     t = wp.tid()
     if t >= run_count[0]:
@@ -364,6 +397,8 @@ def compute_cell_dipoles(
         cell_pos_out[t] = wp.vec3(0.0)
         cell_offset_out[t] = wp.vec3(0.0)
         cell_moment_out[t] = wp.vec3(0.0)
+        if far_order == FAR_ORDER_QUADRUPOLE:
+            cell_quad_out[t] = wp.mat33(0.0)
         return
     ix = key % cell_dims[0]
     iy = (key / cell_dims[0]) % cell_dims[1]
@@ -375,12 +410,16 @@ def compute_cell_dipoles(
     m_sum = wp.vec3d(0.0)
     m_abs = wp.float64(0.0)
     d_mean = wp.vec3d(0.0)
+    q_sum = wp.mat33d(0.0)
     for k in range(start, end):
         j = sorted_index[k]
         m_j = wp.vec3d(particle_moment[j])
         m_sum += m_j
         m_abs += wp.length(m_j)
-        d_mean += wp.vec3d(particle_pos[j] - center)  # offsets from the centre keep float64 sums small
+        d_j = wp.vec3d(particle_pos[j] - center)  # offsets from the centre keep float64 sums small
+        d_mean += d_j
+        if far_order == FAR_ORDER_QUADRUPOLE:
+            q_sum += wp.outer(m_j, d_j)
         particle_cell_index_out[j] = t
     d_mean = d_mean / wp.float64(end - start)
     offset = wp.vec3d(0.0)
@@ -404,6 +443,11 @@ def compute_cell_dipoles(
     cell_pos_out[t] = center + wp.vec3(offset)
     cell_offset_out[t] = wp.vec3(d_mean)
     cell_moment_out[t] = wp.vec3(m_sum)
+    if far_order == FAR_ORDER_QUADRUPOLE:
+        if cell_source == CELL_SOURCE_LATTICE:
+            cell_quad_out[t] = wp.mat33(q_sum)  # about the centre; compute_lattice_cell_pos shifts it
+        else:
+            cell_quad_out[t] = wp.mat33(symmetric_traceless(q_sum - wp.outer(m_sum, offset)))
 
 
 @wp.kernel
@@ -438,16 +482,27 @@ def compute_lattice_cell_pos(
     run_count: wp.array[wp.int32],
     lattice_offset: wp.array[wp.vec3],
     h: float,
+    far_order: int,
+    cell_moment: wp.array[wp.vec3],
     # out:
     cell_pos_out: wp.array[wp.vec3],
+    cell_quad: wp.array[wp.mat33],
 ):
-    """Lattice virtual-dipole position of each occupied cell: (c + 1/2) h + global offset."""
+    """Lattice virtual-dipole position of each occupied cell: (c + 1/2) h + global offset.
+
+    At ``far_order = 2`` also moves the first moment (in ``cell_quad``, about the centre) to that
+    point and keeps its symmetric traceless part: Q = Q_centre - M offset^T. The run of particles
+    outside the lattice has M = Q = 0 and stays zero.
+    """
     t = wp.tid()
     if t >= run_count[0]:
         return
     c = cell_coord[t]
     center = wp.vec3((float(c[0]) + 0.5) * h, (float(c[1]) + 0.5) * h, (float(c[2]) + 0.5) * h)
     cell_pos_out[t] = center + lattice_offset[0]
+    if far_order == FAR_ORDER_QUADRUPOLE:
+        q = wp.mat33d(cell_quad[t]) - wp.outer(wp.vec3d(cell_moment[t]), wp.vec3d(lattice_offset[0]))
+        cell_quad[t] = wp.mat33(symmetric_traceless(q))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -463,6 +518,7 @@ def eval_far_cells_direct(
     cell_moment: wp.array[wp.vec3],
     run_count: wp.array[wp.int32],
     want_grad: int,
+    far_due: wp.array[wp.int32],
     # out:
     cell_field_out: wp.array[wp.vec3],
     cell_field_grad_out: wp.array[wp.mat33],
@@ -471,11 +527,12 @@ def eval_far_cells_direct(
 
     ``cell_pos`` is both where a cell's virtual dipole sits and where its far field is evaluated:
     in a layer thinner than h the particles sit far from the geometric cell centres, and using
-    the same point on both sides cancels that common offset.
+    the same point on both sides cancels that common offset. Does nothing when
+    ``far_due[0] == 0`` (``far_every`` > 1: the cached far field of an earlier call is reused).
     """
     t = wp.tid()
     count = run_count[0]
-    if t >= count:
+    if t >= count or far_due[0] == 0:
         return
     c_t = cell_coord[t]
     x_t = cell_pos[t]
@@ -493,6 +550,204 @@ def eval_far_cells_direct(
     cell_field_grad_out[t] = wp.mat33(g)
 
 
+vec10d = wp.types.vector(length=10, dtype=wp.float64)  # distinct components of a symmetric 3-tensor
+
+
+@wp.func
+def far_pair_order2(m: wp.vec3, q: wp.mat33, r: wp.vec3):
+    """Order-2 far-field terms of one source cell (moment ``m`` [A·m²], first moment ``q`` [A·m³]).
+
+    A group of dipoles m_j at x_s + d_j seen from r = x - x_s has, to first order in d_j,
+    B_a = T_ab(r) M_b - dT_ab/dr_c Q_bc with Q = sum_j m_j d_j^T and T = k grad grad (1/|r|).
+    dT/dr is fully symmetric and traceless, so only the symmetric traceless part of Q radiates;
+    ``q`` must be that part (``compute_cell_dipoles`` stores it). With n = r/|r|, mu = m·n,
+    s = n·q n and c_p = mu0/(4 pi |r|^p), the three returned terms are
+
+        B = c3 (3 mu n - m) - 3 c4 (2 q n - 5 s n)                                          [T]
+        G = dB/dx = 3 c4 (n m^T + m n^T + mu I - 5 mu n n^T)
+            - c5 (105 s n n^T - 30 (n (q n)^T + (q n) n^T) - 15 s I + 6 q)                  [T/m]
+        H_acd = d²B_a/dx_c dx_d of the dipole part, fully symmetric, its ten distinct components
+            in the order 000 001 002 011 012 022 111 112 122 222 (vec10d)                    [T/m²]
+              = p n_a n_c n_d + v_a n_c n_d + v_c n_a n_d + v_d n_a n_c + w_a d_cd + w_c d_ad + w_d d_ac,
+            p = 105 c5 mu, v = -15 c5 m, w = c5 (3 m - 15 mu n).
+
+    G is symmetric and traceless, H traceless in every pair. One normalisation serves all terms.
+    Zero for |r| < DIPOLE_R_MIN.
+    """
+    d = wp.length(r)
+    if d < DIPOLE_R_MIN:
+        return wp.vec3(0.0), wp.mat33(0.0), vec10d()
+    inv_d = 1.0 / d
+    n = r * inv_d
+    c3 = MU0_OVER_4PI * inv_d * inv_d * inv_d
+    c4 = c3 * inv_d
+    c5 = c4 * inv_d
+    mu = wp.dot(m, n)
+    qn = q * n
+    s = wp.dot(n, qn)
+    b = c3 * (3.0 * mu * n - m) - (3.0 * c4) * (2.0 * qn - (5.0 * s) * n)
+    u = (3.0 * c4) * m + (30.0 * c5) * qn
+    g = wp.outer(n, u) + wp.outer(u, n) + (-15.0 * c4 * mu - 105.0 * c5 * s) * wp.outer(n, n)
+    g += wp.diag(wp.vec3(3.0 * c4 * mu + 15.0 * c5 * s)) - (6.0 * c5) * q
+    p = 105.0 * c5 * mu
+    v = (-15.0 * c5) * m
+    w = c5 * (3.0 * m - (15.0 * mu) * n)
+    x = n[0]
+    y = n[1]
+    z = n[2]
+    h = vec10d(
+        wp.float64(p * x * x * x + 3.0 * v[0] * x * x + 3.0 * w[0]),
+        wp.float64(p * x * x * y + 2.0 * v[0] * x * y + v[1] * x * x + w[1]),
+        wp.float64(p * x * x * z + 2.0 * v[0] * x * z + v[2] * x * x + w[2]),
+        wp.float64(p * x * y * y + v[0] * y * y + 2.0 * v[1] * x * y + w[0]),
+        wp.float64(p * x * y * z + v[0] * y * z + v[1] * x * z + v[2] * x * y),
+        wp.float64(p * x * z * z + v[0] * z * z + 2.0 * v[2] * x * z + w[0]),
+        wp.float64(p * y * y * y + 3.0 * v[1] * y * y + 3.0 * w[1]),
+        wp.float64(p * y * y * z + 2.0 * v[1] * y * z + v[2] * y * y + w[2]),
+        wp.float64(p * y * z * z + v[1] * z * z + 2.0 * v[2] * y * z + w[1]),
+        wp.float64(p * z * z * z + 3.0 * v[2] * z * z + 3.0 * w[2]),
+    )
+    return b, g, h
+
+
+@wp.kernel
+def eval_far_cells_direct_order2(
+    # Cells:
+    cell_coord: wp.array[wp.vec3i],
+    cell_pos: wp.array[wp.vec3],
+    cell_moment: wp.array[wp.vec3],
+    cell_quad: wp.array[wp.mat33],
+    run_count: wp.array[wp.int32],
+    far_due: wp.array[wp.int32],
+    # out:
+    cell_field_out: wp.array[wp.vec3],
+    cell_field_grad_out: wp.array[wp.mat33],
+    cell_field_hess_out: wp.array2d[wp.mat33],
+):
+    """``eval_far_cells_direct`` at ``far_order = 2``: first moments in, second derivatives out.
+
+    At cell t, with R = x_t - x_s over the occupied cells s outside t's block:
+
+        B_t = sum_s B_dip(M_s, R) + B_q(Q_s, R)        (far_pair_order2)
+        G_t = sum_s G_dip(M_s, R) + G_q(Q_s, R)
+        H_t[c] = sum_s d2B_dip(M_s, R)/dx_c dx
+
+    Always all three: the second-order Taylor step of B to the particles needs G and H, so there
+    is no field-only variant. One thread per target cell, float64 sums in source order
+    (deterministic).
+    """
+    t = wp.tid()
+    count = run_count[0]
+    if t >= count or far_due[0] == 0:
+        return
+    c_t = cell_coord[t]
+    x_t = cell_pos[t]
+    b = wp.vec3d(0.0)
+    g = wp.mat33d(0.0)
+    h = vec10d()
+    for s in range(count):
+        if dipole_cells_adjacent(c_t, cell_coord[s]):
+            continue
+        b_s, g_s, h_s = far_pair_order2(cell_moment[s], cell_quad[s], x_t - cell_pos[s])
+        b += wp.vec3d(b_s)
+        g += wp.mat33d(g_s)
+        h += h_s
+    cell_field_out[t] = wp.vec3(b)
+    cell_field_grad_out[t] = wp.mat33(g)
+    # hess[t, c][a, d] = H_acd from the distinct components (fully symmetric)
+    cell_field_hess_out[t, 0] = wp.mat33(wp.mat33d(h[0], h[1], h[2], h[1], h[3], h[4], h[2], h[4], h[5]))
+    cell_field_hess_out[t, 1] = wp.mat33(wp.mat33d(h[1], h[3], h[4], h[3], h[6], h[7], h[4], h[7], h[8]))
+    cell_field_hess_out[t, 2] = wp.mat33(wp.mat33d(h[2], h[4], h[5], h[4], h[7], h[8], h[5], h[8], h[9]))
+
+
+@wp.kernel
+def advance_far_clock(
+    far_every: int,
+    # in/out:
+    far_clock: wp.array[wp.int32],
+    # out:
+    far_due_out: wp.array[wp.int32],
+):
+    """One thread: the far field is due on every ``far_every``-th call (the first one included).
+
+    due = (clock mod far_every == 0), then clock += 1; on the device, so a captured CUDA graph
+    replays the pattern instead of freezing one decision.
+    """
+    k = far_clock[0]
+    if k % far_every == 0:
+        far_due_out[0] = 1
+    else:
+        far_due_out[0] = 0
+    far_clock[0] = (k + 1) % far_every
+
+
+@wp.kernel
+def store_far_cache(
+    far_due: wp.array[wp.int32],
+    far_order: int,
+    cell_origin: wp.vec3i,
+    cell_dims: wp.vec3i,
+    run_key: wp.array[wp.int32],
+    run_count: wp.array[wp.int32],
+    cell_pos: wp.array[wp.vec3],
+    cell_field: wp.array[wp.vec3],
+    cell_field_grad: wp.array[wp.mat33],
+    cell_field_hess: wp.array2d[wp.mat33],
+    particle_cell_index: wp.array[wp.int32],
+    # out:
+    cache_lattice_out: wp.array[wp.vec3i],
+    cache_key_out: wp.array[wp.int32],
+    cache_count_out: wp.array[wp.int32],
+    cache_pos_out: wp.array[wp.vec3],
+    cache_field_out: wp.array[wp.vec3],
+    cache_field_grad_out: wp.array[wp.mat33],
+    cache_field_hess_out: wp.array2d[wp.mat33],
+    cache_particle_cell_out: wp.array[wp.int32],
+):
+    """When the far field was recomputed (``far_due[0] != 0``), keep it for the calls that reuse it.
+
+    Thread k copies run k (sorted dense key, expansion point, far field, its derivatives) and
+    particle k's cell index; thread 0 the run count and the lattice (origin, dims) the keys refer
+    to (without a fixed domain the lattice follows the bounding box and may differ later).
+    Launched with dim = particle capacity >= run count. The sorted keys let a later call find a
+    particle's current cell by bisection.
+    """
+    k = wp.tid()
+    if far_due[0] == 0:
+        return
+    if k == 0:
+        cache_count_out[0] = run_count[0]
+        cache_lattice_out[0] = cell_origin
+        cache_lattice_out[1] = cell_dims
+    cache_particle_cell_out[k] = particle_cell_index[k]
+    if k >= run_count[0]:
+        return
+    cache_key_out[k] = run_key[k]
+    cache_pos_out[k] = cell_pos[k]
+    cache_field_out[k] = cell_field[k]
+    cache_field_grad_out[k] = cell_field_grad[k]
+    if far_order == FAR_ORDER_QUADRUPOLE:
+        for c in range(3):
+            cache_field_hess_out[k, c] = cell_field_hess[k, c]
+
+
+@wp.func
+def far_cache_find(keys: wp.array[wp.int32], count: int, key: int):
+    """Index of ``key`` in the ascending ``keys[0:count]`` (bisection), -1 when it is absent."""
+    lo = int(0)
+    hi = count
+    while lo < hi:
+        mid = (lo + hi) / 2
+        if keys[mid] < key:
+            lo = mid + 1
+        else:
+            hi = mid
+    if lo < count:
+        if keys[lo] == key:
+            return lo
+    return -1
+
+
 @wp.kernel
 def add_far_field(
     # State in:
@@ -500,14 +755,25 @@ def add_far_field(
     particle_cell_index: wp.array[wp.int32],
     near_field: wp.array[wp.vec3],
     near_field_grad: wp.array[wp.mat33],
-    # Cells:
+    # Cells (the current ones, or with ``use_cache`` those of the last recomputation):
     cell_pos: wp.array[wp.vec3],
     cell_field: wp.array[wp.vec3],
     cell_field_grad: wp.array[wp.mat33],
+    cell_field_hess: wp.array2d[wp.mat33],
     far_assign: int,
+    far_order: int,
+    # Cache look-up (``far_every`` > 1):
+    use_cache: int,
+    cell_coord: wp.array[wp.vec3i],
+    cache_lattice: wp.array[wp.vec3i],
+    cache_key: wp.array[wp.int32],
+    cache_count: wp.array[wp.int32],
+    cache_particle_cell: wp.array[wp.int32],
     # out:
     field_out: wp.array[wp.vec3],
     field_grad_out: wp.array[wp.mat33],
+    far_field_out: wp.array[wp.vec3],
+    far_field_grad_out: wp.array[wp.mat33],
 ):
     """Total field = near + far, with the far field taken from the particle's own cell.
 
@@ -516,18 +782,47 @@ def add_far_field(
     Taylor assignment, B_far(x_i) = B_c + G_c (x_i - x_c) about the cell's point x_c, is first
     order inside the cell; it
     stays consistent with the near/far split because every particle of a cell excludes the same
-    27-cell block (interpolating between cells would mix different exclusion sets).
+    27-cell block (interpolating between cells would mix different exclusion sets). At
+    ``far_order = 2`` it is second order: B_far = B_c + G_c d + 1/2 sum_c d_c H_c[c] d and
+    G_far = G_c + sum_c d_c H_c[c], d = x_i - x_c.
+
+    With ``use_cache`` the cell arrays are the cache of the last recomputation (``far_every``):
+    the particle's current cell (``cell_coord[t]``, as a dense key of the cached lattice) is
+    looked up among the cached keys,
+    so a particle that crossed into a neighbouring cell takes that cell's far field, which
+    excludes the same block as its fresh near field; the Taylor step starts from the cached
+    expansion point. A cell that was empty then falls back to the particle's cell of that time.
+    ``far_field_out`` / ``far_field_grad_out`` receive the far part alone.
     """
     i = wp.tid()
     t = particle_cell_index[i]
+    if t >= 0 and use_cache != 0:
+        u = int(-1)
+        c = cell_coord[t] - cache_lattice[0]
+        nd = cache_lattice[1]
+        if c[0] >= 0 and c[1] >= 0 and c[2] >= 0 and c[0] < nd[0] and c[1] < nd[1] and c[2] < nd[2]:
+            u = far_cache_find(cache_key, cache_count[0], c[0] + nd[0] * (c[1] + nd[1] * c[2]))
+        if u < 0:
+            u = cache_particle_cell[i]
+        t = u
     if t < 0:
         # outside the far-field lattice: near field only
         field_out[i] = near_field[i]
         field_grad_out[i] = near_field_grad[i]
+        far_field_out[i] = wp.vec3(0.0)
+        far_field_grad_out[i] = wp.mat33(0.0)
         return
     b_far = cell_field[t]
     g_far = cell_field_grad[t]
     if far_assign == FAR_ASSIGN_TAYLOR:
-        b_far = b_far + g_far * (particle_pos[i] - cell_pos[t])
+        d = particle_pos[i] - cell_pos[t]
+        if far_order == FAR_ORDER_QUADRUPOLE:
+            dg = d[0] * cell_field_hess[t, 0] + d[1] * cell_field_hess[t, 1] + d[2] * cell_field_hess[t, 2]
+            b_far = b_far + g_far * d + 0.5 * (dg * d)
+            g_far = g_far + dg
+        else:
+            b_far = b_far + g_far * d
     field_out[i] = near_field[i] + b_far
     field_grad_out[i] = near_field_grad[i] + g_far
+    far_field_out[i] = b_far
+    far_field_grad_out[i] = g_far

@@ -21,6 +21,17 @@ Pair force and torque are the four Coulomb interactions ``mu0 Q_s Q_t p / (4 pi 
 the charges, ``p = r_ij + s d_i - t d_j``; each is central, so F_ji = -F_ij and
 tau_i + tau_j + r_ij x F_ij = 0 hold to rounding.
 
+**Smeared charges.** A charge can sit close to its particle's surface (moments off the long
+axis), so two touching or slightly overlapping particles could bring charges within micrometres
+and a near-singular 1/|p|² force would overpower the contact (the cause of filings ejected at
+tens of m/s from bar_magnet piles). With ``r_soft`` > 0 the kernel is that of a uniformly charged
+ball of radius ``r_soft`` inside it: p / max(|p|, r_soft)³, potential (3 r_soft² - |p|²) /
+(2 r_soft³) inside (continuous, still a potential). The simulation takes r_soft = rho_i + rho_j
+with rho = CHARGE_SMEAR c per particle, which two charges on the long axes of non-overlapping
+particles do not come within (side by side their axes are >= c_i + c_j apart; end to end the
+charges of 5:1 needles are 2.3 c apart), so touching configurations keep the exact charge
+force. ``r_soft = 0``: point charges.
+
 **Softened dipole.** The point-dipole pair energy with 1/r replaced by 1/s, s² = r² + eps²
 (a Plummer-smoothed dipole): ``U = k [m_i·m_j / s³ - 3 (m_i·r)(m_j·r) / s⁵]``, force -grad U,
 torque m_i x B_soft. eps = 0 gives the point dipole of ``warpmag.kernels.dipole`` exactly.
@@ -43,6 +54,7 @@ wp.set_module_options({"enable_backward": False})
 MU0_OVER_4PI = wp.constant(1.0e-7)  # mu0 / (4 pi) [T·m/A]
 CHARGE_PAIR_L_FLOOR = wp.constant(1.0e-3)  # minimum half-length l as a fraction of the long semi-axis a [-]
 CHARGE_R_MIN = wp.constant(1.0e-12)  # [m] charge-charge separations below this contribute nothing
+CHARGE_SMEAR = wp.constant(0.5)  # smearing radius rho of a particle's charges as a fraction of its minor semi-axis c [-]
 
 MODEL_POINT_DIPOLE = wp.constant(0)
 MODEL_CHARGE_PAIR = wp.constant(1)
@@ -80,9 +92,12 @@ def charge_pair_offset(m: wp.vec3, q: wp.quat, axes: wp.vec3):
 
 
 @wp.func
-def _coulomb_d(p: wp.vec3d):
-    """p / |p|³ [1/m²] in float64; zero for |p| < CHARGE_R_MIN."""
+def _coulomb_d(p: wp.vec3d, r_soft: wp.float64):
+    """p / max(|p|, r_soft)³ [1/m²] in float64; zero for |p| < CHARGE_R_MIN when r_soft = 0."""
     d = wp.length(p)
+    if d < r_soft:
+        inv = wp.float64(1.0) / r_soft
+        return p * (inv * inv * inv)
     if d < wp.float64(CHARGE_R_MIN):
         return wp.vec3d(0.0)
     inv = wp.float64(1.0) / d
@@ -90,9 +105,12 @@ def _coulomb_d(p: wp.vec3d):
 
 
 @wp.func
-def _coulomb_grad_d(p: wp.vec3d):
-    """d(p_a / |p|³)/dp_b = (delta_ab - 3 n_a n_b) / |p|³ [1/m³] in float64."""
+def _coulomb_grad_d(p: wp.vec3d, r_soft: wp.float64):
+    """d(p_a / |p|³)/dp_b = (delta_ab - 3 n_a n_b) / |p|³ [1/m³] in float64 (delta_ab / r_soft³ inside r_soft)."""
     d = wp.length(p)
+    if d < r_soft:
+        inv = wp.float64(1.0) / r_soft
+        return wp.identity(n=3, dtype=wp.float64) * (inv * inv * inv)
     if d < wp.float64(CHARGE_R_MIN):
         return wp.mat33d(0.0)
     inv = wp.float64(1.0) / d
@@ -112,68 +130,90 @@ def _charge(m: wp.vec3, d: wp.vec3):
 
 
 @wp.func
-def charge_pair_field(m: wp.vec3, d: wp.vec3, r: wp.vec3):
+def charge_pair_field(m: wp.vec3, d: wp.vec3, r: wp.vec3, r_soft: float):
     """Flux density B [T] at offset ``r`` [m] from the centre of a charge pair (moment m, offset d).
 
-    B = mu0/(4 pi) Q [(r - d)/|r - d|³ - (r + d)/|r + d|³], Q = |m| / (2 |d|).
+    B = mu0/(4 pi) Q [(r - d)/|r - d|³ - (r + d)/|r + d|³], Q = |m| / (2 |d|) (each charge
+    smeared over a ball of radius ``r_soft`` [m], 0 for point charges).
     """
     rd = wp.vec3d(r)
     dd = wp.vec3d(d)
+    rs = wp.float64(r_soft)
     c = wp.float64(MU0_OVER_4PI) * _charge(m, d)
-    return wp.vec3(c * (_coulomb_d(rd - dd) - _coulomb_d(rd + dd)))
+    return wp.vec3(c * (_coulomb_d(rd - dd, rs) - _coulomb_d(rd + dd, rs)))
 
 
 @wp.func
-def charge_pair_field_gradient(m: wp.vec3, d: wp.vec3, r: wp.vec3):
-    """Field gradient G[a, b] = dB_a/dx_b [T/m] at offset ``r`` from a charge pair (symmetric, traceless)."""
+def charge_pair_field_gradient(m: wp.vec3, d: wp.vec3, r: wp.vec3, r_soft: float):
+    """Field gradient G[a, b] = dB_a/dx_b [T/m] at offset ``r`` from a charge pair (symmetric; traceless outside r_soft)."""
     rd = wp.vec3d(r)
     dd = wp.vec3d(d)
+    rs = wp.float64(r_soft)
     c = wp.float64(MU0_OVER_4PI) * _charge(m, d)
-    return wp.mat33(c * (_coulomb_grad_d(rd - dd) - _coulomb_grad_d(rd + dd)))
+    return wp.mat33(c * (_coulomb_grad_d(rd - dd, rs) - _coulomb_grad_d(rd + dd, rs)))
 
 
 @wp.func
-def charge_pair_interaction(r_ij: wp.vec3, m_i: wp.vec3, d_i: wp.vec3, m_j: wp.vec3, d_j: wp.vec3):
+def charge_pair_interaction(r_ij: wp.vec3, m_i: wp.vec3, d_i: wp.vec3, m_j: wp.vec3, d_j: wp.vec3, r_soft: float):
     """Force on i [N] and torque on i about x_i [N·m] between two charge pairs, as a tuple.
 
     F = k Q_i Q_j sum_{s,t = ±1} s t p_st / |p_st|³, p_st = r_ij + s d_i - t d_j,
-    tau_i = sum_{s,t} s d_i x (k Q_i Q_j s t p_st / |p_st|³); k = mu0 / (4 pi). Float64 inside
+    tau_i = sum_{s,t} s d_i x (k Q_i Q_j s t p_st / |p_st|³); k = mu0 / (4 pi); |p_st| floored
+    at ``r_soft`` [m] (smeared charges, module docstring; 0: point charges). Float64 inside
     (see the module docstring for the measured float32 error).
     """
     r = wp.vec3d(r_ij)
     di = wp.vec3d(d_i)
     dj = wp.vec3d(d_j)
+    rs = wp.float64(r_soft)
     kqq = wp.float64(MU0_OVER_4PI) * _charge(m_i, d_i) * _charge(m_j, d_j)
-    c_pp = _coulomb_d(r + di - dj)  # s = +1, t = +1
-    c_pm = _coulomb_d(r + di + dj)  # s = +1, t = -1
-    c_mp = _coulomb_d(r - di - dj)  # s = -1, t = +1
-    c_mm = _coulomb_d(r - di + dj)  # s = -1, t = -1
+    c_pp = _coulomb_d(r + di - dj, rs)  # s = +1, t = +1
+    c_pm = _coulomb_d(r + di + dj, rs)  # s = +1, t = -1
+    c_mp = _coulomb_d(r - di - dj, rs)  # s = -1, t = +1
+    c_mm = _coulomb_d(r - di + dj, rs)  # s = -1, t = -1
     force = kqq * ((c_pp + c_mm) - (c_pm + c_mp))
     torque = kqq * wp.cross(di, (c_pp + c_mp) - (c_pm + c_mm))
     return wp.vec3(force), wp.vec3(torque)
 
 
 @wp.func
-def charge_pair_energy(r_ij: wp.vec3, m_i: wp.vec3, d_i: wp.vec3, m_j: wp.vec3, d_j: wp.vec3):
-    """Interaction energy U [J] of two charge pairs: k Q_i Q_j sum_{s,t} s t / |p_st| (float64)."""
+def _coulomb_potential_d(p: wp.vec3d, r_soft: wp.float64):
+    """1 / |p| [1/m], or the uniformly charged ball's (3 r_soft² - |p|²) / (2 r_soft³) inside r_soft."""
+    d = wp.length(p)
+    if d < r_soft:
+        return (wp.float64(3.0) * r_soft * r_soft - d * d) / (wp.float64(2.0) * r_soft * r_soft * r_soft)
+    return wp.float64(1.0) / d
+
+
+@wp.func
+def charge_pair_energy(r_ij: wp.vec3, m_i: wp.vec3, d_i: wp.vec3, m_j: wp.vec3, d_j: wp.vec3, r_soft: float):
+    """Interaction energy U [J] of two charge pairs: k Q_i Q_j sum_{s,t} s t / |p_st| (float64; smeared inside r_soft)."""
     r = wp.vec3d(r_ij)
     di = wp.vec3d(d_i)
     dj = wp.vec3d(d_j)
+    rs = wp.float64(r_soft)
     kqq = wp.float64(MU0_OVER_4PI) * _charge(m_i, d_i) * _charge(m_j, d_j)
-    one = wp.float64(1.0)
-    e = one / wp.length(r + di - dj) + one / wp.length(r - di + dj)
-    e = e - one / wp.length(r + di + dj) - one / wp.length(r - di - dj)
+    e = _coulomb_potential_d(r + di - dj, rs) + _coulomb_potential_d(r - di + dj, rs)
+    e = e - _coulomb_potential_d(r + di + dj, rs) - _coulomb_potential_d(r - di - dj, rs)
     return float(kqq * e)
+
+
+@wp.func
+def charge_smear_radius(axes: wp.vec3):
+    """Smearing radius rho [m] of a particle's charges: CHARGE_SMEAR times its minor semi-axis."""
+    return CHARGE_SMEAR * wp.min(wp.min(axes[0], axes[1]), axes[2])
 
 
 @wp.func
 def charge_pair_force_torque(
     r_ij: wp.vec3, m_i: wp.vec3, q_i: wp.quat, axes_i: wp.vec3, m_j: wp.vec3, q_j: wp.quat, axes_j: wp.vec3
 ):
-    """Charge-pair force on i [N] and torque on i [N·m] from particle shapes, orientations, moments."""
+    """Charge-pair force on i [N] and torque on i [N·m] from particle shapes, orientations, moments
+    (charges smeared over rho_i + rho_j, as in the simulation)."""
     return charge_pair_interaction(
-        r_ij, m_i, charge_pair_offset(m_i, q_i, axes_i), m_j, charge_pair_offset(m_j, q_j, axes_j)
-    )
+        r_ij, m_i, charge_pair_offset(m_i, q_i, axes_i), m_j, charge_pair_offset(m_j, q_j, axes_j),
+        charge_smear_radius(axes_i) + charge_smear_radius(axes_j),
+    )  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------

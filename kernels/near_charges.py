@@ -6,7 +6,8 @@ uniformly magnetized ellipsoid's to octupole order, Q = |m| / (2 |d|)). Within t
 Omega_i (the 27 cells around particle i, the same set as the point-dipole near field):
 
 * the field at x_i (magnetization sweeps) is the charge pairs' field;
-* the force and torque on i are the four charge-charge Coulomb terms of each pair, which stay
+* the force and torque on i are the four charge-charge Coulomb terms of each pair (charges
+  smeared over ``particle_smear[i] + particle_smear[j]``, see ``kernels.dipole_charges``), which stay
   finite and, for touching needles, within tens of percent of the true force between uniformly
   magnetized ellipsoids where the point dipole is 10-165 times off (docs/design/close_range.md).
 
@@ -32,6 +33,7 @@ def eval_charge_near(
     particle_pos: wp.array[wp.vec3],
     particle_moment: wp.array[wp.vec3],
     particle_offset: wp.array[wp.vec3],
+    particle_smear: wp.array[float],
     # out:
     field_out: wp.array[wp.vec3],
     field_grad_out: wp.array[wp.mat33],
@@ -57,9 +59,10 @@ def eval_charge_near(
         if wp.length(m_j) == 0.0:
             continue
         r = x_i - x_j
-        b += wp.vec3d(charge_pair_field(m_j, particle_offset[j], r))
+        rs = particle_smear[i] + particle_smear[j]
+        b += wp.vec3d(charge_pair_field(m_j, particle_offset[j], r, rs))
         if want_grad != 0:
-            g += wp.mat33d(charge_pair_field_gradient(m_j, particle_offset[j], r))
+            g += wp.mat33d(charge_pair_field_gradient(m_j, particle_offset[j], r, rs))
     field_out[i] = wp.vec3(b)
     field_grad_out[i] = wp.mat33(g)
     neighbor_count_out[i] = count
@@ -75,6 +78,7 @@ def eval_charge_wrench(
     particle_pos: wp.array[wp.vec3],
     particle_moment: wp.array[wp.vec3],
     particle_offset: wp.array[wp.vec3],
+    particle_smear: wp.array[float],
     field_ext: wp.array[wp.vec3],
     grad_ext: wp.array[wp.mat33],
     field_all: wp.array[wp.vec3],
@@ -115,7 +119,7 @@ def eval_charge_wrench(
             m_j = particle_moment[j]
             if wp.length(m_j) == 0.0:
                 continue
-            fp, tp = charge_pair_interaction(x_i - x_j, m_i, d_i, m_j, particle_offset[j])
+            fp, tp = charge_pair_interaction(x_i - x_j, m_i, d_i, m_j, particle_offset[j], particle_smear[i] + particle_smear[j])
             f += fp
             t += tp
     particle_f[i] = particle_f[i] + f

@@ -254,6 +254,7 @@ def _eval_charge_funcs(
     q_j: wp.array[wp.quat],
     axes_j: wp.array[wp.vec3],
     eps: float,
+    r_soft: float,
     offset_out: wp.array[wp.vec3],
     energy_out: wp.array[float],
     field_out: wp.array[wp.vec3],
@@ -265,14 +266,14 @@ def _eval_charge_funcs(
     d_i = kc.charge_pair_offset(m_i[k], q_i[k], axes_i[k])
     d_j = kc.charge_pair_offset(m_j[k], q_j[k], axes_j[k])
     offset_out[k] = d_i
-    energy_out[k] = kc.charge_pair_energy(r[k], m_i[k], d_i, m_j[k], d_j)
-    field_out[k] = kc.charge_pair_field(m_j[k], d_j, r[k])
-    grad_out[k] = kc.charge_pair_field_gradient(m_j[k], d_j, r[k])
+    energy_out[k] = kc.charge_pair_energy(r[k], m_i[k], d_i, m_j[k], d_j, r_soft)
+    field_out[k] = kc.charge_pair_field(m_j[k], d_j, r[k], r_soft)
+    grad_out[k] = kc.charge_pair_field_gradient(m_j[k], d_j, r[k], r_soft)
     soft_field_out[k] = kc.softened_dipole_field(m_j[k], r[k], eps)
     soft_grad_out[k] = kc.softened_dipole_field_gradient(m_j[k], r[k], eps)
 
 
-def _charge_funcs(r, mi, qi, axi, mj, qj, axj, eps, device):
+def _charge_funcs(r, mi, qi, axi, mj, qj, axj, eps, device, r_soft=0.0):
     n = len(r)
     axi, axj = np.broadcast_to(axi, (n, 3)), np.broadcast_to(axj, (n, 3))
     f32 = [np.ascontiguousarray(v, dtype=np.float32) for v in (r, mi, qi, axi, mj, qj, axj)]
@@ -286,7 +287,7 @@ def _charge_funcs(r, mi, qi, axi, mj, qj, axj, eps, device):
         wp.zeros(n, dtype=wp.vec3, device=device),
         wp.zeros(n, dtype=wp.mat33, device=device),
     ]
-    wp.launch(_eval_charge_funcs, dim=n, inputs=[*ins, float(eps)], outputs=outs, device=device)
+    wp.launch(_eval_charge_funcs, dim=n, inputs=[*ins, float(eps), float(r_soft)], outputs=outs, device=device)
     return [o.numpy().astype(np.float64) for o in outs], [v.astype(np.float64) for v in f32]
 
 
@@ -313,7 +314,9 @@ def test_charge_pair_matches_float64_numpy(device):
     np.testing.assert_allclose(np.linalg.norm(d_axis, axis=1), np.sqrt(0.6 * (axi[0] ** 2 - axi[1] ** 2)), rtol=1e-12)
     np.testing.assert_allclose(d_w, d_i, rtol=0, atol=FLOAT32_RTOL * axi[0])
     f_w, t_w = mr.charge_pair_forces(r, qi, axi, mi, np.zeros_like(r), qj, axj, mj, device=device)
-    f_np, t_np = mr.charge_pair_force_torque_np(r, mi, d_i, mj, d_j)
+    # the simulation's pair force smears the charges over rho_i + rho_j (kernels/dipole_charges.py)
+    r_soft = 0.5 * (axi.min() + axj.min())
+    f_np, t_np = mr.charge_pair_force_torque_np(r, mi, d_i, mj, d_j, r_soft)
     assert np.max(_rel(f_w, f_np)) < FLOAT32_RTOL
     assert np.max(_rel(t_w, t_np)) < FLOAT32_RTOL
     e_np = mr.charge_pair_energy_np(r, mi, d_i, mj, d_j)
@@ -485,3 +488,33 @@ def test_charge_pair_sphere_limit(device):
     f_pd, t_pd = mr.point_dipole_force_torque(mi, mj, r)
     assert np.max(_rel(f_cp, f_pd)) < SPHERE_RTOL
     assert np.max(_rel(t_cp, t_pd)) < SPHERE_RTOL
+
+
+def test_smeared_charges_bound_the_force_and_stay_a_potential(device):
+    """Smeared charges: exact outside r_soft, bounded inside, F = -dU/dr everywhere (deep overlaps too)."""
+    rng = np.random.default_rng(7)
+    axi, axj = _needle(5), np.array([6e-4, 1.5e-4, 1e-4])
+    r_soft = 0.5 * (axi.min() + axj.min())
+    # 0.05-1.5 x the contact distance: most pairs overlap deeply, some charges coincide closely
+    r, qi, qj, mi, mj = _random_pairs(rng, 400, axi, axj, 0.02, 1.2, tilt=1.0)
+    (_, e_w, b_w, _, _, _), (r, mi, qi, _, mj, qj, _) = _charge_funcs(r, mi, qi, axi, mj, qj, axj, 0.0, device, r_soft=r_soft)
+    d_i, d_j = mr.charge_pair_offset_np(mi, qi, axi), mr.charge_pair_offset_np(mj, qj, axj)
+    p_min = np.min([np.linalg.norm(r + s * d_i - t * d_j, axis=1) for s in (1, -1) for t in (1, -1)], axis=0)
+    inside = p_min < r_soft
+    assert inside.sum() > 20 and (~inside).sum() > 20  # both regimes sampled
+    f_s, _ = mr.charge_pair_force_torque_np(r, mi, d_i, mj, d_j, r_soft)
+    f_p, _ = mr.charge_pair_force_torque_np(r, mi, d_i, mj, d_j)
+    np.testing.assert_array_equal(f_s[~inside], f_p[~inside])  # no charge within r_soft: unchanged
+    q_i = np.linalg.norm(mi, axis=1) / (2 * np.linalg.norm(d_i, axis=1))
+    q_j = np.linalg.norm(mj, axis=1) / (2 * np.linalg.norm(d_j, axis=1))
+    bound = 4 * 1e-7 * q_i * q_j / r_soft**2  # four charge terms, each at most k Q Q / r_soft^2
+    assert np.all(np.linalg.norm(f_s, axis=1) <= bound * (1 + 1e-12))
+    # where charges nearly coincide the point-charge force is far larger than the smeared one
+    ratio = np.linalg.norm(f_p[inside], axis=1) / (np.linalg.norm(f_s[inside], axis=1) + 1e-300)
+    assert ratio.max() > 5.0, ratio.max()
+    # still a potential: F = -dU/dr (float64 differences), the device energy equals numpy's
+    h = 1e-7 * r_soft
+    grad = np.stack([(mr.charge_pair_energy_np(r + h * e, mi, d_i, mj, d_j, r_soft) - mr.charge_pair_energy_np(r - h * e, mi, d_i, mj, d_j, r_soft)) / (2 * h) for e in np.eye(3)], -1)
+    np.testing.assert_allclose(-grad, f_s, rtol=1e-5, atol=1e-5 * np.abs(f_s).max())
+    np.testing.assert_allclose(e_w, mr.charge_pair_energy_np(r, mi, d_i, mj, d_j, r_soft), rtol=FLOAT32_RTOL, atol=1e-6 * np.abs(e_w).max())
+    np.testing.assert_allclose(b_w, mr.charge_pair_field_np(mj, d_j, r, r_soft), rtol=FLOAT32_RTOL, atol=1e-6 * np.abs(b_w).max())

@@ -136,3 +136,24 @@ def test_touching_side_by_side_needles_force_is_bounded(device, model):
         # charges at +-l (l^2 = 3/5 (a^2 - b^2) for this spheroid) are far apart compared to r:
         # measured ~1/20 of the point force; the true force (docs/design/close_range.md) is ~1/26
         assert f < 0.1 * point
+
+
+def test_dense_patch_at_a_pole_ejects_no_filing(device):
+    """400 filings strewn densely over the bar magnet's pole: none is shot off (smeared charges).
+
+    With point charges, charges sitting near the surface of touching filings met within
+    micrometres and the near-singular attraction overpowered the contact: filings left at up to
+    7e3 m/s and 60 of 400 ended off the plate (measured). Falling and snapping into chains gives
+    at most ~2 m/s here.
+    """
+    import warpmag
+
+    scene = warpmag.load_scene("bar_magnet", overrides={"strew.x": [0.024, 0.036], "strew.y": [-0.006, 0.006]})
+    sim = warpmag.Simulation(scene, particles=400, device=device, seed=0)
+    vmax = 0.0
+    for _ in range(100):
+        sim.step(20)
+        vmax = max(vmax, float(np.linalg.norm(sim.wp_state.particle_vel.numpy(), axis=1).max()))
+    fid = sim.fidelity()
+    assert vmax < 5.0, vmax
+    assert fid.off_plate == 0 and fid.below_plate == 0 and fid.nonfinite == 0

@@ -7,7 +7,9 @@ The field at particle i from all other particles is split into
 * a **far field** from one virtual dipole per occupied cell (sum of the cell's moments), summed
   over the occupied cells outside i's block, either directly (``"cells"``, O(M^2) in the number
   M of occupied cells) or by an FFT convolution on the cell lattice (``"fft"``, O(P log P) in
-  the padded lattice size P, numpy/scipy FFT on the host).
+  the padded lattice size P, numpy/scipy FFT on the host). ``far_order=2`` adds each cell's
+  first moment and a second-order Taylor step to the particles; ``far_every=k`` recomputes the
+  far part on every k-th ``bind`` only and reuses it in between.
 
 See ``warpmag.kernels.dipole`` for the formulas and sign conventions and
 ``docs/design/dipole.md`` for the measured errors.
@@ -25,6 +27,7 @@ Example:
 
 from __future__ import annotations
 
+import itertools
 import time
 
 import numpy as np
@@ -36,6 +39,7 @@ from warpmag.kernels import dipole as kd
 MU0_OVER_4PI = 1.0e-7  # mu0 / (4 pi) [T·m/A], same constant as warpmag.kernels.dipole
 
 FAR_FIELD_MODES = ("none", "cells", "fft")
+FAR_ORDERS = (1, 2)
 _CELL_SOURCES = {"moment": 0, "centroid": 1, "lattice": 2}
 _FAR_ASSIGN = {"constant": 0, "taylor": 1}
 _QUERY_PAD = 1.0e-3  # query radius = h (1 + pad): covers the 3x3x3 block despite float32 rounding
@@ -67,6 +71,19 @@ class DipoleInteractions:
             masses) or ``"lattice"`` (cell centre plus one global offset, the particles' mean
             offset from their cell centres; this is what ``"fft"`` uses).
         far_assign: ``"taylor"`` (B_cell + G_cell (x_i - x_cell), default) or ``"constant"``.
+        far_order: ``1`` (default, the paper: one dipole per cell, first-order Taylor step) or
+            ``2``: each cell also carries its first moment Q = sum_j m_j (x_j - x_cell)^T
+            [A·m³], and the far field goes to the particle with a second-order Taylor step
+            (B_far = B + G d + 1/2 d·H d, G_far = G + H d, H the second derivatives of the far
+            field at the cell). Both far-field modes. See ``warpmag.kernels.dipole``.
+        far_every: Recompute the far part (cell fields and their derivatives) only on every
+            ``far_every``-th ``bind`` (the first included), for all ``evaluate`` calls until the
+            next bind; the calls after other binds reuse the last recomputed cell fields, looked
+            up by each particle's current cell, with a fresh Taylor step to its current
+            position. The near field is always exact and fresh. The decision is made on the
+            device (a captured graph replays it). ``1`` (default): every call, as before. With
+            ``far_every > 1`` the cell gradient is always computed, also for ``want_grad=False``,
+            because a later call may reuse it.
         device: Warp device.
         grid_dim_max: Upper bound on the hash grid's cells per axis (cells beyond alias,
             which only adds candidates that the near rule then rejects).
@@ -86,6 +103,8 @@ class DipoleInteractions:
         cutoff: float | None = None,
         cell_source: str = "moment",
         far_assign: str = "taylor",
+        far_order: int = 1,
+        far_every: int = 1,
         device=None,
         grid_dim_max: int = 128,
         profile: bool = False,
@@ -99,11 +118,17 @@ class DipoleInteractions:
             raise ValueError(f"far_assign must be one of {tuple(_FAR_ASSIGN)}, got {far_assign!r}")
         if cutoff is not None and (far_field != "none" or not 0.0 < cutoff <= cell_size):
             raise ValueError("cutoff needs far_field='none' and 0 < cutoff <= cell_size")
+        if isinstance(far_order, bool) or far_order not in FAR_ORDERS:
+            raise ValueError(f"far_order must be one of {FAR_ORDERS}, got {far_order!r}")
+        if isinstance(far_every, bool) or not isinstance(far_every, (int, np.integer)) or far_every < 1:
+            raise ValueError(f"far_every must be an integer >= 1, got {far_every!r}")
         self.cell_size = float(cell_size)
         self.far_field = far_field
         self.cutoff = cutoff
         self.cell_source = "lattice" if far_field == "fft" else cell_source
         self.far_assign = far_assign
+        self.far_order = int(far_order)
+        self.far_every = int(far_every)
         self.device = wp.get_device(device)
         self.grid_dim_max = int(grid_dim_max)
         self.profile = profile
@@ -112,6 +137,9 @@ class DipoleInteractions:
         """Optional per-particle charge-pair half-separations d [m] (wp.array of vec3): the near
         field then comes from charge pairs +-|m|/(2|d|) at x +- d (``kernels.near_charges``)
         instead of point dipoles; the far field is unchanged. ``None``: point dipoles."""
+        self.charge_smear = None
+        """With ``charge_offsets``: per-particle smearing radii rho [m] (wp.array of float; a pair's
+        charges interact as balls of radius rho_i + rho_j, ``kernels.dipole_charges``). ``None``: 0."""
         """Optional per-particle radii [m] (wp.array of float): pairs closer than R_i + R_j see
         the field at R_i + R_j (see ``kernels.dipole.eval_dipole_near``). ``None``: exact point dipoles."""
         # inv_h exactly as wp.HashGrid computes it (1.0f / float(h)), so cell coordinates agree
@@ -141,7 +169,12 @@ class DipoleInteractions:
 
     @property
     def capturable(self) -> bool:
-        """True when ``bind``/``evaluate`` do no host synchronisation (fixed domain, no FFT)."""
+        """True when ``bind``/``evaluate`` do no host synchronisation (fixed domain, no FFT).
+
+        ``far_every`` does not change it: whether a call recomputes the far part is decided on
+        the device (``kernels.dipole.advance_far_clock``), and the skipped work is gated inside
+        the kernels, so a captured graph of several steps replays the right pattern.
+        """
         return self.domain is not None and self.far_field != "fft"
 
     @staticmethod
@@ -184,9 +217,35 @@ class DipoleInteractions:
             self._cell_moment = wp.zeros(n, dtype=wp.vec3, device=d)
             self._cell_field = wp.zeros(n, dtype=wp.vec3, device=d)
             self._cell_grad = wp.zeros(n, dtype=wp.mat33, device=d)
+            self._far_b = wp.zeros(n, dtype=wp.vec3, device=d)
+            self._far_g = wp.zeros(n, dtype=wp.mat33, device=d)
+            # order 2 only: first moments and second derivatives (placeholders at order 1)
+            m2 = n if self.far_order == 2 else 1
+            self._cell_quad = wp.zeros(m2, dtype=wp.mat33, device=d)
+            self._cell_hess = wp.zeros((m2, 3), dtype=wp.mat33, device=d)
+            # far_every: device clock and the cache of the last recomputation (placeholders at 1)
+            self._far_clock = wp.zeros(1, dtype=wp.int32, device=d)
+            self._far_due = wp.ones(1, dtype=wp.int32, device=d)
+            c = n if self.far_every > 1 else 1
+            self._cache_lattice = wp.zeros(2, dtype=wp.vec3i, device=d)
+            self._cache_key = wp.zeros(c, dtype=wp.int32, device=d)
+            self._cache_count = wp.zeros(1, dtype=wp.int32, device=d)
+            self._cache_pos = wp.zeros(c, dtype=wp.vec3, device=d)
+            self._cache_field = wp.zeros(c, dtype=wp.vec3, device=d)
+            self._cache_grad = wp.zeros(c, dtype=wp.mat33, device=d)
+            self._cache_hess = wp.zeros((c if self.far_order == 2 else 1, 3), dtype=wp.mat33, device=d)
+            self._cache_particle_cell = wp.full(c, -1, dtype=wp.int32, device=d)
         if self.domain is not None and n > 0:
             # build once on placeholder points so the grid's buffers exist before any capture
             self._build_grid(wp.zeros(n, dtype=wp.vec3, device=d), self._dims)
+
+    def _smear(self) -> wp.array:
+        if self.charge_smear is None:
+            n = self._capacity
+            if getattr(self, "_zero_smear", None) is None or self._zero_smear.shape[0] != max(n, 1):
+                self._zero_smear = wp.zeros(max(n, 1), dtype=float, device=self.device)
+            return self._zero_smear
+        return self.charge_smear
 
     def _mark(self, name: str, t0: float) -> float:
         if not self.profile:
@@ -232,7 +291,7 @@ class DipoleInteractions:
             wp.launch(
                 knc.eval_charge_near,
                 dim=positions.shape[0],
-                inputs=[self._grid.id, self.cell_size * (1.0 + _QUERY_PAD), self._inv_h, int(want_grad), positions, moments, self.charge_offsets],
+                inputs=[self._grid.id, self.cell_size * (1.0 + _QUERY_PAD), self._inv_h, int(want_grad), positions, moments, self.charge_offsets, self._smear()],
                 outputs=[self._near_field, self._near_grad, self.neighbor_count],
                 device=self.device,
             )
@@ -294,6 +353,7 @@ class DipoleInteractions:
                 nd,
                 self.cell_size,
                 _CELL_SOURCES[self.cell_source],
+                self.far_order,
                 positions,
                 moments,
             ],
@@ -302,6 +362,7 @@ class DipoleInteractions:
                 self._cell_pos,
                 self._cell_offset,
                 self._cell_moment,
+                self._cell_quad,
                 self._particle_cell_index,
             ],
             device=self.device,
@@ -317,33 +378,49 @@ class DipoleInteractions:
             wp.launch(
                 kd.compute_lattice_cell_pos,
                 dim=n,
-                inputs=[self._cell_coord, self._run_count, self._lattice_offset, self.cell_size],
-                outputs=[self._cell_pos],
+                inputs=[self._cell_coord, self._run_count, self._lattice_offset, self.cell_size, self.far_order, self._cell_moment],
+                outputs=[self._cell_pos, self._cell_quad],
                 device=self.device,
             )
 
     def _far_direct(self, n: int, want_grad: bool):
+        if self.far_order == 2:
+            wp.launch(
+                kd.eval_far_cells_direct_order2,
+                dim=n,
+                inputs=[self._cell_coord, self._cell_pos, self._cell_moment, self._cell_quad, self._run_count, self._far_due],
+                outputs=[self._cell_field, self._cell_grad, self._cell_hess],
+                device=self.device,
+            )
+            return
         wp.launch(
             kd.eval_far_cells_direct,
             dim=n,
-            inputs=[self._cell_coord, self._cell_pos, self._cell_moment, self._run_count, int(want_grad)],
+            inputs=[self._cell_coord, self._cell_pos, self._cell_moment, self._run_count, int(want_grad), self._far_due],
             outputs=[self._cell_field, self._cell_grad],
             device=self.device,
         )
 
     def _far_fft(self):
+        if self.far_every > 1 and int(self._far_due.numpy()[0]) == 0:
+            return  # reuse: the cache of the last recomputation serves this call
         m_count = int(self._run_count.numpy()[0])
         keys = self._run_key.numpy()[:m_count]
         inside = keys < int(np.prod(self._dims))  # drop the run of particles outside the lattice
         self.cell_count = int(inside.sum())
         moment = self._cell_moment.numpy()[:m_count].astype(np.float64)
-        field, grad = far_field_fft_lattice(keys[inside], moment[inside], self._dims, self.cell_size, cache=self._fft_cache)
+        quad = self._cell_quad.numpy()[:m_count][inside].astype(np.float64) if self.far_order == 2 else None
+        out = far_field_fft_lattice(keys[inside], moment[inside], self._dims, self.cell_size, cache=self._fft_cache, quads=quad)
         f = np.zeros((self._capacity, 3), dtype=np.float32)
         g = np.zeros((self._capacity, 3, 3), dtype=np.float32)
-        f[:m_count][inside] = field
-        g[:m_count][inside] = grad
+        f[:m_count][inside] = out[0]
+        g[:m_count][inside] = out[1]
         self._cell_field.assign(f)
         self._cell_grad.assign(g)
+        if self.far_order == 2:
+            hs = np.zeros((self._capacity, 3, 3, 3), dtype=np.float32)
+            hs[:m_count][inside] = out[2]
+            self._cell_hess.assign(hs)
 
     # ------------------------------------------------------------------ public
     def bind(self, positions: wp.array):
@@ -364,6 +441,8 @@ class DipoleInteractions:
         t0 = self._mark("grid_build", t0)
         if self.far_field != "none":
             self._sort_cells()
+            if self.far_every > 1:
+                wp.launch(kd.advance_far_clock, dim=1, inputs=[self.far_every], outputs=[self._far_clock, self._far_due], device=self.device)
             self._mark("sort", t0)
 
     def evaluate(self, moments: wp.array, want_grad: bool = True) -> tuple[wp.array, wp.array]:
@@ -372,10 +451,14 @@ class DipoleInteractions:
         Args:
             moments: Magnetic moments [A·m²], shape (N,), dtype vec3.
             want_grad: ``False`` skips the gradient (the returned gradient array is then stale).
+                At ``far_order=1``, ``far_every=1`` the ``"cells"`` far field then has no cell
+                gradient either, so its Taylor step drops out (as ``far_assign="constant"``);
+                at ``far_order=2`` or ``far_every > 1`` the cell gradient is always computed.
 
         Returns:
             ``(field, field_grad)``: B [T], shape (N,), vec3, and G = dB/dx [T/m], shape (N,),
-            mat33. Arrays are owned by this object and overwritten by the next call.
+            mat33. Arrays are owned by this object and overwritten by the next call. With a far
+            field, ``far_part()`` returns the far part of the same call.
         """
         if self._positions is None:
             raise RuntimeError("evaluate() needs a previous bind(positions)")
@@ -389,10 +472,43 @@ class DipoleInteractions:
             return self._near_field, self._near_grad
         self._cell_dipoles(moments)
         t0 = self._mark("cells", t0)
+        cached = self.far_every > 1
         if self.far_field == "cells":
-            self._far_direct(n, want_grad)
+            self._far_direct(n, want_grad or cached)
         else:
             self._far_fft()
+        if cached:
+            wp.launch(
+                kd.store_far_cache,
+                dim=n,
+                inputs=[
+                    self._far_due,
+                    self.far_order,
+                    wp.vec3i(*[int(v) for v in self._origin]),
+                    wp.vec3i(*[int(v) for v in self._dims]),
+                    self._run_key,
+                    self._run_count,
+                    self._cell_pos,
+                    self._cell_field,
+                    self._cell_grad,
+                    self._cell_hess,
+                    self._particle_cell_index,
+                ],
+                outputs=[
+                    self._cache_lattice,
+                    self._cache_key,
+                    self._cache_count,
+                    self._cache_pos,
+                    self._cache_field,
+                    self._cache_grad,
+                    self._cache_hess,
+                    self._cache_particle_cell,
+                ],
+                device=self.device,
+            )
+            cells = (self._cache_pos, self._cache_field, self._cache_grad, self._cache_hess)
+        else:
+            cells = (self._cell_pos, self._cell_field, self._cell_grad, self._cell_hess)
         t0 = self._mark("far", t0)
         wp.launch(
             kd.add_far_field,
@@ -402,16 +518,37 @@ class DipoleInteractions:
                 self._particle_cell_index,
                 self._near_field,
                 self._near_grad,
-                self._cell_pos,
-                self._cell_field,
-                self._cell_grad,
+                *cells,
                 _FAR_ASSIGN[self.far_assign],
+                self.far_order,
+                int(cached),
+                self._cell_coord,
+                self._cache_lattice,
+                self._cache_key,
+                self._cache_count,
+                self._cache_particle_cell,
             ],
-            outputs=[self._field, self._grad],
+            outputs=[self._field, self._grad, self._far_b, self._far_g],
             device=self.device,
         )
         self._mark("assign", t0)
         return self._field, self._grad
+
+    def far_part(self) -> tuple[wp.array, wp.array]:
+        """Far part (B_far [T], G_far [T/m]) of the last ``evaluate`` alone, per particle.
+
+        ``field = near + far`` exactly as float32 sums (the arrays are owned by this object). With
+        ``far_every > 1`` it is the reused far field on the calls that do not recompute it.
+        """
+        if self.far_field == "none" or self._capacity <= 0:
+            raise RuntimeError("far_part() needs a far-field mode and a previous evaluate() call")
+        return self._far_b, self._far_g
+
+    def far_recomputed(self) -> bool:
+        """Whether the calls since the last ``bind`` recompute the far part (reads one int back)."""
+        if self.far_field == "none" or self._capacity <= 0:
+            return False
+        return bool(self._far_due.numpy()[0])
 
     def compute(self, positions: wp.array, moments: wp.array) -> tuple[wp.array, wp.array]:
         """Field and field gradient at every particle from all the other particles.
@@ -433,21 +570,28 @@ class DipoleInteractions:
         Returns:
             Dict of arrays over the M occupied cells, in dense-index order: ``coord`` (M, 3)
             int, ``pos`` (M, 3) [m] virtual dipole / expansion point, ``moment`` (M, 3) [A·m²],
-            ``field`` (M, 3) [T] and ``field_grad`` (M, 3, 3) [T/m] far field at ``pos``.
-            Particles outside a fixed domain are not part of any cell.
+            ``field`` (M, 3) [T] and ``field_grad`` (M, 3, 3) [T/m] far field at ``pos``; at
+            ``far_order=2`` also ``quad`` (M, 3, 3) [A·m³], the symmetric traceless first moment
+            about ``pos``, and ``field_hess`` (M, 3, 3, 3) [T/m²], ``[t, c, a, d]`` =
+            d²B_a/dx_c dx_d. Particles outside a fixed domain are not part of any cell. With
+            ``far_every > 1`` the field entries are meaningful only after a recomputing call.
         """
         if self.far_field == "none" or self._capacity <= 0:
             raise RuntimeError("cells() needs a far-field mode and a previous compute() call")
         count = int(self._run_count.numpy()[0])
         keep = self._run_key.numpy()[:count] < int(np.prod(self._dims))
         self.cell_count = int(keep.sum())
-        return {
+        out = {
             "coord": self._cell_coord.numpy()[:count][keep],
             "pos": self._cell_pos.numpy()[:count][keep],
             "moment": self._cell_moment.numpy()[:count][keep],
             "field": self._cell_field.numpy()[:count][keep],
             "field_grad": self._cell_grad.numpy()[:count][keep],
         }
+        if self.far_order == 2:
+            out["quad"] = self._cell_quad.numpy()[:count][keep]
+            out["field_hess"] = self._cell_hess.numpy()[:count][keep]
+        return out
 
     def forces(self, positions: wp.array, moments: wp.array) -> tuple[wp.array, wp.array]:
         """Force F_i = G_i^T m_i [N] and torque tau_i = m_i x B_i [N·m] on every particle.
@@ -515,9 +659,104 @@ def _lattice_kernels(dims: tuple[int, int, int], h: float) -> tuple[tuple[int, .
     return shape, scipy.fft.rfftn(t2, axes=ax), scipy.fft.rfftn(t3, axes=ax)
 
 
+_SYM2 = tuple(itertools.combinations_with_replacement(range(3), 2))  # 6 index pairs a <= b
+_SYM3 = tuple(itertools.combinations_with_replacement(range(3), 3))  # 10 index triples
+
+
+def _inverse_power_derivative(nvec: np.ndarray, idx: tuple[int, ...]) -> np.ndarray:
+    """r^(n+1) d^n(1/r)/dx_idx[0]..dx_idx[n-1] for n = len(idx) in 2..4, as a function of n = r/|r|.
+
+    n = 2: 3 n_a n_b - d_ab;  n = 3: -15 n_a n_b n_c + 3 (n_a d_bc + n_b d_ac + n_c d_ab);
+    n = 4: 105 n_a n_b n_c n_d - 15 (six n n d terms) + 3 (three d d terms).
+    """
+    n = [nvec[i] for i in idx]
+    dl = lambda a, b: float(idx[a] == idx[b])  # noqa: E731
+    if len(idx) == 2:
+        return 3.0 * n[0] * n[1] - dl(0, 1)
+    if len(idx) == 3:
+        return -15.0 * n[0] * n[1] * n[2] + 3.0 * (n[0] * dl(1, 2) + n[1] * dl(0, 2) + n[2] * dl(0, 1))
+    pairs = ((0, 1, 2, 3), (0, 2, 1, 3), (0, 3, 1, 2), (1, 2, 0, 3), (1, 3, 0, 2), (2, 3, 0, 1))
+    nnd = sum(n[a] * n[b] * dl(c, d) for a, b, c, d in pairs)
+    dd = dl(0, 1) * dl(2, 3) + dl(0, 2) * dl(1, 3) + dl(0, 3) * dl(1, 2)
+    return 105.0 * n[0] * n[1] * n[2] * n[3] - 15.0 * nnd + 3.0 * dd
+
+
+def _lattice_kernels_order2(dims: tuple[int, int, int], h: float) -> tuple[tuple[int, ...], dict]:
+    """Spectra of the order-2 far-field kernels k d^n(1/r), n = 2, 3, 4, on the padded lattice.
+
+    Returns (padded shape, {sorted index tuple: spectrum}), one spectrum per distinct component
+    (6 + 10 + 15; every derivative tensor of 1/r is fully symmetric), zero on the 3x3x3 block.
+    """
+    nx, ny, nz = dims
+    shape = tuple(scipy.fft.next_fast_len(2 * n - 1, real=True) for n in (nz, ny, nx))
+    axes_d = []
+    for p, n in zip(shape, (nz, ny, nx)):
+        i = np.arange(p)
+        axes_d.append(np.where(i < n, i, i - p).astype(np.float64))
+    dz, dy, dx = np.meshgrid(*axes_d, indexing="ij")
+    d = np.stack([dx, dy, dz])
+    dist = np.sqrt((d * d).sum(0))
+    keep = np.abs(d).max(0) > 1.0
+    safe = np.where(keep, dist, 1.0)
+    nvec = d / safe
+    inv_r = keep / (safe * h)
+    ax = (-3, -2, -1)
+    spectra = {}
+    for order in (2, 3, 4):
+        scale = MU0_OVER_4PI * inv_r ** (order + 1)
+        for idx in itertools.combinations_with_replacement(range(3), order):
+            spectra[idx] = scipy.fft.rfftn(scale * _inverse_power_derivative(nvec, idx), axes=ax)
+    return shape, spectra
+
+
+def _far_field_fft_order2(keys, moments, quads, dims, h, cache):
+    """``far_field_fft_lattice`` with first moments: returns (B (M, 3), G (M, 3, 3), H (M, 3, 3, 3)).
+
+    With T^(n) = k d^n(1/r) (fully symmetric): B_a = T2_ab M_b - T3_abc Q_bc,
+    G_ad = T3_adb M_b - T4_adbc Q_bc, H_cad = T4_acdb M_b; Q symmetric, so each sum over (b, c)
+    runs over b <= c with weight 2 off the diagonal. 3 + 6 forward and 3 + 6 + 10 inverse FFTs.
+    """
+    nx, ny, nz = (int(v) for v in dims)
+    ck = ((nx, ny, nz), float(h), 2)
+    if cache is not None and ck in cache:
+        shape, spec = cache[ck]
+    else:
+        shape, spec = _lattice_kernels_order2((nx, ny, nz), h)
+        if cache is not None:
+            cache.clear()
+            cache[ck] = (shape, spec)
+    t = lambda *idx: spec[tuple(sorted(idx))]  # noqa: E731
+    ax = (-3, -2, -1)
+
+    def forward(values):
+        grid = np.zeros(nz * ny * nx)
+        grid[keys] = values
+        return scipy.fft.rfftn(grid.reshape(nz, ny, nx), s=shape, axes=ax)
+
+    def inverse(spectrum):
+        return scipy.fft.irfftn(spectrum, s=shape, axes=ax)[:nz, :ny, :nx].reshape(-1)[keys]
+
+    mh = [forward(moments[:, b]) for b in range(3)]
+    qh = {bc: (1.0 if bc[0] == bc[1] else 2.0) * forward(quads[:, bc[0], bc[1]]) for bc in _SYM2}
+    count = len(keys)
+    field = np.zeros((count, 3))
+    grad = np.zeros((count, 3, 3))
+    hess = np.zeros((count, 3, 3, 3))
+    for a in range(3):
+        field[:, a] = inverse(sum(t(a, b) * mh[b] for b in range(3)) - sum(t(a, *bc) * q for bc, q in qh.items()))
+    for a, d in _SYM2:
+        g = inverse(sum(t(a, d, b) * mh[b] for b in range(3)) - sum(t(a, d, *bc) * q for bc, q in qh.items()))
+        grad[:, a, d] = grad[:, d, a] = g
+    for idx in _SYM3:
+        v = inverse(sum(t(*idx, b) * mh[b] for b in range(3)))
+        for c, a, d in set(itertools.permutations(idx)):
+            hess[:, c, a, d] = v
+    return field, grad, hess
+
+
 def far_field_fft_lattice(
-    keys: np.ndarray, moments: np.ndarray, dims, h: float, cache: dict | None = None
-) -> tuple[np.ndarray, np.ndarray]:
+    keys: np.ndarray, moments: np.ndarray, dims, h: float, cache: dict | None = None, quads: np.ndarray | None = None
+) -> tuple[np.ndarray, ...]:
     """Far field of lattice virtual dipoles at occupied cells, by zero-padded FFT convolution.
 
     Args:
@@ -526,11 +765,16 @@ def far_field_fft_lattice(
         dims: Lattice size (nx, ny, nz).
         h: Cell size [m].
         cache: Optional dict that keeps kernel spectra per (dims, h) between calls.
+        quads: Optional first moments [A·m³] about the lattice points, shape (M, 3, 3),
+            symmetric and traceless (``far_order=2``; see ``kernels.dipole``).
 
     Returns:
         ``(field, field_grad)`` at the occupied cells' centres: (M, 3) [T] and (M, 3, 3) [T/m],
-        float64, each the sum over occupied cells outside the cell's 3x3x3 block.
+        float64, each the sum over occupied cells outside the cell's 3x3x3 block; with
+        ``quads`` also ``field_hess`` (M, 3, 3, 3) [T/m²], ``[t, c, a, d]`` = d²B_a/dx_c dx_d.
     """
+    if quads is not None:
+        return _far_field_fft_order2(keys, moments, quads, dims, h, cache)
     nx, ny, nz = (int(v) for v in dims)
     ck = ((nx, ny, nz), float(h))
     if cache is not None and ck in cache:

@@ -446,8 +446,17 @@ def charge_pair_offset_np(moment, quat, axes, l_floor: float = 1.0e-3) -> np.nda
     return np.sqrt(np.maximum(l2, l_min**2))[..., None] * u
 
 
-def charge_pair_force_torque_np(r_ij, m_i, d_i, m_j, d_j) -> tuple[np.ndarray, np.ndarray]:
-    """Float64 charge-pair force on i [N] and torque on i [N·m], batched (..., 3), r_ij = x_i - x_j."""
+def _coulomb_np(p, r_soft):
+    """p / max(|p|, r_soft)^3: a point charge, or a uniformly charged ball of radius r_soft inside it."""
+    d = np.linalg.norm(p, axis=-1, keepdims=True)
+    return p / np.maximum(d, np.asarray(r_soft, dtype=np.float64)[..., None]) ** 3
+
+
+def charge_pair_force_torque_np(r_ij, m_i, d_i, m_j, d_j, r_soft=0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Float64 charge-pair force on i [N] and torque on i [N·m], batched (..., 3), r_ij = x_i - x_j.
+
+    ``r_soft`` [m]: charges smeared over balls of that radius (``kernels.dipole_charges``); 0: point charges.
+    """
     r, m_i, d_i, m_j, d_j = (np.asarray(v, dtype=np.float64) for v in (r_ij, m_i, d_i, m_j, d_j))
     qi = np.linalg.norm(m_i, axis=-1) / (2.0 * np.linalg.norm(d_i, axis=-1))
     qj = np.linalg.norm(m_j, axis=-1) / (2.0 * np.linalg.norm(d_j, axis=-1))
@@ -457,33 +466,35 @@ def charge_pair_force_torque_np(r_ij, m_i, d_i, m_j, d_j) -> tuple[np.ndarray, n
     for s in (1.0, -1.0):
         for u in (1.0, -1.0):
             p = r + s * d_i - u * d_j
-            fp = s * u * kqq * p / np.linalg.norm(p, axis=-1, keepdims=True) ** 3
+            fp = s * u * kqq * _coulomb_np(p, r_soft)
             f = f + fp
             t = t + np.cross(s * d_i, fp)
     return f, t
 
 
-def charge_pair_energy_np(r_ij, m_i, d_i, m_j, d_j) -> np.ndarray:
-    """Float64 charge-pair interaction energy [J], batched: k Q_i Q_j sum_{s,t} s t / |p_st|."""
+def charge_pair_energy_np(r_ij, m_i, d_i, m_j, d_j, r_soft=0.0) -> np.ndarray:
+    """Float64 charge-pair interaction energy [J], batched: k Q_i Q_j sum_{s,t} s t / |p_st|
+    (inside ``r_soft`` the ball potential (3 r_soft² - |p|²) / (2 r_soft³))."""
     r, m_i, d_i, m_j, d_j = (np.asarray(v, dtype=np.float64) for v in (r_ij, m_i, d_i, m_j, d_j))
     qi = np.linalg.norm(m_i, axis=-1) / (2.0 * np.linalg.norm(d_i, axis=-1))
     qj = np.linalg.norm(m_j, axis=-1) / (2.0 * np.linalg.norm(d_j, axis=-1))
     e = 0.0
     for s in (1.0, -1.0):
         for u in (1.0, -1.0):
-            e = e + s * u / np.linalg.norm(r + s * d_i - u * d_j, axis=-1)
+            d = np.linalg.norm(r + s * d_i - u * d_j, axis=-1)
+            rs = np.asarray(r_soft, dtype=np.float64)
+            inside = d < rs
+            rs_safe = np.where(rs > 0.0, rs, 1.0)
+            e = e + s * u * np.where(inside, (3.0 * rs_safe**2 - d**2) / (2.0 * rs_safe**3), 1.0 / np.where(inside, 1.0, d))
     return MU0_OVER_4PI * qi * qj * e
 
 
-def charge_pair_field_np(m, d, r) -> np.ndarray:
-    """Float64 flux density B [T] at offset r [m] from a charge pair (moment m, half-separation d)."""
+def charge_pair_field_np(m, d, r, r_soft=0.0) -> np.ndarray:
+    """Float64 flux density B [T] at offset r [m] from a charge pair (moment m, half-separation d;
+    charges smeared over ``r_soft``)."""
     m, d, r = (np.asarray(v, dtype=np.float64) for v in (m, d, r))
     q = np.linalg.norm(m, axis=-1, keepdims=True) / (2.0 * np.linalg.norm(d, axis=-1, keepdims=True))
-
-    def c(p):
-        return p / np.linalg.norm(p, axis=-1, keepdims=True) ** 3
-
-    return MU0_OVER_4PI * q * (c(r - d) - c(r + d))
+    return MU0_OVER_4PI * q * (_coulomb_np(r - d, r_soft) - _coulomb_np(r + d, r_soft))
 
 
 def softened_dipole_force_torque_np(m_i, m_j, r_ij, eps) -> tuple[np.ndarray, np.ndarray]:

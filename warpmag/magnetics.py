@@ -4,7 +4,8 @@ Per step::
 
     B_ext, G_ext  <- sources at the particle centres         (one kernel, all sources)
     repeat sweeps (every ``update_every`` steps):
-        B_dip, G_dip <- other particles' dipoles              (near field + optional far field)
+        B_dip, G_dip <- other particles' dipoles              (near field + optional far field;
+                                                               the far part fresh every ``far_every`` steps)
         m_i <- (1 - w) m_i + w m(H_i)                         (soft or saturated model)
     B_dip, G_dip  <- with the final moments
     f += G^T m, tau += m x B
@@ -38,7 +39,8 @@ class MagneticStage:
             solver may capture it in a CUDA graph: with dipoles off, or with the near field /
             ``"cells"`` far field on the fixed plate domain and ``update_every = 1`` (a graph
             would freeze the update pattern of its captured steps). ``far_field = "fft"`` runs
-            its FFT on the host and is not capturable.
+            its FFT on the host and is not capturable. ``far_every`` keeps it: the far field's
+            every-k-steps pattern is counted on the device (one ``bind`` per step).
         dipoles: The :class:`~warpmag.dipole.DipoleInteractions` (``None`` without dipoles).
         domain: ``(lo, hi)`` [m] of the fixed far-field lattice (see :func:`magnetic_domain`).
     """
@@ -66,11 +68,24 @@ class MagneticStage:
         if self.use_dip:
             cell = config.cell_size or 4.0 * float(axes[:, 0].max())
             self.domain = magnetic_domain(model, cell)
-            self.dipoles = DipoleInteractions(cell_size=cell, far_field=config.far_field, device=dev, domain=self.domain)
+            self.dipoles = DipoleInteractions(
+                cell_size=cell,
+                far_field=config.far_field,
+                far_order=config.far_order,
+                far_every=config.far_every,
+                device=dev,
+                domain=self.domain,
+            )
             self.charges = config.close_range == "charges"
             if self.charges:
                 self.offsets = wp.zeros(n, dtype=wp.vec3, device=dev)
                 self.dipoles.charge_offsets = self.offsets
+                # charges smeared over CHARGE_SMEAR x the minor semi-axis (kernels/dipole_charges.py)
+                from .kernels import dipole_charges as kdc
+
+                rho = float(kdc.CHARGE_SMEAR) * model.semi_axes_np.min(axis=1)
+                self.smear = wp.array(rho.astype(np.float32), dtype=float, device=dev)
+                self.dipoles.charge_smear = self.smear
             elif config.softening:
                 self.dipoles.softening_radius = self.radius
             self.dipoles.reserve(n)
@@ -175,6 +190,7 @@ class MagneticStage:
                 state.particle_pos,
                 state.particle_moment,
                 self.offsets,
+                self.smear,
                 self.b_ext,
                 self.g_ext,
                 self._b_dip,

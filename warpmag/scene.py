@@ -384,6 +384,18 @@ class MagneticsSection(_Strict):
     far_field: Literal["none", "cells", "fft"] = "none"
     """Field of the particles beyond the 27 cells around each particle: none, the paper's
     per-cell virtual dipoles summed directly ("cells"), or the same by FFT convolution."""
+    far_order: Literal[1, 2] = 1
+    """Order of the cell far field: 1, the paper's one dipole per cell with a first-order Taylor
+    step to the particles; 2 adds each cell's first moment sum m (x - x_cell) [A m^3] and a
+    second-order Taylor step: in a plate layer 1.8x smaller field and 3x smaller force errors,
+    for 1.4x (fft) to 2.2x (cells) the step time in bar_magnet (docs/design/dipole.md). No
+    effect with far_field = "none"."""
+    far_every: Annotated[int, Field(gt=0)] = 1
+    """Recompute the far field every this many steps and reuse it in between: each particle takes
+    the stored far field of its current cell with a fresh Taylor step to its position; the near
+    field is exact every step. 1 recomputes it on every evaluation. In bar_magnet, once the
+    moments had built up, 10 changed the dipole field by 4e-4 to 6e-4 (relative RMS) against a
+    fresh far field, the first steps after strewing by up to 2e-2 (docs/design/dipole.md)."""
     cell_size: NonNegFloat = 0.0
     """Cell edge of the near-field grid [m]; 0 picks 4 x the largest semi-axis."""
     close_range: Literal["charges", "point"] = "charges"
