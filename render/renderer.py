@@ -34,6 +34,7 @@ PAPER_COLOR = (0.93, 0.91, 0.86)
 """Plate colour (sRGB): off-white paper."""
 
 COPPER_COLOR = (0.98, 0.80, 0.72)
+SOLENOID_DRAWN_TURNS = 10  # a solenoid (a current sheet in the physics) is drawn as this many turns
 """Coil and wire colour (sRGB), as a metallic specular tint."""
 
 # (roughness, metallic, paper grain amplitude)
@@ -250,10 +251,17 @@ def scene_primitives(scene: RenderScene | None) -> dict[str, list]:
             w = 0.05 * r  # drawn wire half thickness: the loop has no physical wire radius
             add(splat.PRIM_TUBE, src["center"], _quat_z_to(src["normal"]), (r + w, r - w, w), color=COPPER_COLOR, material=COPPER_MATERIAL)
         elif kind == "solenoid":
+            # drawn as spaced turns, so a plate through the coil stays visible inside it
             r = float(src["radius"])
-            w = 0.06 * r  # drawn winding thickness
-            size = (r + w, r - w, 0.5 * float(src["length"]))
-            add(splat.PRIM_TUBE, src["center"], _quat_z_to(src["axis"]), size, color=COPPER_COLOR, material=COPPER_MATERIAL)
+            length = float(src["length"])
+            axis = np.asarray(src["axis"], dtype=np.float64)
+            axis = axis / np.linalg.norm(axis)
+            turns = SOLENOID_DRAWN_TURNS
+            w = min(0.06 * r, 0.25 * length / turns)  # drawn wire half thickness
+            q = _quat_z_to(axis)
+            for k in range(turns):
+                c = np.asarray(src["center"], dtype=np.float64) + axis * length * ((k + 0.5) / turns - 0.5)
+                add(splat.PRIM_TUBE, c, q, (r + w, r - w, w), color=COPPER_COLOR, material=COPPER_MATERIAL)
         elif kind == "wire":
             a, b = np.asarray(src["start"], float), np.asarray(src["end"], float)
             size = (float(src.get("radius", 1.0e-3)), 0.0, 0.5 * float(np.linalg.norm(b - a)))

@@ -25,7 +25,7 @@ def test_scene_runs_to_its_end(device, name):
         assert np.all(np.isfinite(arr))
     end = sim.fidelity()
     assert end.below_plate == 0 and end.nonfinite == 0
-    assert end.on_plate + end.off_plate == PARTICLES
+    assert end.on_plate + end.above_plate + end.off_plate == PARTICLES
     # the filings turned toward the field: the median angle fell well below its random start (~60 deg)
     assert start.median_angle_deg > 40.0
     assert end.median_angle_deg < 0.5 * start.median_angle_deg, (start.median_angle_deg, end.median_angle_deg)

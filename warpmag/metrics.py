@@ -8,7 +8,8 @@
   i.e. whose centre-to-centre direction is within ``chain_cone_deg`` of the field direction at
   the pair's midpoint. Touching is decided by the exact ellipsoid test of ``warpmag.geometry``
   with a small tolerance (the soft contact's overlaps are tiny, settled neighbours sit within it).
-* **Accounting**: particles under the plate, off it (beyond its edge or fallen), non-finite.
+* **Accounting**: particles under the plate, off it (beyond its edge or fallen), above it (on
+  colliders or tall piles, higher than 4 long semi-axes), non-finite.
 """
 
 from __future__ import annotations
@@ -36,6 +37,9 @@ class Fidelity:
     """Particles under the plate's top surface within its extent (through the plate)."""
     off_plate: int
     nonfinite: int
+    above_plate: int = 0
+    """Particles over the plate but higher than 4 long semi-axes above it: resting on a collider
+    (the coils' windings, a wire), in a tall pile, or in flight."""
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -44,7 +48,7 @@ class Fidelity:
         return (
             f"alignment with B: median {self.median_angle_deg:.1f} deg, 90th percentile {self.p90_angle_deg:.1f} deg "
             f"({self.counted:,d} particles); {self.chain_contacts:.2f} contacts per particle along B; "
-            f"{self.on_plate:,d} on the plate, {self.off_plate:,d} off it, {self.below_plate:,d} below it"
+            f"{self.on_plate:,d} on the plate, {self.above_plate:,d} above it, {self.off_plate:,d} off it, {self.below_plate:,d} below it"
         )
 
 
@@ -88,7 +92,8 @@ def fidelity(positions, orientations, semi_axes, scene, field_floor: float = 0.0
             median = float(np.median(ang))
             p90 = float(np.percentile(ang, 90))
         chain = _chain_contacts(pos[idx], quat[idx], axes[idx], scene, chain_cone_deg, touch_tol)
-    return Fidelity(median, p90, counted, chain, int(on.sum()), int(below.sum()), int((finite & ~inside).sum()), int((~finite).sum()))
+    above = inside & ~below & ~on
+    return Fidelity(median, p90, counted, chain, int(on.sum()), int(below.sum()), int((finite & ~inside).sum()), int((~finite).sum()), int(above.sum()))
 
 
 def _chain_contacts(pos, quat, axes, scene, cone_deg, touch_tol) -> float:

@@ -281,6 +281,7 @@ class Simulation:
                         "chain_contacts": fid.chain_contacts,
                         "on_plate": fid.on_plate,
                         "off_plate": fid.off_plate,
+                        "above_plate": fid.above_plate,
                         "below_plate": fid.below_plate,
                     },
                 )
