@@ -66,6 +66,8 @@ class ContactStage:
         self.method = CONTACT_METHODS[cfg.method]
         self.grid_dims = hash_grid_dims(model.scene.plate.size, self.cell)
         self.grid = wp.HashGrid(*self.grid_dims, device=dev)
+        if n:
+            self.grid.reserve(n)  # allocated here, not inside a captured graph
         self.contact_count = wp.zeros(n, dtype=wp.int32, device=dev)
         k = self.history_slots
         self.history_partner = wp.full((n, k), -1, dtype=wp.int32, device=dev)

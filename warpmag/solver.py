@@ -162,6 +162,11 @@ class SolverSoftDEM:
             for _ in range(steps):
                 self.step(state)
             return
+        if self._graph is None and steps > graph_steps:
+            # one step outside any capture first: every stage's buffers (hash grids, sort and
+            # scan temporaries) are then allocated at their size before a graph records them
+            self.step(state)
+            steps -= 1
         full, rest = divmod(steps, graph_steps)
         if full:
             if self._graph is None or self._graph_steps != graph_steps or self._graph_state is not state:
