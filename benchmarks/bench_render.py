@@ -85,6 +85,9 @@ def run(device: str, counts: list[int], width: int, frames: int, aa: int, height
                 name = f"frame_shadows{int(shadows)}_aa{a}"
                 fn = lambda s=shadows, a=a: renderer.render(pos, quat, axes, scene, camera, shadows=s, aa=a)  # noqa: E731
                 cases[name] = {"ms": _time(fn, frames, device)}
+        for a in sorted({1, aa}):
+            fn = lambda a=a: renderer.render(pos, quat, axes, scene, camera, shadows=True, aa=a, shadow_method="map")  # noqa: E731
+            cases[f"frame_mapshadows_aa{a}"] = {"ms": _time(fn, frames, device)}
         fn = lambda: renderer.render(pos, quat, axes, scene, camera, shadows=True, aa=aa, method="bvh")  # noqa: E731
         cases[f"frame_bvh_shadows1_aa{aa}"] = {"ms": _time(fn, frames, device)}
         for name, res in cases.items():

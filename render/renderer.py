@@ -333,6 +333,47 @@ class Renderer:
             self._buffers[name] = buf
         return buf
 
+    def _light_camera(self, pos, axes, light_dir, texel: float, max_texels: int = 4096) -> Camera:
+        """Orthographic camera looking along -``light_dir`` over the particles' bounding box.
+
+        ``texel`` [m] is the wanted texel size (the main camera's sample footprint); the map is
+        capped at ``max_texels`` per side (the texel then grows).
+        """
+        lo = self._buffer("aabb_lo", (1,), wp.vec3)
+        hi = self._buffer("aabb_hi", (1,), wp.vec3)
+        lo.fill_(wp.vec3(1.0e30))
+        hi.fill_(wp.vec3(-1.0e30))
+        wp.launch(splat.particle_bounds, dim=pos.shape[0], inputs=[pos, axes], outputs=[lo, hi], device=self.device)
+        lo_np, hi_np = lo.numpy()[0].astype(np.float64), hi.numpy()[0].astype(np.float64)
+        d = np.asarray(light_dir, dtype=np.float64)
+        d = d / np.linalg.norm(d)
+        forward = -d
+        helper = np.array([0.0, 1.0, 0.0]) if abs(forward[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+        right = np.cross(forward, helper)
+        right /= np.linalg.norm(right)
+        up = np.cross(right, forward)
+        corners = np.array([[x, y, z] for x in (lo_np[0], hi_np[0]) for y in (lo_np[1], hi_np[1]) for z in (lo_np[2], hi_np[2])])
+        u, v, w = corners @ right, corners @ up, corners @ forward
+        pad = 2.0 * texel
+        half_w = 0.5 * (u.max() - u.min()) + pad
+        half_h = 0.5 * (v.max() - v.min()) + pad
+        centre = right * 0.5 * (u.max() + u.min()) + up * 0.5 * (v.max() + v.min()) + forward * (w.min() - pad)
+        t = max(texel, 2.0 * max(half_w, half_h) / max_texels)
+        width = max(1, int(np.ceil(2.0 * half_w / t)))
+        height = max(1, int(np.ceil(2.0 * half_h / t)))
+        return Camera(
+            position=tuple(centre), target=tuple(centre + forward), up=tuple(up),
+            ortho_height=2.0 * half_h * (1.0 + 1e-9), width=width, height=height,
+        )  # fmt: skip
+
+    @staticmethod
+    def _sample_footprint(camera: Camera, aa: int) -> float:
+        """World size [m] of one supersample at the camera's target (orthographic: exact)."""
+        _, half_h = camera.half_extents()
+        if not camera.is_ortho:
+            half_h *= float(np.linalg.norm(np.asarray(camera.target, float) - np.asarray(camera.position, float)))
+        return 2.0 * half_h / (camera.height * aa)
+
     def _axes_stats(self, semi_axes, axes: wp.array) -> tuple[float, float]:
         """(smallest c, median a) [m] of the particles: the shadow-ray offset and the AO reach.
 
@@ -386,10 +427,10 @@ class Renderer:
         wp.launch(splat.compute_particle_aabbs, dim=n, inputs=[pos, quat, axes], outputs=[lower, upper], device=self.device)
         return wp.Bvh(lower, upper)
 
-    def _visibility_keys(self, cam_params, pos, quat, axes, bounds="tight", method="splat", bvh=None):
-        """Fill the packed visibility buffer; returns (keys, fragments, hits, bvh)."""
+    def _visibility_keys(self, cam_params, pos, quat, axes, bounds="tight", method="splat", bvh=None, name="keys"):
+        """Fill the packed visibility buffer ``name``; returns (keys, fragments, hits, bvh)."""
         n = pos.shape[0]
-        keys = self._buffer("keys", (cam_params.height, cam_params.width), wp.uint64)
+        keys = self._buffer(name, (cam_params.height, cam_params.width), wp.uint64)
         keys.fill_(int(splat.EMPTY_KEY))
         hits = self._buffer("hits", (1,), int)
         hits.zero_()
@@ -411,9 +452,9 @@ class Renderer:
             raise ValueError(f"method must be 'splat' or 'bvh', got {method!r}")
         if bounds not in ("tight", "square"):
             raise ValueError(f"bounds must be 'tight' or 'square', got {bounds!r}")
-        rects = self._buffer("rects", (n,), wp.vec4i)
-        counts = self._buffer("counts", (n,), int)
-        offsets = self._buffer("offsets", (n,), int)
+        rects = self._buffer(name + "_rects", (n,), wp.vec4i)
+        counts = self._buffer(name + "_counts", (n,), int)
+        offsets = self._buffer(name + "_offsets", (n,), int)
         wp.launch(
             splat.compute_splat_rects,
             dim=n,
@@ -500,6 +541,7 @@ class Renderer:
         bounds: str = "tight",
         light_dir=(-0.45, 0.55, 0.70),
         seed: int = 0,
+        shadow_method: str = "bvh",
     ) -> np.ndarray:
         """Render one frame; returns an (H, W, 3) uint8 sRGB image (row 0 at the top).
 
@@ -517,12 +559,18 @@ class Renderer:
             bounds: ``"tight"`` or ``"square"`` splat rectangles.
             light_dir: Direction towards the distant light (world).
             seed: Seed of the light and AO jitter.
+            shadow_method: ``"bvh"`` (shadow and AO rays through a BVH of the particles) or
+                ``"map"`` (the particles splatted into a depth map seen from the light, at the
+                samples' resolution; no ambient occlusion).
         """
+        if shadow_method not in ("bvh", "map"):
+            raise ValueError(f"shadow_method must be 'bvh' or 'map', got {shadow_method!r}")
         aa = max(int(aa), 1)
         pos, quat, axes = self._particles(positions, orientations, semi_axes)
         n = pos.shape[0]
         cam = camera.params(aa)
-        need_bvh = n > 0 and (shadows or method == "bvh")
+        use_map = bool(shadows) and shadow_method == "map" and n > 0  # no particles: no map to look up
+        need_bvh = n > 0 and ((shadows and not use_map) or method == "bvh")
         bvh = self.build_bvh(pos, quat, axes) if need_bvh else None
         keys, fragments, hits, bvh = self._visibility_keys(cam, pos, quat, axes, bounds, method, bvh)
 
@@ -549,7 +597,16 @@ class Renderer:
         scale = max(scene.plate_size) if scene is not None else 1.0
         light.shadow_eps = float(0.01 * c_min) if n else 1.0e-6 * scale
         light.ao_distance = float(2.0 * a_typ) if (n and ambient_occlusion and shadows) else 0.0
-        light.shadows = 1 if shadows else 0
+        light.shadows = (2 if use_map else 1) if shadows else 0
+        if use_map:
+            light.ao_distance = 0.0
+        if use_map:
+            lc = self._light_camera(pos, axes, light.direction, self._sample_footprint(camera, aa))
+            light_cam = lc.params(1)
+            light_keys = self._visibility_keys(light_cam, pos, quat, axes, "tight", "splat", name="light_keys")[0]
+        else:  # not read by the shading kernel
+            light_cam = cam
+            light_keys = self._buffer("light_keys_unused", (1, 1), wp.uint64)
         light.aa = aa
         light.seed = int(seed)
 
@@ -558,7 +615,7 @@ class Renderer:
         wp.launch(
             splat.shade_pixels,
             dim=(cam.height, cam.width),
-            inputs=[cam, light, part, wp.vec3(*IRON_MATERIAL), prims, keys],
+            inputs=[cam, light, part, wp.vec3(*IRON_MATERIAL), prims, keys, light_cam, light_keys],
             outputs=[color],
             device=self.device,
         )

@@ -88,7 +88,7 @@ class LightParams:
     soft_angle: float  # [rad] angular radius of the light, jittered per sample for soft shadows
     shadow_eps: float  # [m] offset of shadow-ray origins along the normal
     ao_distance: float  # [m] reach of ambient-occlusion rays; 0 disables them
-    shadows: int  # 1 trace shadow (and AO) rays
+    shadows: int  # 0 none; 1 trace shadow (and AO) rays through the particle BVH; 2 light-space depth map
     aa: int  # supersampling factor (strata of the light jitter)
     seed: int
 
@@ -641,6 +641,36 @@ def shadow_ray_blocked(
 
 
 @wp.func
+def shadow_map_blocked(
+    lcam: CameraParams, lkeys: wp.array2d[wp.uint64], p: wp.vec3, self_id: int, jx: float, jy: float, bias: float
+):
+    """True when the light-space depth map holds a particle (other than ``self_id``) nearer the
+    light than ``p`` by more than ``bias`` [m]; ``jx``, ``jy`` jitter the lookup [texels]."""
+    rel = p - lcam.position
+    sx = wp.dot(rel, lcam.right) / lcam.half_w
+    sy = wp.dot(rel, lcam.up) / lcam.half_h
+    ix = int(wp.floor((sx + 1.0) * 0.5 * float(lcam.width) + jx))
+    iy = int(wp.floor((1.0 - sy) * 0.5 * float(lcam.height) + jy))
+    if ix < 0 or iy < 0 or ix >= lcam.width or iy >= lcam.height:
+        return False
+    key = lkeys[iy, ix]
+    occ = unpack_id(key)
+    if occ < 0 or occ == self_id:
+        return False
+    return unpack_depth(key) < wp.dot(rel, lcam.forward) - bias
+
+
+@wp.kernel
+def particle_bounds(pos: wp.array[wp.vec3], axes: wp.array[wp.vec3], lo: wp.array[wp.vec3], hi: wp.array[wp.vec3]):
+    """World AABB of all particles (bounding spheres of radius a); min/max atomics are order-free."""
+    i = wp.tid()
+    r = axes[i][0]
+    p = pos[i]
+    wp.atomic_min(lo, 0, p - wp.vec3(r))
+    wp.atomic_max(hi, 0, p + wp.vec3(r))
+
+
+@wp.func
 def cone_sample(axis: wp.vec3, angle: float, u1: float, u2: float):
     """Direction within ``angle`` [rad] of the unit ``axis``, uniform over the disc of the cone."""
     helper = wp.vec3(1.0, 0.0, 0.0)
@@ -712,10 +742,17 @@ def shade_pixels(
     particle_material: wp.vec3,
     prims: ScenePrims,
     pixel_key: wp.array2d[wp.uint64],
+    light_cam: CameraParams,
+    light_key: wp.array2d[wp.uint64],
     # Out:
     pixel_color: wp.array2d[wp.vec3],
 ):
-    """Shading pass: nearest of the particle hit (re-intersected) and the scene solids, lit."""
+    """Shading pass: nearest of the particle hit (re-intersected) and the scene solids, lit.
+
+    Shadows: ``light.shadows`` 1 traces a ray through the particle BVH and the solids; 2 looks the
+    particles up in ``light_key``, the depth map seen from the light by ``light_cam`` (one jittered
+    texel per sample: the supersampling filters the edge), and traces the solids only.
+    """
     py, px = wp.tid()
     origin, direction = camera_ray(cam, px, py)
     key = pixel_key[py, px]
@@ -754,6 +791,18 @@ def shade_pixels(
     to_light = cone_sample(light.direction, light.soft_angle, u1, u2)
     visibility = float(1.0)
     ambient_vis = float(1.0)
+    if light.shadows == 2:
+        ray_o = p + n * light.shadow_eps
+        if wp.dot(n, to_light) > 0.0:
+            texel = 2.0 * light_cam.half_w / float(light_cam.width)
+            jx = 2.0 * u2 - 1.0
+            jy = 2.0 * u1 - 1.0
+            if shadow_map_blocked(light_cam, light_key, p, self_id, jx, jy, 2.0 * texel + light.shadow_eps):
+                visibility = 0.0
+            else:
+                t_blk, k_blk, n_blk = nearest_prim(prims, ray_o, to_light, 0.0)
+                if t_blk < 1.0e30:
+                    visibility = 0.0
     if light.shadows == 1:
         ray_o = p + n * light.shadow_eps
         if wp.dot(n, to_light) > 0.0:

@@ -258,3 +258,29 @@ def test_png_and_gif_round_trip(tmp_path):
     save_animation([flat, 255 - flat], tmp_path / "a.gif")
     with Image.open(tmp_path / "a.gif") as gif:
         assert gif.n_frames == 2
+
+
+def test_shadow_map_agrees_with_shadow_rays(device):
+    """Shadows from the light-space depth map match the BVH shadow rays (same scene, no AO)."""
+    rng = np.random.default_rng(1)
+    n = 300
+    pos = np.column_stack([rng.uniform(-0.008, 0.008, n), rng.uniform(-0.006, 0.006, n), np.full(n, 1e-4)])
+    pos[:30, 2] = rng.uniform(0.5e-3, 2e-3, 30)  # raised filings cast shadows on others and on the plate
+    ang = rng.uniform(0, 2 * np.pi, n)
+    quat = np.column_stack([np.zeros(n), np.zeros(n), np.sin(ang / 2), np.cos(ang / 2)])
+    axes = np.tile([0.5e-3, 0.1e-3, 0.1e-3], (n, 1))
+    scene = RenderScene(plate_z=0.0, plate_size=(0.02, 0.015), plate_thickness=1e-3, sources=[])
+    cam = Camera.top_down(scene.bounds(), width=240)
+    r = Renderer(device)
+    lit = r.render(pos, quat, axes, scene, cam, shadows=False, aa=2).astype(int)
+    img = {m: r.render(pos, quat, axes, scene, cam, shadows=True, aa=2, ambient_occlusion=False, shadow_method=m).astype(int) for m in ("bvh", "map")}
+    dark = {m: (lit - v).sum(-1) > 30 for m, v in img.items()}
+    assert dark["bvh"].sum() > 500  # the scene has shadows
+    # the same shadows: counts within 20 % (the map's texels move penumbra edges by about a pixel)
+    assert abs(int(dark["map"].sum()) - int(dark["bvh"].sum())) < 0.2 * dark["bvh"].sum()
+    assert np.abs(img["map"] - img["bvh"]).mean() < 3.0  # 8-bit levels per channel
+    # no particles: the map path renders the bare plate like the ray path
+    e = [np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((0, 3))]
+    np.testing.assert_array_equal(r.render(*e, scene, cam, shadow_method="map"), r.render(*e, scene, cam, ambient_occlusion=False))
+    with pytest.raises(ValueError, match="shadow_method"):
+        r.render(pos, quat, axes, scene, cam, shadow_method="stencil")

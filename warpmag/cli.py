@@ -65,6 +65,7 @@ def create_parser() -> argparse.ArgumentParser:
     d.add_argument("--color", choices=["iron", "alignment", "field"], default="iron", help="plain iron, alignment of the long axis with B, or |B|")
     d.add_argument("--aa", type=int, default=2, help="supersampling factor per axis")
     d.add_argument("--no-shadows", action="store_true")
+    d.add_argument("--shadows", dest="shadow_method", choices=["rays", "map"], default="rays", help="shadow and ambient-occlusion rays through a BVH, or a light-space depth map (faster, no ambient occlusion)")
     d.add_argument("--out", help="output .png (or folder for --all, or .gif/.mp4)")
     d.add_argument("--device", help="cpu, cuda or cuda:K")
 
@@ -170,7 +171,7 @@ def cmd_run(args) -> int:
     return 0
 
 
-def _render_file(traj, frame, camera, width, height, color, aa, shadows, device):
+def _render_file(traj, frame, camera, width, height, color, aa, shadows, device, shadow_method="rays"):
     """Render one frame of a trajectory with the scene stored in it."""
     import numpy as np
 
@@ -197,7 +198,7 @@ def _render_file(traj, frame, camera, width, height, color, aa, shadows, device)
             colors = color_by_alignment(quat, b)
         else:
             colors = color_by_magnitude(np.linalg.norm(b, axis=1), log=True)
-    return render_frame(pos, quat, axes, rscene, cam, colors=colors, shadows=shadows, aa=aa, device=device)
+    return render_frame(pos, quat, axes, rscene, cam, colors=colors, shadows=shadows, aa=aa, device=device, shadow_method="map" if shadow_method == "map" else "bvh")
 
 
 def cmd_render(args) -> int:
@@ -223,7 +224,7 @@ def cmd_render(args) -> int:
     frames = list(range(count)) if args.all else [args.frame if args.frame >= 0 else count + args.frame]
     if any(f < 0 or f >= count for f in frames):
         return _error(f"--frame {args.frame}: the trajectory has {count} frames (0..{count - 1})")
-    kw = dict(camera=args.camera, width=args.width, height=args.height, color=args.color, aa=args.aa, shadows=not args.no_shadows, device=device)
+    kw = dict(camera=args.camera, width=args.width, height=args.height, color=args.color, aa=args.aa, shadows=not args.no_shadows, device=device, shadow_method=args.shadow_method)
     if args.all:
         out = Path(args.out) if args.out else traj.with_name(traj.stem + "_frames")
         images = []
