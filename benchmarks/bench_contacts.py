@@ -2,7 +2,7 @@
 
 For each N: contact candidates and touching pairs per particle, time per step of the hash-grid
 build, of the full contact kernel (broad phase + bounding spheres + capsule prefilter + float64
-separation test + overlap measure + forces: one kernel) for each overlap method, of a broad-phase
+separation test + overlap measure + forces; each pair once, then a gather) for each overlap method, of the one-kernel variant (each pair evaluated by both its particles), of a broad-phase
 only variant (bounding spheres + capsule prefilter, no narrow phase), and the depth error of Perram-Wertheim and descent against the refined
 depth (limits 30 / 20). Also the Newton's-third-law discrepancy a non-canonical pair order would
 leave (each thread evaluating (i, j) in its own order).
@@ -86,6 +86,10 @@ def run_case(n: int, aspect: float, spread: float, device: str, repeat: int, see
     out["capsule_pass_per_particle"] = float(caps.numpy().mean())
     for name, code in CONTACT_METHODS.items():
         out[f"kernel_{name}_us"] = 1e6 * _time(lambda code=code: stage.launch(model, state, code), device, repeat)
+    # the one-kernel variant (both particles of a pair evaluate it) for the default measure
+    stage.mode = "gather"
+    out["kernel_depth_onekernel_us"] = 1e6 * _time(lambda: stage.launch(model, state, CONTACT_METHODS["depth"]), device, repeat)
+    stage.mode = "pairs"
     out["touching_per_particle"] = float(stage.contact_count.numpy().mean())
 
     # touching pairs (host KD-tree over bounding spheres, then the narrow phase)
@@ -141,6 +145,7 @@ def main():
         ("grid us", "grid_build_us", "{:.0f}"),
         ("broad us", "broad_only_us", "{:.0f}"),
         ("depth us", "kernel_depth_us", "{:.0f}"),
+        ("depth 1-kernel us", "kernel_depth_onekernel_us", "{:.0f}"),
         ("PW us", "kernel_perram_wertheim_us", "{:.0f}"),
         ("descent us", "kernel_descent_us", "{:.0f}"),
         ("PW err med/p95", None, None),

@@ -234,3 +234,163 @@ def count_contact_candidates(
             n_capsule += 1
     candidate_count[i] = n_sphere
     capsule_count[i] = n_capsule
+
+
+# ---------------------------------------------------------------------------------------------
+# Two-pass variant: each pair's narrow phase once, then a deterministic gather
+# ---------------------------------------------------------------------------------------------
+
+
+@wp.kernel
+def eval_contact_owned_pairs(
+    # Model:
+    grid: wp.uint64,
+    query_radius: float,
+    particle_axes: wp.array[wp.vec3],
+    particle_mass: wp.array[float],
+    particle_inertia: wp.array[wp.vec3],
+    material: ContactMaterial,
+    method: int,
+    pw_iter_max: int,
+    newton_iter_max: int,
+    descent_iter_max: int,
+    # State in:
+    particle_pos: wp.array[wp.vec3],
+    particle_quat: wp.array[wp.quat],
+    particle_vel: wp.array[wp.vec3],
+    particle_omega: wp.array[wp.vec3],
+    history_partner: wp.array2d[wp.int32],
+    history_radius: wp.array2d[float],
+    # Out: the touching pairs (i, j > i) that particle i owns, in its hash-grid query order
+    pair_partner: wp.array2d[wp.int32],
+    pair_force: wp.array2d[wp.vec3],
+    pair_torque_a: wp.array2d[wp.vec3],
+    pair_torque_b: wp.array2d[wp.vec3],
+    pair_radius: wp.array2d[float],
+    pair_count: wp.array[wp.int32],
+    overflow: wp.array[wp.int32],
+):
+    """Pass 1: the narrow phase of every candidate pair once, by its lower-index particle.
+
+    Thread i (in grid order) evaluates the pairs (A, B) = (i, j) with j > i, exactly as
+    ``eval_contact_ellipsoid`` would (same function, same inputs, R* from i's history), and
+    keeps the touching ones in its ``pair_*`` slots (``pair_partner[i, k] = j``; force on A,
+    torques on A and B). A particle owning more touching pairs than slots counts the excess in
+    ``overflow`` (those contacts are then missing; the stage reports it).
+    """
+    tid = wp.tid()
+    i = wp.hash_grid_point_id(grid, tid)
+    slots = pair_partner.shape[1]
+    hslots = history_partner.shape[1]
+    xi = particle_pos[i]
+    qi = particle_quat[i]
+    hi = particle_axes[i]
+    vi = particle_vel[i]
+    wi = particle_omega[i]
+    mi = particle_mass[i]
+    ii = particle_inertia[i]
+    count = int(0)
+    query = wp.hash_grid_query(grid, xi, query_radius)
+    j = int(0)
+    while wp.hash_grid_query_next(query, j):
+        if j <= i:
+            continue
+        xj = particle_pos[j]
+        hj = particle_axes[j]
+        r = xj - xi
+        reach = hi[0] + hj[0]
+        if wp.dot(r, r) >= reach * reach:
+            continue
+        r_fixed = float(0.0)
+        for k in range(hslots):
+            partner = history_partner[i, k]
+            if partner < 0:
+                break
+            if partner == j:
+                r_fixed = history_radius[i, k]
+        touching, fa, ta, tb, lam, depth, r_eff = pair_contact_wrench(
+            xi, qi, hi, vi, wi, mi, ii,
+            xj, particle_quat[j], hj, particle_vel[j], particle_omega[j], particle_mass[j], particle_inertia[j],
+            material, method, float(-1.0), pw_iter_max, newton_iter_max, descent_iter_max, r_fixed,
+        )  # fmt: skip
+        if touching:
+            if count < slots:
+                pair_partner[i, count] = j
+                pair_force[i, count] = fa
+                pair_torque_a[i, count] = ta
+                pair_torque_b[i, count] = tb
+                pair_radius[i, count] = r_eff
+                count += 1
+            else:
+                wp.atomic_add(overflow, 0, 1)
+    pair_count[i] = count
+
+
+@wp.kernel
+def gather_contact_pairs(
+    # Model:
+    grid: wp.uint64,
+    query_radius: float,
+    particle_axes: wp.array[wp.vec3],
+    # State in:
+    particle_pos: wp.array[wp.vec3],
+    pair_partner: wp.array2d[wp.int32],
+    pair_force: wp.array2d[wp.vec3],
+    pair_torque_a: wp.array2d[wp.vec3],
+    pair_torque_b: wp.array2d[wp.vec3],
+    pair_radius: wp.array2d[float],
+    pair_count: wp.array[wp.int32],
+    # State out:
+    particle_f: wp.array[wp.vec3],
+    particle_tau: wp.array[wp.vec3],
+    contact_count: wp.array[wp.int32],
+    history_partner_out: wp.array2d[wp.int32],
+    history_radius_out: wp.array2d[float],
+):
+    """Pass 2: each particle sums its touching pairs in its hash-grid query order (no atomics).
+
+    For a neighbour j > i the pair is in i's own slots, for j < i in j's (found by scanning
+    j's few slots for i); the sums run in the same order as in ``eval_contact_ellipsoid``, and
+    the touching partners with their R* go to the history lists for the next step.
+    """
+    tid = wp.tid()
+    i = wp.hash_grid_point_id(grid, tid)
+    hslots = history_partner_out.shape[1]
+    xi = particle_pos[i]
+    hi = particle_axes[i]
+    f = wp.vec3(0.0)
+    t = wp.vec3(0.0)
+    count = int(0)
+    query = wp.hash_grid_query(grid, xi, query_radius)
+    j = int(0)
+    while wp.hash_grid_query_next(query, j):
+        if j == i:
+            continue
+        r = particle_pos[j] - xi
+        reach = hi[0] + particle_axes[j][0]
+        if wp.dot(r, r) >= reach * reach:
+            continue
+        owner = wp.min(i, j)
+        other = wp.max(i, j)
+        slot = int(-1)
+        for k in range(pair_count[owner]):
+            if pair_partner[owner, k] == other:
+                slot = k
+                break
+        if slot < 0:
+            continue
+        if owner == i:
+            f += pair_force[owner, slot]
+            t += pair_torque_a[owner, slot]
+        else:
+            f -= pair_force[owner, slot]
+            t += pair_torque_b[owner, slot]
+        if count < hslots:
+            history_partner_out[i, count] = j
+            history_radius_out[i, count] = pair_radius[owner, slot]
+        count += 1
+    for k in range(count, hslots):
+        history_partner_out[i, k] = -1
+    particle_f[i] = particle_f[i] + f
+    particle_tau[i] = particle_tau[i] + t
+    contact_count[i] = count

@@ -540,3 +540,22 @@ def test_hash_grid_dims_cover_the_plate_and_do_not_change_the_forces(device):
     # same pairs, summed in another order: equal to float32 rounding of the sums
     np.testing.assert_allclose(f_alias, f_fit, rtol=1e-5, atol=1e-6 * np.abs(f_fit).max())
     np.testing.assert_allclose(t_alias, t_fit, rtol=1e-5, atol=1e-6 * np.abs(t_fit).max())
+
+
+def test_two_pass_pairs_equal_the_one_kernel_gather(device):
+    """The two-pass kernels (each pair once, then a gather) give the one-kernel forces bit for bit, every step of a pile."""
+    sims = []
+    for mode in ("pairs", "gather"):
+        sim, _ = _pile(device, 150, 0)
+        sim.solver.stages[0].mode = mode
+        sims.append(sim)
+    for _ in range(6):
+        for sim in sims:
+            sim.step(500)
+        a, b = sims[0].state, sims[1].state
+        np.testing.assert_array_equal(a.positions, b.positions)
+        np.testing.assert_array_equal(a.angular_velocities, b.angular_velocities)
+    st = sims[0].solver.stages[0]
+    assert st.contact_count.numpy().sum() > 10 and int(st.overflow.numpy()[0]) == 0
+    np.testing.assert_array_equal(st.contact_count.numpy(), sims[1].solver.stages[0].contact_count.numpy())
+    np.testing.assert_array_equal(st.history_radius.numpy(), sims[1].solver.stages[0].history_radius.numpy())

@@ -55,6 +55,8 @@ class ContactStage:
     history_slots = 16
     """Touching partners remembered per particle (R* kept per contact); a dense pile of
     ellipsoids touches at most about 12 neighbours."""
+    pair_slots = 16
+    """Touching pairs a particle can own (partners of higher index) in the two-pass kernels."""
 
     def __init__(self, model):
         self.model = model
@@ -74,6 +76,19 @@ class ContactStage:
         self.history_radius = wp.zeros((n, k), dtype=float, device=dev)
         self._partner_out = wp.full((n, k), -1, dtype=wp.int32, device=dev)
         self._radius_out = wp.zeros((n, k), dtype=float, device=dev)
+        self.mode = "pairs"
+        """``"pairs"``: two passes, each pair's narrow phase once (by its lower-index particle),
+        then a gather in query order; ``"gather"``: one kernel in which both particles of a pair
+        evaluate it (twice the narrow phases). Same forces bit for bit (tested)."""
+        p = self.pair_slots
+        self._pair_partner = wp.zeros((n, p), dtype=wp.int32, device=dev)
+        self._pair_force = wp.zeros((n, p), dtype=wp.vec3, device=dev)
+        self._pair_torque_a = wp.zeros((n, p), dtype=wp.vec3, device=dev)
+        self._pair_torque_b = wp.zeros((n, p), dtype=wp.vec3, device=dev)
+        self._pair_radius = wp.zeros((n, p), dtype=float, device=dev)
+        self._pair_count = wp.zeros(n, dtype=wp.int32, device=dev)
+        self.overflow = wp.zeros(1, dtype=wp.int32, device=dev)
+        """Touching pairs dropped because a particle owned more than ``pair_slots`` (cumulative)."""
 
     def persistent_arrays(self) -> dict[str, wp.array]:
         """The stage's state that a resumed run needs to repeat bit for bit (by name)."""
@@ -87,30 +102,42 @@ class ContactStage:
         """The contact kernel on the current grid (the second half of :meth:`eval`)."""
         n = model.particle_count
         cfg = model.scene.contact
-        wp.launch(
-            kcontact.eval_contact_ellipsoid,
-            dim=n,
-            inputs=[
-                self.grid.id,
-                self.cell,
-                model.particle_axes,
-                model.particle_mass,
-                model.particle_inertia,
-                model.material,
-                self.method if method is None else int(method),
-                cfg.pw_iter_max,
-                cfg.newton_iter_max,
-                cfg.descent_iter_max,
-                state.particle_pos,
-                state.particle_quat,
-                state.particle_vel,
-                state.particle_omega,
-                self.history_partner,
-                self.history_radius,
-            ],
-            outputs=[state.particle_f, state.particle_tau, self.contact_count, self._partner_out, self._radius_out],
-            device=model.device,
-        )
+        common = [
+            self.grid.id,
+            self.cell,
+            model.particle_axes,
+            model.particle_mass,
+            model.particle_inertia,
+            model.material,
+            self.method if method is None else int(method),
+            cfg.pw_iter_max,
+            cfg.newton_iter_max,
+            cfg.descent_iter_max,
+            state.particle_pos,
+            state.particle_quat,
+            state.particle_vel,
+            state.particle_omega,
+            self.history_partner,
+            self.history_radius,
+        ]
+        if self.mode == "gather":
+            wp.launch(
+                kcontact.eval_contact_ellipsoid,
+                dim=n,
+                inputs=common,
+                outputs=[state.particle_f, state.particle_tau, self.contact_count, self._partner_out, self._radius_out],
+                device=model.device,
+            )
+        else:
+            pairs = [self._pair_partner, self._pair_force, self._pair_torque_a, self._pair_torque_b, self._pair_radius, self._pair_count]
+            wp.launch(kcontact.eval_contact_owned_pairs, dim=n, inputs=common, outputs=[*pairs, self.overflow], device=model.device)
+            wp.launch(
+                kcontact.gather_contact_pairs,
+                dim=n,
+                inputs=[self.grid.id, self.cell, model.particle_axes, state.particle_pos, *pairs],
+                outputs=[state.particle_f, state.particle_tau, self.contact_count, self._partner_out, self._radius_out],
+                device=model.device,
+            )
         wp.copy(self.history_partner, self._partner_out)
         wp.copy(self.history_radius, self._radius_out)
 
