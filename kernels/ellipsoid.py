@@ -35,6 +35,11 @@ from .math import safe_normalize, sphere_newton_step
 
 wp.set_module_options({"enable_backward": False})
 
+# Loop bounds kept as Python ints and passed through int() at run time, so that Warp does not
+# unroll the loops (it unrolls constant ranges of up to 16 iterations)
+BACKTRACK_HALVINGS = 8  # step halvings of one Newton step on the support gap
+SEED_CANDIDATES = 9  # restart directions of the deep-overlap multi-start
+
 CONTACT_METHOD_DESCENT = wp.constant(0)  # paper's steepest-descent walk on the surfaces
 CONTACT_METHOD_PW = wp.constant(1)  # Perram-Wertheim contact function
 CONTACT_METHOD_DEPTH = wp.constant(2)  # refined true penetration depth (support-function Newton)
@@ -603,6 +608,9 @@ def _gap_newton(
     scale = rl + wp.max(wp.max(da[0], da[1]), da[2]) + wp.max(wp.max(db[0], db[1]), db[2])
     noise = 1.0e-6 * scale  # ~16 float32 ulps of the terms that phi is a difference of
     iters = int(0)
+    # a runtime trip count: Warp unrolls constant ranges up to 16, which copied the phi
+    # evaluation eight times into every caller (and the kernels grew accordingly)
+    halvings = int(BACKTRACK_HALVINGS)
     for _it in range(max_iter):
         iters += 1
         step = sphere_newton_step(m, g, hess, phi)
@@ -611,7 +619,7 @@ def _gap_newton(
         phin = phi
         gn = g
         hn = hess
-        for _k in range(8):
+        for _k in range(halvings):
             mn = wp.normalize(m + step)
             phin, gn, hn = _gap_terms(mn, rab, r, da, db, sa, sb)
             if phin <= phi + noise:
@@ -672,7 +680,8 @@ def support_gap_newton(rab: wp.mat33, r: wp.vec3, da: wp.vec3, db: wp.vec3, m0: 
     m, phi, iters = _gap_newton(seed, rab, r, da, db, sa, sb, max_iter)
     if phi > DEEP_OVERLAP:
         m1 = m
-        for k in range(9):
+        candidates = int(SEED_CANDIDATES)  # runtime trip count: one inlined Newton, not nine
+        for k in range(candidates):
             c = _seed_candidate(k, rab, r, m0)
             cl = wp.length(c)
             if cl > 1.0e-6:
