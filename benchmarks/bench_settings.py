@@ -42,7 +42,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     device = warpmag.resolve_device(a.device)
     out = []
-    print(f"{'setting':32s} {'steps':>7s} {'wall s':>8s} {'ms/step':>8s} {'median':>7s} {'p90':>6s} {'chains':>6s} {'off':>4s}")
+    print(f"{'setting':32s} {'steps':>7s} {'wall s':>8s} {'ms/step':>8s} {'median':>7s} {'p90':>6s} {'chains':>6s} {'off':>4s} {'above':>6s}")
     for name, ov in ROWS:
         if a.filter not in name:
             continue
@@ -58,7 +58,7 @@ def main(argv=None) -> int:
         fid = sim.fidelity()
         row = {"setting": name, "overrides": ov, "steps": steps, "wall_s": wall, "ms_per_step": wall / (steps - 5) * 1e3, **fid.as_dict()}
         out.append(row)
-        print(f"{name:32s} {steps:7d} {wall:8.2f} {row['ms_per_step']:8.3f} {fid.median_angle_deg:7.2f} {fid.p90_angle_deg:6.2f} {fid.chain_contacts:6.2f} {fid.off_plate:4d}", flush=True)
+        print(f"{name:32s} {steps:7d} {wall:8.2f} {row['ms_per_step']:8.3f} {fid.median_angle_deg:7.2f} {fid.p90_angle_deg:6.2f} {fid.chain_contacts:6.2f} {fid.off_plate:4d} {fid.above_plate:6d}", flush=True)
     if a.json:
         with open(a.json, "w") as f:
             json.dump({"device": wp.get_device(device).name, "scene": a.scene, "particles": a.particles, "time": a.time, "rows": out}, f, indent=1)
