@@ -24,6 +24,7 @@ ROWS = [
     ("sweeps 2, w 0.5", {"magnetics.sweeps": 2, "magnetics.relaxation": 0.5}),
     ("sweeps 1, w 1.0", {"magnetics.relaxation": 1.0}),
     ("far field cells", {"magnetics.far_field": "cells"}),
+    ("far field cells, order 2, every 5", {"magnetics.far_field": "cells", "magnetics.far_order": 2, "magnetics.far_every": 5}),
     ("no dipoles", {"magnetics.dipole": False}),
     ("point dipoles", {"magnetics.close_range": "point"}),
     ("contact Perram-Wertheim", {"contact.method": "perram_wertheim"}),
