@@ -1,4 +1,4 @@
-"""Far field of the particle dipoles: speed against error of far_order 1 / 2, and far_every reuse.
+"""Far field of the particle dipoles: speed against error of far_order 1 / 2 / 3, and far_every reuse.
 
 Commands:
 
@@ -9,7 +9,7 @@ Commands:
 ``speed``: for each N the particles form a plate-like layer (``warpmag.dipole.sample_plate_layer``,
 jittered square lattice of pitch ``--spacing``, slab 0.2 pitch thick, moments along a smooth
 field), cell size ``--cell`` pitches. Methods: near field only; ``"cells"`` and ``"fft"`` far
-field at ``far_order`` 1 and 2. Each runs once untimed (JIT, allocation), then ``--repeat``
+field at ``far_order`` 1, 2 and 3. Each runs once untimed (JIT, allocation), then ``--repeat``
 timed calls of ``DipoleInteractions.forces`` (bind, field and gradient, F = G^T m, tau) with
 per-stage synchronisation. Errors: relative RMS of B and of F against the float64 numpy O(N^2)
 sum over at most ``--sample`` particles.
@@ -28,8 +28,9 @@ expansion's error into its source side (the cell's particles replaced by moments
 point) and its target side (the cell's far field carried to the particles by a Taylor step),
 by switching each term on and off and by evaluating each side exactly: sources expanded but
 evaluated at every particle, or exact sources but the target step. The second moment
-S = sum_j m_j d_j d_j^T and the fifth derivative of 1/r it needs (by central differences) appear
-only here. Errors: relative RMS of B and F against the O(N^2) sum over ``--sample`` particles.
+S = sum_j m_j d_j d_j^T enters as at ``far_order = 3``; the fifth and sixth derivatives of 1/r
+come from central differences here, and the sixth (the next order of G: S in H, Q in K, and
+the fourth derivatives of B at the cell for the step) appears only here. Errors: relative RMS of B and F against the O(N^2) sum over ``--sample`` particles.
 """
 
 from __future__ import annotations
@@ -50,6 +51,8 @@ METHODS = (
     ("cells, order 2", dict(far_field="cells", far_order=2)),
     ("fft, order 1", dict(far_field="fft", far_order=1)),
     ("fft, order 2", dict(far_field="fft", far_order=2)),
+    ("cells, order 3", dict(far_field="cells", far_order=3)),
+    ("fft, order 3", dict(far_field="fft", far_order=3)),
 )
 
 
@@ -232,6 +235,15 @@ def _fifth_derivative(r):
     return np.stack(cols, -1)
 
 
+def _sixth_derivative(r):
+    """k d^6(1/|r|) by central differences of ``_fifth_derivative`` (diagnostic accuracy ~1e-5)."""
+    eps = 1.0e-3 * np.linalg.norm(r, axis=-1)[..., None]
+    cols = []
+    for e in np.eye(3):
+        cols.append((_fifth_derivative(r + eps * e) - _fifth_derivative(r - eps * e)) / (2.0 * eps[..., None, None, None, None]))
+    return np.stack(cols, -1)
+
+
 def diagnose(n, spacing, cell, sample, seed):
     """Error of each variant of the cell expansion (see the module docstring), float64."""
     rng = np.random.default_rng(seed)
@@ -266,6 +278,9 @@ def diagnose(n, spacing, cell, sample, seed):
         "at each particle: dipole + first moment",
         "at each particle: + second moment",
         "+ second moment, second-order target step",
+        "order 3 (= far_order 3): + third-order step",
+        "exact sources, third-order target step",
+        "order 3 + next order of G (d^6 terms)",
     )
     out = {k: ([], []) for k in names}
     exact = ([], [])
@@ -283,7 +298,7 @@ def diagnose(n, spacing, cell, sample, seed):
         di = x[i] - pos[t]
         # cell-level local expansion at pos[t] from the far cells' moments
         t2, t3, t4 = _inverse_r_derivatives(pos[t] - pos[farc])
-        t5 = _fifth_derivative(pos[t] - pos[farc])
+        t5 = t5c = _fifth_derivative(pos[t] - pos[farc])
         M, Q, S = mc[farc], q[farc], s2[farc]
         b1, g1, h1 = (np.einsum("sab,sb->a", t2, M), np.einsum("sabc,sb->ac", t3, M), np.einsum("sabcd,sb->acd", t4, M))
         bq, gq = -np.einsum("sabc,sbc->a", t3, Q), -np.einsum("sabcd,sbc->ad", t4, Q)
@@ -313,6 +328,42 @@ def diagnose(n, spacing, cell, sample, seed):
         pb, pg = pb + 0.5 * np.einsum("sabcd,sbcd->a", t4, S), pg + 0.5 * np.einsum("sabcdf,sbcd->af", t5, S)
         add(names[7], pb, pg)
         add(names[8], *step(b1 + bq + bs, g1 + gq + gs, h1 + hq, True))
+
+        def step3(b, g, hh, kk, ll=None):
+            hd = np.einsum("acd,c->ad", hh, di)
+            kdd = np.einsum("acde,d,e->ac", kk, di, di)
+            b = b + g @ di + 0.5 * hd @ di + kdd @ di / 6.0
+            g = g + hd + 0.5 * kdd
+            if ll is not None:
+                lddd = np.einsum("acdef,d,e,f->ac", ll, di, di, di)
+                b, g = b + lddd @ di / 24.0, g + lddd / 6.0
+            return b, g
+
+        k1 = np.einsum("sabcde,sb->acde", t5c, M)
+        add(names[9], *step3(b1 + bq + bs, g1 + gq + gs, h1 + hq, k1))
+        t6c = _sixth_derivative(pos[t] - pos[farc])
+        add(
+            names[11],
+            *step3(
+                b1 + bq + bs,
+                g1 + gq + gs,
+                h1 + hq + 0.5 * np.einsum("sabcdef,sbcd->aef", t6c, S),
+                k1 - np.einsum("sabcdef,sbc->adef", t6c, Q),
+                np.einsum("sabcdef,sb->acdef", t6c, M),
+            ),
+        )
+        t2, t3, t4 = _inverse_r_derivatives(pos[t] - x[farp])
+        t5 = _fifth_derivative(pos[t] - x[farp])
+        mf = m[farp]
+        add(
+            names[10],
+            *step3(
+                np.einsum("sab,sb->a", t2, mf),
+                np.einsum("sabc,sb->ac", t3, mf),
+                np.einsum("sabcd,sb->acd", t4, mf),
+                np.einsum("sabcde,sb->acde", t5, mf),
+            ),
+        )
     eb, eg = np.array(exact[0]), np.array(exact[1])
     f_ref = np.einsum("tba,tb->ta", g_ref, mt)
     rows = []
@@ -336,7 +387,7 @@ def main(argv=None):
     ev = sub.add_parser("every", help="error of far_every = k in a bar_magnet run")
     ev.add_argument("--particles", type=int, default=3000)
     ev.add_argument("--far", default="cells", choices=["cells", "fft"])
-    ev.add_argument("--order", type=int, default=1, choices=[1, 2])
+    ev.add_argument("--order", type=int, default=1, choices=[1, 2, 3])
     ev.add_argument("--k", type=int, nargs="+", default=[1, 2, 5, 10, 20])
     ev.add_argument("--windows", type=int, nargs="+", default=[0, 1000], help="first steps of the recorded windows")
     ev.add_argument("--width", type=int, default=40, help="steps per window (a multiple of every k keeps all ages)")

@@ -40,8 +40,18 @@ second derivatives H_t[c][a, d] = d^2 B_a / dx_c dx_d of the far field at x_t:
     H_t = sum_s d2T/dR2 M_s,   R = x_t - x_s,  T(R) = mu0/(4 pi) grad grad (1/|R|).
 
 B keeps every term of order <= 2 in (|x_j - x_s|, |d|) / |R| except the one with the second
-moment sum_j m_j (x_j - x_s)(x_j - x_s)^T (not implemented; docs/design/dipole.md measures it as
-the leading error left at order 2); G, one derivative further, every term of order <= 1.
+moment sum_j m_j (x_j - x_s)(x_j - x_s)^T; G, one derivative further, every term of order <= 1.
+
+Order 3 adds the second moment S_s[b, c, e] = sum_j m_j,b d_j,c d_j,e (d_j = x_j - x_s; its
+symmetric traceless part, 10 numbers) and one more Taylor term with the third derivatives
+K_t = sum_s d^3T/dR^3 M_s of B (``far_pair_order3``):
+
+    B_t += 1/2 d2T/dR2 : S_s,   G_t += 1/2 d3T/dR3 : S_s,   H_t -= d3T/dR3 : Q_s,
+    B_far += 1/6 (K_t d d) d,   G_far += 1/2 K_t d d.
+
+B then keeps every term of order <= 3 except the third source moment, G every term of order
+<= 2. The next order of G (d^6(1/R): S in H, Q in K, fourth derivatives of B) is not
+implemented; docs/design/dipole.md measures it as the error left at order 3, mostly in F.
 
 Variants (near rule, cell source position, far-field assignment) are runtime ``int`` flags,
 not ``wp.static`` factories: they are uniform across a launch (no divergence), and one module
@@ -68,6 +78,12 @@ CELL_COORD_NONE = wp.constant(-(2**30))  # cell coordinate of the zero-moment ru
 
 FAR_ORDER_DIPOLE = wp.constant(1)  # one dipole per cell, first-order Taylor step to the particle (the paper)
 FAR_ORDER_QUADRUPOLE = wp.constant(2)  # + the cell's first moment, second-order Taylor step
+FAR_ORDER_OCTUPOLE = wp.constant(3)  # + the cell's second moment, third-order Taylor step
+
+vec10d = wp.types.vector(length=10, dtype=wp.float64)  # distinct components of a symmetric 3-tensor
+vec10f = wp.types.vector(length=10, dtype=wp.float32)
+vec15d = wp.types.vector(length=15, dtype=wp.float64)  # distinct components of a symmetric 4-tensor
+vec15f = wp.types.vector(length=15, dtype=wp.float32)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -136,6 +152,129 @@ def symmetric_traceless(a: wp.mat33d):
     """(A + A^T)/2 - tr(A)/3 I."""
     s = wp.float64(0.5) * (a + wp.transpose(a))
     return s - wp.diag(wp.vec3d(wp.trace(s) / wp.float64(3.0)))
+
+
+@wp.func
+def kron(i: int, j: int):
+    """Kronecker delta as a float32."""
+    if i == j:
+        return 1.0
+    return 0.0
+
+
+@wp.func
+def _second_moment(s0: wp.mat33d, s1: wp.mat33d, s2: wp.mat33d, b: int, c: int, d: int):
+    # S_bcd with S_b = s_b (row b of the moment index)
+    if b == 0:
+        return s0[c, d]
+    if b == 1:
+        return s1[c, d]
+    return s2[c, d]
+
+
+@wp.func
+def _second_moment_sym(s0: wp.mat33d, s1: wp.mat33d, s2: wp.mat33d, i: int, j: int, k: int):
+    # full symmetrisation of S_bcd (already symmetric in c, d)
+    return (_second_moment(s0, s1, s2, i, j, k) + _second_moment(s0, s1, s2, j, i, k) + _second_moment(s0, s1, s2, k, i, j)) / wp.float64(3.0)
+
+
+@wp.func
+def _second_moment_stf(s0: wp.mat33d, s1: wp.mat33d, s2: wp.mat33d, v: wp.vec3d, i: int, j: int, k: int):
+    t = _second_moment_sym(s0, s1, s2, i, j, k)
+    tr = wp.float64(kron(i, j)) * v[k] + wp.float64(kron(i, k)) * v[j] + wp.float64(kron(j, k)) * v[i]
+    return wp.float32(t - tr / wp.float64(5.0))
+
+
+@wp.func
+def symmetric_traceless3(s0: wp.mat33d, s1: wp.mat33d, s2: wp.mat33d):
+    """Symmetric traceless part of S_bcd = s_b[c, d] (symmetric in c, d), distinct components.
+
+    S' = sym(S) - 1/5 (d_ab v_c + d_ac v_b + d_bc v_a), v_a = sym(S)_abb; in the order
+    000 001 002 011 012 022 111 112 122 222 (vec10f).
+    """
+    v = wp.vec3d(0.0)
+    for a in range(3):
+        for b in range(3):
+            v[a] = v[a] + _second_moment_sym(s0, s1, s2, a, b, b)
+    return vec10f(
+        _second_moment_stf(s0, s1, s2, v, 0, 0, 0),
+        _second_moment_stf(s0, s1, s2, v, 0, 0, 1),
+        _second_moment_stf(s0, s1, s2, v, 0, 0, 2),
+        _second_moment_stf(s0, s1, s2, v, 0, 1, 1),
+        _second_moment_stf(s0, s1, s2, v, 0, 1, 2),
+        _second_moment_stf(s0, s1, s2, v, 0, 2, 2),
+        _second_moment_stf(s0, s1, s2, v, 1, 1, 1),
+        _second_moment_stf(s0, s1, s2, v, 1, 1, 2),
+        _second_moment_stf(s0, s1, s2, v, 1, 2, 2),
+        _second_moment_stf(s0, s1, s2, v, 2, 2, 2),
+    )
+
+
+@wp.func
+def shift_second_moment(s_b: wp.mat33d, q_b: wp.vec3d, m_b: wp.float64, o: wp.vec3d):
+    """Row b of the second moment moved by ``o``: sum_j m_b (d_j - o)(d_j - o)^T from the sums about 0.
+
+    ``s_b`` = sum_j m_b d_j d_j^T, ``q_b`` = sum_j m_b d_j (row b of the first moment), ``m_b``.
+    """
+    return s_b - wp.outer(q_b, o) - wp.outer(o, q_b) + m_b * wp.outer(o, o)
+
+
+@wp.func
+def sym3_index(a: int, b: int, c: int):
+    """Position of the symmetric 3-index (a, b, c) in the order 000 001 002 011 012 022 111 112 122 222."""
+    n0 = int(0)
+    n1 = int(0)
+    if a == 0:
+        n0 += 1
+    elif a == 1:
+        n1 += 1
+    if b == 0:
+        n0 += 1
+    elif b == 1:
+        n1 += 1
+    if c == 0:
+        n0 += 1
+    elif c == 1:
+        n1 += 1
+    return (3 - n0) * (4 - n0) / 2 + (3 - n0 - n1)
+
+
+@wp.func
+def sym4_index(a: int, b: int, c: int, d: int):
+    """Position of the symmetric 4-index (a, b, c, d) among the 15 sorted ones (0000 0001 ... 2222)."""
+    n0 = int(0)
+    n1 = int(0)
+    if a == 0:
+        n0 += 1
+    elif a == 1:
+        n1 += 1
+    if b == 0:
+        n0 += 1
+    elif b == 1:
+        n1 += 1
+    if c == 0:
+        n0 += 1
+    elif c == 1:
+        n1 += 1
+    if d == 0:
+        n0 += 1
+    elif d == 1:
+        n1 += 1
+    return (4 - n0) * (5 - n0) / 2 + (4 - n0 - n1)
+
+
+@wp.func
+def sym4_contract2(k: vec15f, d: wp.vec3):
+    """(K d d)_ab = sum_ce K_abce d_c d_e of a fully symmetric 4-tensor from its 15 components."""
+    out = wp.mat33(0.0)
+    for a in range(3):
+        for b in range(3):
+            acc = float(0.0)
+            for c in range(3):
+                for e in range(3):
+                    acc += k[sym4_index(a, b, c, e)] * d[c] * d[e]
+            out[a, b] = acc
+    return out
 
 
 @wp.func
@@ -366,6 +505,8 @@ def compute_cell_dipoles(
     cell_offset_out: wp.array[wp.vec3],
     cell_moment_out: wp.array[wp.vec3],
     cell_quad_out: wp.array[wp.mat33],
+    cell_oct_out: wp.array[vec10f],
+    cell_oct_raw_out: wp.array2d[wp.mat33],
     particle_cell_index_out: wp.array[wp.int32],
 ):
     """Virtual dipole of each occupied cell: moment sum and position x_c (see ``CELL_SOURCE_*``).
@@ -384,6 +525,12 @@ def compute_cell_dipoles(
     float64 about the cell centre and shifted, Q = Q_centre - M (x_c - centre)^T. For the
     lattice source it is left about the centre, unreduced; ``compute_lattice_cell_pos`` shifts
     and reduces it once the offset is known.
+
+    ``far_order = 3`` also writes the second moment [A·m⁴], S_bcd = sum_j m_j,b d_j,c d_j,d
+    with d_j = x_j - x_c, as its symmetric traceless part (``cell_oct_out``, 10 components, see
+    ``symmetric_traceless3``; only that part radiates). Summed about the centre like Q and moved
+    with ``shift_second_moment``; for the lattice source it is left about the centre, unreduced,
+    in ``cell_oct_raw_out[t, b]`` (row b), for ``compute_lattice_cell_pos``.
     """
     t = wp.tid()
     if t >= run_count[0]:
@@ -397,8 +544,13 @@ def compute_cell_dipoles(
         cell_pos_out[t] = wp.vec3(0.0)
         cell_offset_out[t] = wp.vec3(0.0)
         cell_moment_out[t] = wp.vec3(0.0)
-        if far_order == FAR_ORDER_QUADRUPOLE:
+        if far_order >= FAR_ORDER_QUADRUPOLE:
             cell_quad_out[t] = wp.mat33(0.0)
+        if far_order == FAR_ORDER_OCTUPOLE:
+            cell_oct_out[t] = vec10f()
+            if cell_source == CELL_SOURCE_LATTICE:
+                for b in range(3):
+                    cell_oct_raw_out[t, b] = wp.mat33(0.0)
         return
     ix = key % cell_dims[0]
     iy = (key / cell_dims[0]) % cell_dims[1]
@@ -411,6 +563,9 @@ def compute_cell_dipoles(
     m_abs = wp.float64(0.0)
     d_mean = wp.vec3d(0.0)
     q_sum = wp.mat33d(0.0)
+    s_0 = wp.mat33d(0.0)
+    s_1 = wp.mat33d(0.0)
+    s_2 = wp.mat33d(0.0)
     for k in range(start, end):
         j = sorted_index[k]
         m_j = wp.vec3d(particle_moment[j])
@@ -418,8 +573,13 @@ def compute_cell_dipoles(
         m_abs += wp.length(m_j)
         d_j = wp.vec3d(particle_pos[j] - center)  # offsets from the centre keep float64 sums small
         d_mean += d_j
-        if far_order == FAR_ORDER_QUADRUPOLE:
+        if far_order >= FAR_ORDER_QUADRUPOLE:
             q_sum += wp.outer(m_j, d_j)
+        if far_order == FAR_ORDER_OCTUPOLE:
+            dd = wp.outer(d_j, d_j)
+            s_0 += m_j[0] * dd
+            s_1 += m_j[1] * dd
+            s_2 += m_j[2] * dd
         particle_cell_index_out[j] = t
     d_mean = d_mean / wp.float64(end - start)
     offset = wp.vec3d(0.0)
@@ -443,11 +603,22 @@ def compute_cell_dipoles(
     cell_pos_out[t] = center + wp.vec3(offset)
     cell_offset_out[t] = wp.vec3(d_mean)
     cell_moment_out[t] = wp.vec3(m_sum)
-    if far_order == FAR_ORDER_QUADRUPOLE:
+    if far_order >= FAR_ORDER_QUADRUPOLE:
         if cell_source == CELL_SOURCE_LATTICE:
             cell_quad_out[t] = wp.mat33(q_sum)  # about the centre; compute_lattice_cell_pos shifts it
         else:
             cell_quad_out[t] = wp.mat33(symmetric_traceless(q_sum - wp.outer(m_sum, offset)))
+    if far_order == FAR_ORDER_OCTUPOLE:
+        if cell_source == CELL_SOURCE_LATTICE:
+            cell_oct_raw_out[t, 0] = wp.mat33(s_0)  # about the centre; compute_lattice_cell_pos shifts it
+            cell_oct_raw_out[t, 1] = wp.mat33(s_1)
+            cell_oct_raw_out[t, 2] = wp.mat33(s_2)
+        else:
+            cell_oct_out[t] = symmetric_traceless3(
+                shift_second_moment(s_0, q_sum[0], m_sum[0], offset),
+                shift_second_moment(s_1, q_sum[1], m_sum[1], offset),
+                shift_second_moment(s_2, q_sum[2], m_sum[2], offset),
+            )
 
 
 @wp.kernel
@@ -484,15 +655,19 @@ def compute_lattice_cell_pos(
     h: float,
     far_order: int,
     cell_moment: wp.array[wp.vec3],
+    cell_oct_raw: wp.array2d[wp.mat33],
     # out:
     cell_pos_out: wp.array[wp.vec3],
     cell_quad: wp.array[wp.mat33],
+    cell_oct_out: wp.array[vec10f],
 ):
     """Lattice virtual-dipole position of each occupied cell: (c + 1/2) h + global offset.
 
     At ``far_order = 2`` also moves the first moment (in ``cell_quad``, about the centre) to that
-    point and keeps its symmetric traceless part: Q = Q_centre - M offset^T. The run of particles
-    outside the lattice has M = Q = 0 and stays zero.
+    point and keeps its symmetric traceless part: Q = Q_centre - M offset^T. At ``far_order = 3``
+    the second moment (``cell_oct_raw``, about the centre) moves with the unreduced Q
+    (``shift_second_moment``) before Q is reduced, and its symmetric traceless part goes to
+    ``cell_oct_out``. The run of particles outside the lattice has M = Q = S = 0 and stays zero.
     """
     t = wp.tid()
     if t >= run_count[0]:
@@ -500,9 +675,17 @@ def compute_lattice_cell_pos(
     c = cell_coord[t]
     center = wp.vec3((float(c[0]) + 0.5) * h, (float(c[1]) + 0.5) * h, (float(c[2]) + 0.5) * h)
     cell_pos_out[t] = center + lattice_offset[0]
-    if far_order == FAR_ORDER_QUADRUPOLE:
-        q = wp.mat33d(cell_quad[t]) - wp.outer(wp.vec3d(cell_moment[t]), wp.vec3d(lattice_offset[0]))
-        cell_quad[t] = wp.mat33(symmetric_traceless(q))
+    if far_order >= FAR_ORDER_QUADRUPOLE:
+        o = wp.vec3d(lattice_offset[0])
+        mc = wp.vec3d(cell_moment[t])
+        qc = wp.mat33d(cell_quad[t])
+        if far_order == FAR_ORDER_OCTUPOLE:
+            cell_oct_out[t] = symmetric_traceless3(
+                shift_second_moment(wp.mat33d(cell_oct_raw[t, 0]), qc[0], mc[0], o),
+                shift_second_moment(wp.mat33d(cell_oct_raw[t, 1]), qc[1], mc[1], o),
+                shift_second_moment(wp.mat33d(cell_oct_raw[t, 2]), qc[2], mc[2], o),
+            )
+        cell_quad[t] = wp.mat33(symmetric_traceless(qc - wp.outer(mc, o)))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -548,9 +731,6 @@ def eval_far_cells_direct(
             g += wp.mat33d(dipole_field_gradient(m_s, r))
     cell_field_out[t] = wp.vec3(b)
     cell_field_grad_out[t] = wp.mat33(g)
-
-
-vec10d = wp.types.vector(length=10, dtype=wp.float64)  # distinct components of a symmetric 3-tensor
 
 
 @wp.func
@@ -660,6 +840,196 @@ def eval_far_cells_direct_order2(
     cell_field_hess_out[t, 2] = wp.mat33(wp.mat33d(h[2], h[4], h[5], h[4], h[7], h[8], h[5], h[8], h[9]))
 
 
+@wp.func
+def sym3_dot(s: vec10f, n: wp.vec3):
+    """(S n)_ab = sum_c S_abc n_c of a fully symmetric 3-tensor given by its 10 components."""
+    x = n[0]
+    y = n[1]
+    z = n[2]
+    a00 = s[0] * x + s[1] * y + s[2] * z
+    a01 = s[1] * x + s[3] * y + s[4] * z
+    a02 = s[2] * x + s[4] * y + s[5] * z
+    a11 = s[3] * x + s[6] * y + s[7] * z
+    a12 = s[4] * x + s[7] * y + s[8] * z
+    a22 = s[5] * x + s[8] * y + s[9] * z
+    return wp.mat33(a00, a01, a02, a01, a11, a12, a02, a12, a22)
+
+
+@wp.func
+def _far_hess_component(
+    n: wp.vec3, m: wp.vec3, mu: float, q: wp.mat33, qn: wp.vec3, s: float, c5: float, c6: float, a: int, b: int, c: int
+):
+    # H_abc = (T4 M)_abc - (T5 : Q')_abc, T^(p) = k d^p(1/r) (see far_pair_order3)
+    na = n[a]
+    nb = n[b]
+    nc = n[c]
+    dab = kron(a, b)
+    dac = kron(a, c)
+    dbc = kron(b, c)
+    nnn = na * nb * nc
+    dn = dab * nc + dac * nb + dbc * na
+    t4m = 105.0 * mu * nnn - 15.0 * (m[a] * nb * nc + m[b] * na * nc + m[c] * na * nb) - 15.0 * mu * dn
+    t4m += 3.0 * (m[a] * dbc + m[b] * dac + m[c] * dab)
+    t5q = -945.0 * s * nnn + 210.0 * (qn[a] * nb * nc + qn[b] * na * nc + qn[c] * na * nb) + 105.0 * s * dn
+    t5q -= 30.0 * (q[a, b] * nc + q[a, c] * nb + q[b, c] * na) + 30.0 * (qn[a] * dbc + qn[b] * dac + qn[c] * dab)
+    return wp.float64(c5 * t4m - c6 * t5q)
+
+
+@wp.func
+def _far_d3_component(n: wp.vec3, m: wp.vec3, mu: float, c6: float, a: int, b: int, c: int, d: int):
+    # K_abcd = (T5 M)_abcd (see far_pair_order3)
+    na = n[a]
+    nb = n[b]
+    nc = n[c]
+    nd = n[d]
+    dab = kron(a, b)
+    dac = kron(a, c)
+    dad = kron(a, d)
+    dbc = kron(b, c)
+    dbd = kron(b, d)
+    dcd = kron(c, d)
+    v = -945.0 * mu * na * nb * nc * nd
+    v += 105.0 * (m[a] * nb * nc * nd + m[b] * na * nc * nd + m[c] * na * nb * nd + m[d] * na * nb * nc)
+    v += 105.0 * mu * (dab * nc * nd + dac * nb * nd + dad * nb * nc + dbc * na * nd + dbd * na * nc + dcd * na * nb)
+    v -= 15.0 * mu * (dab * dcd + dac * dbd + dad * dbc)
+    v -= 15.0 * (
+        m[a] * (nb * dcd + nc * dbd + nd * dbc)
+        + m[b] * (na * dcd + nc * dad + nd * dac)
+        + m[c] * (na * dbd + nb * dad + nd * dab)
+        + m[d] * (na * dbc + nb * dac + nc * dab)
+    )
+    return wp.float64(c6 * v)
+
+
+@wp.func
+def far_pair_order3(m: wp.vec3, q: wp.mat33, so: vec10f, r: wp.vec3):
+    """Order-3 far-field terms of one source cell: moment ``m``, first moment ``q``, second moment ``so``.
+
+    A group of dipoles m_j at x_s + d_j seen from r = x - x_s has, to second order in d_j,
+    B_a = T_ab M_b - T_abc Q_bc + 1/2 T_abcd S_bcd, T_a..(r) = k d^p(1/|r|)/dr_a.. (p indices),
+    Q = sum_j m_j d_j^T, S_bcd = sum_j m_j,b d_j,c d_j,d. T^(p) is fully symmetric and traceless,
+    so ``q`` and ``so`` must be the symmetric traceless parts (``compute_cell_dipoles``); ``so``
+    as 10 components (``symmetric_traceless3``). With n = r/|r|, c_p = mu0/(4 pi |r|^p),
+    mu = m·n, u = q n, s = n·u, P = so·n (matrix), w = P n, sigma = n·w:
+
+        B = [far_pair_order2's B] + c5 (105 sigma n - 45 w) / 2                               [T]
+        G = [far_pair_order2's G] + c6 (-945 sigma n n^T + 105 sigma I + 315 (w n^T + n w^T) - 90 P) / 2
+        H_abc = (T4 M - T5 : Q)_abc, the second derivatives of the M and Q parts           [T/m²]
+            T4 M = c5 [105 mu nnn - 15 sym3(m n n) - 15 mu sym3(d n) + 3 sym3(m d)]
+            T5 : Q = c6 [-945 s nnn + 210 sym3(u n n) + 105 s sym3(d n) - 30 sym3(q n) - 30 sym3(u d)]
+        K_abcd = (T5 M)_abcd, the third derivatives of the dipole part                        [T/m³]
+            = c6 [-945 mu nnnn + 105 sym4(m n n n) + 105 mu sym6(d n n) - 15 mu sym3(d d) - 15 sym12(m n d)]
+
+    (symN: the N distinct index placements; d = the Kronecker delta.) H in the order of
+    ``far_pair_order2`` (vec10d), K as 15 components in sorted order 0000 0001 ... 2222 (vec15d).
+    G and H are what order 2 computes plus the next source moment each (S in G, Q in H); B
+    keeps every term to second order in d_j. One normalisation serves all terms; float32 pair
+    maths, float64 components out. Zero for |r| < DIPOLE_R_MIN.
+    """
+    d = wp.length(r)
+    if d < DIPOLE_R_MIN:
+        return wp.vec3(0.0), wp.mat33(0.0), vec10d(), vec15d()
+    inv_d = 1.0 / d
+    n = r * inv_d
+    c3 = MU0_OVER_4PI * inv_d * inv_d * inv_d
+    c4 = c3 * inv_d
+    c5 = c4 * inv_d
+    c6 = c5 * inv_d
+    mu = wp.dot(m, n)
+    qn = q * n
+    s = wp.dot(n, qn)
+    pm = sym3_dot(so, n)
+    w = pm * n
+    sigma = wp.dot(n, w)
+    b = c3 * (3.0 * mu * n - m) - (3.0 * c4) * (2.0 * qn - (5.0 * s) * n) + c5 * ((52.5 * sigma) * n - 22.5 * w)
+    u = (3.0 * c4) * m + (30.0 * c5) * qn + (157.5 * c6) * w
+    g = wp.outer(n, u) + wp.outer(u, n) + (-15.0 * c4 * mu - 105.0 * c5 * s - 472.5 * c6 * sigma) * wp.outer(n, n)
+    g += wp.diag(wp.vec3(3.0 * c4 * mu + 15.0 * c5 * s + 52.5 * c6 * sigma)) - (6.0 * c5) * q - (45.0 * c6) * pm
+    h = vec10d(
+        _far_hess_component(n, m, mu, q, qn, s, c5, c6, 0, 0, 0),
+        _far_hess_component(n, m, mu, q, qn, s, c5, c6, 0, 0, 1),
+        _far_hess_component(n, m, mu, q, qn, s, c5, c6, 0, 0, 2),
+        _far_hess_component(n, m, mu, q, qn, s, c5, c6, 0, 1, 1),
+        _far_hess_component(n, m, mu, q, qn, s, c5, c6, 0, 1, 2),
+        _far_hess_component(n, m, mu, q, qn, s, c5, c6, 0, 2, 2),
+        _far_hess_component(n, m, mu, q, qn, s, c5, c6, 1, 1, 1),
+        _far_hess_component(n, m, mu, q, qn, s, c5, c6, 1, 1, 2),
+        _far_hess_component(n, m, mu, q, qn, s, c5, c6, 1, 2, 2),
+        _far_hess_component(n, m, mu, q, qn, s, c5, c6, 2, 2, 2),
+    )
+    k = vec15d(
+        _far_d3_component(n, m, mu, c6, 0, 0, 0, 0),
+        _far_d3_component(n, m, mu, c6, 0, 0, 0, 1),
+        _far_d3_component(n, m, mu, c6, 0, 0, 0, 2),
+        _far_d3_component(n, m, mu, c6, 0, 0, 1, 1),
+        _far_d3_component(n, m, mu, c6, 0, 0, 1, 2),
+        _far_d3_component(n, m, mu, c6, 0, 0, 2, 2),
+        _far_d3_component(n, m, mu, c6, 0, 1, 1, 1),
+        _far_d3_component(n, m, mu, c6, 0, 1, 1, 2),
+        _far_d3_component(n, m, mu, c6, 0, 1, 2, 2),
+        _far_d3_component(n, m, mu, c6, 0, 2, 2, 2),
+        _far_d3_component(n, m, mu, c6, 1, 1, 1, 1),
+        _far_d3_component(n, m, mu, c6, 1, 1, 1, 2),
+        _far_d3_component(n, m, mu, c6, 1, 1, 2, 2),
+        _far_d3_component(n, m, mu, c6, 1, 2, 2, 2),
+        _far_d3_component(n, m, mu, c6, 2, 2, 2, 2),
+    )
+    return b, g, h, k
+
+
+@wp.kernel
+def eval_far_cells_direct_order3(
+    # Cells:
+    cell_coord: wp.array[wp.vec3i],
+    cell_pos: wp.array[wp.vec3],
+    cell_moment: wp.array[wp.vec3],
+    cell_quad: wp.array[wp.mat33],
+    cell_oct: wp.array[vec10f],
+    run_count: wp.array[wp.int32],
+    far_due: wp.array[wp.int32],
+    # out:
+    cell_field_out: wp.array[wp.vec3],
+    cell_field_grad_out: wp.array[wp.mat33],
+    cell_field_hess_out: wp.array2d[wp.mat33],
+    cell_field_d3_out: wp.array[vec15f],
+):
+    """``eval_far_cells_direct_order2`` at ``far_order = 3``: second moments in, third derivatives out.
+
+    At cell t, with R = x_t - x_s over the occupied cells s outside t's block (far_pair_order3):
+
+        B_t = sum_s T2 M_s - T3 : Q_s + 1/2 T4 : S_s,   G_t = sum_s T3 M_s - T4 : Q_s + 1/2 T5 : S_s,
+        H_t = sum_s T4 M_s - T5 : Q_s,                  K_t = sum_s T5 M_s
+
+    (K_t[abcd] = d³B_a/dx_b dx_c dx_d, 15 components, ``cell_field_d3_out``). Always all four:
+    the third-order Taylor step to the particles needs them. One thread per target cell, float64
+    sums in source order (deterministic), as at order 2.
+    """
+    t = wp.tid()
+    count = run_count[0]
+    if t >= count or far_due[0] == 0:
+        return
+    c_t = cell_coord[t]
+    x_t = cell_pos[t]
+    b = wp.vec3d(0.0)
+    g = wp.mat33d(0.0)
+    h = vec10d()
+    k = vec15d()
+    for s in range(count):
+        if dipole_cells_adjacent(c_t, cell_coord[s]):
+            continue
+        b_s, g_s, h_s, k_s = far_pair_order3(cell_moment[s], cell_quad[s], cell_oct[s], x_t - cell_pos[s])
+        b += wp.vec3d(b_s)
+        g += wp.mat33d(g_s)
+        h += h_s
+        k += k_s
+    cell_field_out[t] = wp.vec3(b)
+    cell_field_grad_out[t] = wp.mat33(g)
+    cell_field_hess_out[t, 0] = wp.mat33(wp.mat33d(h[0], h[1], h[2], h[1], h[3], h[4], h[2], h[4], h[5]))
+    cell_field_hess_out[t, 1] = wp.mat33(wp.mat33d(h[1], h[3], h[4], h[3], h[6], h[7], h[4], h[7], h[8]))
+    cell_field_hess_out[t, 2] = wp.mat33(wp.mat33d(h[2], h[4], h[5], h[4], h[7], h[8], h[5], h[8], h[9]))
+    cell_field_d3_out[t] = vec15f(k)
+
+
 @wp.kernel
 def advance_far_clock(
     far_every: int,
@@ -693,6 +1063,7 @@ def store_far_cache(
     cell_field: wp.array[wp.vec3],
     cell_field_grad: wp.array[wp.mat33],
     cell_field_hess: wp.array2d[wp.mat33],
+    cell_field_d3: wp.array[vec15f],
     particle_cell_index: wp.array[wp.int32],
     # out:
     cache_lattice_out: wp.array[wp.vec3i],
@@ -702,6 +1073,7 @@ def store_far_cache(
     cache_field_out: wp.array[wp.vec3],
     cache_field_grad_out: wp.array[wp.mat33],
     cache_field_hess_out: wp.array2d[wp.mat33],
+    cache_field_d3_out: wp.array[vec15f],
     cache_particle_cell_out: wp.array[wp.int32],
 ):
     """When the far field was recomputed (``far_due[0] != 0``), keep it for the calls that reuse it.
@@ -726,9 +1098,11 @@ def store_far_cache(
     cache_pos_out[k] = cell_pos[k]
     cache_field_out[k] = cell_field[k]
     cache_field_grad_out[k] = cell_field_grad[k]
-    if far_order == FAR_ORDER_QUADRUPOLE:
+    if far_order >= FAR_ORDER_QUADRUPOLE:
         for c in range(3):
             cache_field_hess_out[k, c] = cell_field_hess[k, c]
+    if far_order == FAR_ORDER_OCTUPOLE:
+        cache_field_d3_out[k] = cell_field_d3[k]
 
 
 @wp.func
@@ -760,6 +1134,7 @@ def add_far_field(
     cell_field: wp.array[wp.vec3],
     cell_field_grad: wp.array[wp.mat33],
     cell_field_hess: wp.array2d[wp.mat33],
+    cell_field_d3: wp.array[vec15f],
     far_assign: int,
     far_order: int,
     # Cache look-up (``far_every`` > 1):
@@ -784,7 +1159,8 @@ def add_far_field(
     stays consistent with the near/far split because every particle of a cell excludes the same
     27-cell block (interpolating between cells would mix different exclusion sets). At
     ``far_order = 2`` it is second order: B_far = B_c + G_c d + 1/2 sum_c d_c H_c[c] d and
-    G_far = G_c + sum_c d_c H_c[c], d = x_i - x_c.
+    G_far = G_c + sum_c d_c H_c[c], d = x_i - x_c. At ``far_order = 3`` it is third order, with the
+    third derivatives K_c (``cell_field_d3``): B_far += 1/6 (K_c d d) d, G_far += 1/2 K_c d d.
 
     With ``use_cache`` the cell arrays are the cache of the last recomputation (``far_every``):
     the particle's current cell (``cell_coord[t]``, as a dense key of the cached lattice) is
@@ -816,10 +1192,15 @@ def add_far_field(
     g_far = cell_field_grad[t]
     if far_assign == FAR_ASSIGN_TAYLOR:
         d = particle_pos[i] - cell_pos[t]
-        if far_order == FAR_ORDER_QUADRUPOLE:
+        if far_order >= FAR_ORDER_QUADRUPOLE:
             dg = d[0] * cell_field_hess[t, 0] + d[1] * cell_field_hess[t, 1] + d[2] * cell_field_hess[t, 2]
-            b_far = b_far + g_far * d + 0.5 * (dg * d)
-            g_far = g_far + dg
+            if far_order == FAR_ORDER_OCTUPOLE:
+                kdd = sym4_contract2(cell_field_d3[t], d)
+                b_far = b_far + g_far * d + 0.5 * (dg * d) + (kdd * d) * (1.0 / 6.0)
+                g_far = g_far + dg + 0.5 * kdd
+            else:
+                b_far = b_far + g_far * d + 0.5 * (dg * d)
+                g_far = g_far + dg
         else:
             b_far = b_far + g_far * d
     field_out[i] = near_field[i] + b_far

@@ -1,4 +1,4 @@
-"""Far field of the particle dipoles: second-order cells (``far_order=2``) and ``far_every`` reuse."""
+"""Far field of the particle dipoles: second- and third-order cells (``far_order=2, 3``) and ``far_every`` reuse."""
 
 import itertools
 
@@ -32,6 +32,15 @@ ORDER2_F_RMS_BOUND = 0.005
 # improvement measured: B 1.8-1.9x, F 2.6-3.0x
 ORDER2_B_GAIN = 1.5
 ORDER2_F_GAIN = 2.2
+# Order-3 error on the same layers (seeds 42, 1..5, "cells" and "fft"):
+#   order 2: B 0.0054..0.0065, F 0.0029..0.0037
+#   order 3: B 0.0012..0.0016, F 0.0018..0.0024
+# B gains 4.0-4.6x, F only 1.50-1.59x: G keeps the terms to second order only (the next ones
+# need d^6(1/r); docs/design/dipole.md). Bounds between the two orders, as for order 2.
+ORDER3_B_RMS_BOUND = 0.0025
+ORDER3_F_RMS_BOUND = 0.0027
+ORDER3_B_GAIN = 3.0
+ORDER3_F_GAIN = 1.3
 
 
 def _f32(a):
@@ -87,6 +96,29 @@ def _derivative_tensors(r):
     return K * t2 / d[..., None, None] ** 3, K * t3 / d[..., None, None, None] ** 4, K * t4 / d[..., None, None, None, None] ** 5
 
 
+def _fifth_derivative_tensor(r):
+    """k d^5(1/|r|) as a full tensor (..., 3, 3, 3, 3, 3) by explicit index sums.
+
+    r^6 d^5(1/r) = -945 n^5 + 105 (ten n n n d terms) - 15 (fifteen n d d terms).
+    """
+    d = np.linalg.norm(r, axis=-1)
+    n = r / d[..., None]
+    eye = np.eye(3)
+    t5 = np.zeros(r.shape[:-1] + (3,) * 5)
+    for idx in itertools.product(range(3), repeat=5):
+        v = -945.0 * np.prod([n[..., i] for i in idx], axis=0)
+        for a, b in itertools.combinations(range(5), 2):
+            if idx[a] == idx[b]:
+                rest = [idx[c] for c in range(5) if c not in (a, b)]
+                v = v + 105.0 * n[..., rest[0]] * n[..., rest[1]] * n[..., rest[2]]
+        for i in range(5):
+            p = [idx[c] for c in range(5) if c != i]
+            w = eye[p[0], p[1]] * eye[p[2], p[3]] + eye[p[0], p[2]] * eye[p[1], p[3]] + eye[p[0], p[3]] * eye[p[1], p[2]]
+            v = v - 15.0 * w * n[..., idx[i]]
+        t5[(Ellipsis,) + idx] = v
+    return K * t5 / d[(Ellipsis,) + (None,) * 5] ** 6
+
+
 def _sym_traceless(q):
     s = 0.5 * (q + np.swapaxes(q, -1, -2))
     return s - np.trace(s, axis1=-2, axis2=-1)[..., None, None] / 3.0 * np.eye(3)
@@ -128,6 +160,71 @@ def _cells_order2_numpy(x, m, h, source):
     hd = np.einsum("iacd,ic->iad", h_cell[cell_of], d)
     b_far = b_cell[cell_of] + np.einsum("iab,ib->ia", g_cell[cell_of], d) + 0.5 * np.einsum("iad,id->ia", hd, d)
     g_far = g_cell[cell_of] + hd
+    near = np.abs(c[:, None, :] - c[None, :, :]).max(-1) <= 1
+    np.fill_diagonal(near, False)
+    rr = np.where(near[..., None], x[:, None, :] - x[None, :, :], 1.0)
+    t2n, t3n, _ = _derivative_tensors(rr)
+    wn = near.astype(float)
+    b_near = np.einsum("ij,ijab,jb->ia", wn, t2n, m)
+    g_near = np.einsum("ij,ijabc,jb->iac", wn, t3n, m)
+    return b_near + b_far, g_near + g_far
+
+
+def _cells_order3_numpy(x, m, h, source):
+    """Float64 re-implementation of near + far at order 3 (``"cells"``, moment or lattice source).
+
+    As ``_cells_order2_numpy`` plus the full second moment S_bcd = sum m_b d_c d_d about the
+    cell point (not reduced: only its symmetric traceless part may matter), in B and G, the first
+    moment in H, and the third derivatives K = T5 M with a third-order Taylor step.
+    """
+    inv = np.float32(1.0) / np.float32(h)
+    c = np.floor(x.astype(np.float32) * inv).astype(np.int64)
+    keys, cell_of = np.unique(c, axis=0, return_inverse=True)
+    cell_of = cell_of.ravel()
+    ncell = len(keys)
+    m_cell = np.zeros((ncell, 3))
+    np.add.at(m_cell, cell_of, m)
+    center = (keys + 0.5) * h
+    if source == "moment":
+        w = np.einsum("ij,ij->i", m, m_cell[cell_of])
+        first = np.zeros((ncell, 3))
+        np.add.at(first, cell_of, w[:, None] * (x - center[cell_of]))
+        pos = center + np.clip(first / np.sum(m_cell**2, 1, keepdims=True), -0.5 * h, 0.5 * h)
+    else:
+        pos = center + (x - center[cell_of]).mean(0)
+    dj = x - pos[cell_of]
+    q = np.zeros((ncell, 3, 3))
+    np.add.at(q, cell_of, m[:, :, None] * dj[:, None, :])
+    s2 = np.zeros((ncell, 3, 3, 3))
+    np.add.at(s2, cell_of, m[:, :, None, None] * dj[:, None, :, None] * dj[:, None, None, :])
+    far = np.abs(keys[:, None, :] - keys[None, :, :]).max(-1) > 1
+    r = pos[:, None, :] - pos[None, :, :]
+    r = np.where(far[..., None], r, 1.0)
+    t2, t3, t4 = _derivative_tensors(r)
+    t5 = _fifth_derivative_tensor(r)
+    w = far.astype(float)
+    b_cell = (
+        np.einsum("ts,tsab,sb->ta", w, t2, m_cell)
+        - np.einsum("ts,tsabc,sbc->ta", w, t3, q)
+        + 0.5 * np.einsum("ts,tsabcd,sbcd->ta", w, t4, s2)
+    )
+    g_cell = (
+        np.einsum("ts,tsabe,sb->tae", w, t3, m_cell)
+        - np.einsum("ts,tsabce,sbc->tae", w, t4, q)
+        + 0.5 * np.einsum("ts,tsabcde,sbcd->tae", w, t5, s2)
+    )
+    h_cell = np.einsum("ts,tsabcd,sb->tacd", w, t4, m_cell) - np.einsum("ts,tsabcde,sbc->tade", w, t5, q)
+    k_cell = np.einsum("ts,tsabcde,sb->tacde", w, t5, m_cell)  # [t, a, c, d, e] = d3 B_a / dx_c dx_d dx_e
+    d = x - pos[cell_of]
+    hd = np.einsum("iacd,ic->iad", h_cell[cell_of], d)
+    kdd = np.einsum("iacde,id,ie->iac", k_cell[cell_of], d, d)
+    b_far = (
+        b_cell[cell_of]
+        + np.einsum("iab,ib->ia", g_cell[cell_of], d)
+        + 0.5 * np.einsum("iad,id->ia", hd, d)
+        + np.einsum("iac,ic->ia", kdd, d) / 6.0
+    )
+    g_far = g_cell[cell_of] + hd + 0.5 * kdd
     near = np.abs(c[:, None, :] - c[None, :, :]).max(-1) <= 1
     np.fill_diagonal(near, False)
     rr = np.where(near[..., None], x[:, None, :] - x[None, :, :], 1.0)
@@ -244,6 +341,145 @@ def test_far_pair_terms_match_finite_differences(device):
     assert np.all(np.abs(np.einsum("ncaa->nc", hess)).max(1) <= FLOAT32_RTOL * hs)
 
 
+@wp.kernel
+def _eval_far_terms3(
+    m: wp.array[wp.vec3],
+    q: wp.array[wp.mat33],
+    so: wp.array[kd.vec10f],
+    r: wp.array[wp.vec3],
+    b_out: wp.array[wp.vec3],
+    g_out: wp.array[wp.mat33],
+    h_out: wp.array2d[wp.float64],
+    k_out: wp.array2d[wp.float64],
+):
+    i = wp.tid()
+    b, g, h, k = kd.far_pair_order3(m[i], q[i], so[i], r[i])
+    b_out[i] = b
+    g_out[i] = g
+    for c in range(10):
+        h_out[i, c] = h[c]
+    for c in range(15):
+        k_out[i, c] = k[c]
+
+
+_SYM4 = list(itertools.combinations_with_replacement(range(3), 4))
+
+
+def _sym_full(distinct, table):
+    out = np.zeros(distinct.shape[:-1] + (3,) * len(table[0]))
+    for k, idx in enumerate(table):
+        for perm in set(itertools.permutations(idx)):
+            out[(Ellipsis,) + perm] = distinct[..., k]
+    return out
+
+
+def _stf3(s_full):
+    """Symmetric traceless part of S_bcd (symmetric in c, d), as the 10 sorted components."""
+    sym = (s_full + np.einsum("...bcd->...cbd", s_full) + np.einsum("...bcd->...cdb", s_full)) / 3.0  # S_abc + S_bac + S_cab
+    v = np.einsum("...abb->...a", sym)
+    eye = np.eye(3)
+    stf = sym - (np.einsum("ab,...c->...abc", eye, v) + np.einsum("ac,...b->...abc", eye, v) + np.einsum("bc,...a->...abc", eye, v)) / 5.0
+    return np.stack([stf[(Ellipsis,) + idx] for idx in _SYM3], -1)
+
+
+def _far_terms3(m, q, so10, r, device):
+    """far_pair_order3 on the device: B, G, H as (n, 3, 3, 3), K as (n, 3, 3, 3, 3) (full)."""
+    n = len(r)
+    out = [
+        wp.zeros(n, dtype=wp.vec3, device=device),
+        wp.zeros(n, dtype=wp.mat33, device=device),
+        wp.zeros((n, 10), dtype=wp.float64, device=device),
+        wp.zeros((n, 15), dtype=wp.float64, device=device),
+    ]
+    so = wp.array(np.asarray(so10, dtype=np.float32), dtype=kd.vec10f, device=device)
+    wp.launch(_eval_far_terms3, dim=n, inputs=[_wp(m, wp.vec3, device), _wp(q, wp.mat33, device), so, _wp(r, wp.vec3, device)], outputs=out, device=device)
+    b, g, h10, k15 = (o.numpy().astype(np.float64) for o in out)
+    return b, g, _sym_full(h10, _SYM3), _sym_full(k15, _SYM4)
+
+
+def test_far_pair_order3_matches_finite_differences(device):
+    """Check far_pair_order3 against float64 closed forms and central differences.
+
+    The reference B is T2 M - T3 Q + 1/2 T4 S with the full (unsymmetrised, with traces) Q and S,
+    while the kernel gets their symmetric traceless parts: equal values confirm that only those
+    radiate. G is the derivative of that B; H the derivative of the M and Q parts of G; K the
+    derivative of H's M part. G symmetric and traceless, H and K traceless (vacuum field).
+    """
+    rng = np.random.default_rng(42)
+    n = 64
+    m = _f32(rng.normal(size=(n, 3)) * 1e-6)
+    q_full = _f32(rng.normal(size=(n, 3, 3)) * 1e-10)
+    d = rng.normal(size=(n, 3, 3))  # three offsets per source: S symmetric in its last two indices
+    s_full = np.einsum("njb,njc,njd->nbcd", rng.normal(size=(n, 3, 3)), d, d) * 1e-12
+    q = _f32(_sym_traceless(q_full))
+    so10 = _f32(_stf3(s_full))
+    r = _f32(rng.normal(size=(n, 3)) * 3e-3)
+    b, g, hess, k3 = _far_terms3(m, q, so10, r, device)
+    step = 1e-4 * np.linalg.norm(r, axis=-1).min()
+
+    def b_ref_at(rr, with_s=True):
+        t2, t3, t4 = _derivative_tensors(rr)
+        out = np.einsum("nab,nb->na", t2, m) - np.einsum("nabc,nbc->na", t3, q_full)
+        return out + 0.5 * np.einsum("nabcd,nbcd->na", t4, s_full) if with_s else out
+
+    def g_mq_at(rr):
+        t2, t3, t4 = _derivative_tensors(rr)
+        return np.einsum("nabe,nb->nae", t3, m) - np.einsum("nabce,nbc->nae", t4, q_full)
+
+    def fd(fun):
+        return np.stack([(fun(r + e) - fun(r - e)) / (2 * step) for e in np.eye(3) * step], -1)
+
+    b_ref = b_ref_at(r)
+    g_ref = fd(b_ref_at)
+    h_ref = fd(g_mq_at)  # [n, a, e, c] = d/dx_c of G_ae, fully symmetric
+    k_ref = fd(lambda rr: np.einsum("nabcd,nb->nacd", _derivative_tensors(rr)[2], m))
+    for val, ref in ((b, b_ref), (g, g_ref), (hess, h_ref), (k3, k_ref)):
+        err, scale = _scale_err(val, ref)
+        assert np.all(err <= FLOAT32_RTOL * scale + FD_RTOL * scale)
+    # the S terms matter in this test: without them B misses by far more than the tolerance
+    err, scale = _scale_err(b_ref_at(r, with_s=False), b_ref)
+    assert np.median(err / scale) > 100 * (FLOAT32_RTOL + FD_RTOL)
+    # with S = 0 the B, G, H of the order-2 pair function come out (K is new)
+    b2, g2, h2, _, _ = _far_terms(m, q, r, device)
+    b0, g0, h0, _ = _far_terms3(m, q, np.zeros_like(so10), r, device)
+    for val, ref in ((b0, b2), (g0, g2)):
+        err, scale = _scale_err(val, ref)
+        assert np.all(err <= FLOAT32_RTOL * scale)
+    # order 2's H lacks the first-moment part that order 3 adds: compare the M part alone
+    h0m = _far_terms3(m, np.zeros_like(q), np.zeros_like(so10), r, device)[2]
+    err, scale = _scale_err(h0m, h2)
+    assert np.all(err <= FLOAT32_RTOL * scale)
+    gs = np.linalg.norm(g, axis=(1, 2))
+    assert np.all(np.linalg.norm(g - g.transpose(0, 2, 1), axis=(1, 2)) <= FLOAT32_RTOL * gs)
+    assert np.all(np.abs(np.trace(g, axis1=1, axis2=2)) <= FLOAT32_RTOL * gs)
+    hs = np.linalg.norm(hess.reshape(n, -1), axis=1)
+    assert np.all(np.abs(np.einsum("ncaa->nc", hess)).max(1) <= FLOAT32_RTOL * hs)
+    ks = np.linalg.norm(k3.reshape(n, -1), axis=1)
+    assert np.all(np.abs(np.einsum("nabcc->nab", k3)).reshape(n, -1).max(1) <= FLOAT32_RTOL * ks)
+
+
+def test_second_moment_expansion_converges_at_third_order(device):
+    """Check that M + Q + S of a cluster converges as (size/R)^3 (as test_first_moment_... for order 2).
+
+    Same cluster and directions: halving the size must divide the order-3 error by ~8.
+    """
+    rng = np.random.default_rng(42)
+    mom = (np.array([0.0, 0.0, 1.0]) + 0.5 * rng.normal(size=(8, 3))) * 1e-6
+    off = rng.normal(size=(8, 3))
+    u = rng.normal(size=(30, 3))
+    targets = 1e-2 * u / np.linalg.norm(u, axis=1, keepdims=True)
+    errs = []
+    for size in (0.5e-3, 0.25e-3):
+        d = off * size
+        q = _sym_traceless(np.einsum("jb,jc->bc", mom, d))
+        so10 = _stf3(np.einsum("jb,jc,jd->bcd", mom, d, d))
+        exact = sum(_field_np(mom[j], targets - d[j]) for j in range(len(mom)))
+        b3, _, _, _ = _far_terms3(np.tile(mom.sum(0), (30, 1)), np.tile(q, (30, 1, 1)), np.tile(so10, (30, 1)), targets, device)
+        errs.append(np.linalg.norm(b3 - exact) / np.linalg.norm(exact))
+    ratio = errs[0] / errs[1]
+    assert 7.0 < ratio < 9.0, ratio
+
+
 def test_first_moment_expansion_converges_at_second_order(device):
     """Check that dipole + first moment of a cluster converges as (size/R)^2, the dipole alone as (size/R).
 
@@ -298,6 +534,46 @@ def test_order2_cells_match_numpy_reimplementation(device, source):
     assert _rel_rms(b_far, b_ref - near) <= 10 * FLOAT32_RTOL
 
 
+@pytest.mark.parametrize("source", ["moment", "lattice"])
+def test_order3_cells_match_numpy_reimplementation(device, source):
+    """Check near + far at order 3 (B and G per particle) against an independent float64 version."""
+    x, m, px, pm = _layer(300, 42, device, shift=(-4.0e-3, 1.3e-3, -0.7e-3))
+    h = 2.0e-3
+    dip = DipoleInteractions(h, far_field="cells", far_order=3, cell_source=source, device=device)
+    b, g = dip.compute(px, pm)
+    b_ref, g_ref = _cells_order3_numpy(x, m, h, source)
+    assert _rel_rms(b.numpy().astype(np.float64), b_ref) <= FLOAT32_RTOL
+    assert _rel_rms(g.numpy().astype(np.float64), g_ref) <= FLOAT32_RTOL
+    b_far = dip.far_part()[0].numpy().astype(np.float64)
+    near = DipoleInteractions(h, far_field="none", device=device).compute(px, pm)[0].numpy().astype(np.float64)
+    assert _rel_rms(b_far, b_ref - near) <= 10 * FLOAT32_RTOL
+    # order 3 differs from order 2 by far more than the tolerance (so the comparison tests it)
+    b2 = _cells_order2_numpy(x, m, h, source)[0]
+    assert _rel_rms(b2 - near, b_ref - near) > 100 * FLOAT32_RTOL
+
+
+@pytest.mark.parametrize("mode", ["cells", "fft"])
+@pytest.mark.parametrize("seed", [42, 3])
+def test_order3_error_bound_and_gain_over_order2(device, mode, seed):
+    """Bound the order-3 relative RMS error of B and F against the float64 O(N^2) sum.
+
+    Order 2 must miss the same bounds, and order 3 must beat it on the same particles: by 3x in
+    B; in F only by 1.3x (measured 1.5-1.6x: G keeps terms to second order, one less than B).
+    """
+    x, m, px, pm = _layer(300, seed, device)
+    b_ref, _ = dipole_fields_direct(x, m)
+    f_ref, _ = dipole_forces_direct(x, m)
+    err = {}
+    for order in (2, 3):
+        dip = DipoleInteractions(2.0e-3, far_field=mode, far_order=order, device=device)
+        f, _ = dip.forces(px, pm)
+        err[order] = (_rel_rms(dip._field.numpy().astype(np.float64), b_ref), _rel_rms(f.numpy().astype(np.float64), f_ref))
+    assert err[3][0] <= ORDER3_B_RMS_BOUND and err[3][1] <= ORDER3_F_RMS_BOUND, err
+    assert err[2][0] > ORDER3_B_RMS_BOUND and err[2][1] > ORDER3_F_RMS_BOUND, err
+    assert err[2][0] >= ORDER3_B_GAIN * err[3][0], err
+    assert err[2][1] >= ORDER3_F_GAIN * err[3][1], err
+
+
 @pytest.mark.parametrize("mode", ["cells", "fft"])
 @pytest.mark.parametrize("seed", [42, 3])
 def test_order2_error_bound_and_gain_over_order1(device, mode, seed):
@@ -320,6 +596,29 @@ def test_order2_error_bound_and_gain_over_order1(device, mode, seed):
     assert err[1][1] >= ORDER2_F_GAIN * err[2][1], err
 
 
+def test_order3_fft_equals_direct_lattice(device):
+    """Check the order-3 FFT (second moments, third derivatives) equals the direct lattice sum."""
+    x, m, px, pm = _layer(300, 42, device, shift=(-4.0e-3, 1.3e-3, -0.7e-3))
+    res, fields = {}, {}
+    for mode in ("cells", "fft"):
+        dip = DipoleInteractions(1.7e-3, far_field=mode, far_order=3, cell_source="lattice", device=device)
+        b, g = dip.compute(px, pm)
+        res[mode] = dip.cells()
+        fields[mode] = (b.numpy().astype(np.float64), g.numpy().astype(np.float64))
+    np.testing.assert_array_equal(res["fft"]["coord"], res["cells"]["coord"])
+    np.testing.assert_array_equal(res["fft"]["quad"], res["cells"]["quad"])
+    np.testing.assert_array_equal(res["fft"]["oct"], res["cells"]["oct"])
+    assert np.abs(res["cells"]["oct"]).max() > 0.0
+    # the stored second moment is symmetric and traceless
+    o = res["cells"]["oct"].astype(np.float64)
+    assert np.abs(o - o.transpose(0, 2, 1, 3)).max() == 0.0
+    assert np.abs(np.einsum("tabb->ta", o)).max() <= 1e-5 * np.abs(o).max()
+    for key in ("field", "field_grad", "field_hess", "field_d3"):
+        assert _rel_rms(res["fft"][key].astype(np.float64), res["cells"][key].astype(np.float64)) <= FLOAT32_RTOL, key
+    for a, b in zip(fields["fft"], fields["cells"]):
+        assert _rel_rms(a, b) <= FLOAT32_RTOL
+
+
 def test_order2_fft_equals_direct_lattice(device):
     """Check the order-2 FFT (first moments, second derivatives) equals the direct lattice sum."""
     x, m, px, pm = _layer(300, 42, device, shift=(-4.0e-3, 1.3e-3, -0.7e-3))
@@ -338,7 +637,7 @@ def test_order2_fft_equals_direct_lattice(device):
         assert _rel_rms(a, b) <= FLOAT32_RTOL
 
 
-@pytest.mark.parametrize("order", [1, 2])
+@pytest.mark.parametrize("order", [1, 2, 3])
 def test_one_particle_per_cell_is_exact(device, order):
     """With one particle per cell the expansion is exact: near + far equals the O(N^2) sum.
 
@@ -367,7 +666,8 @@ def test_far_forces_obey_newtons_third_law(device, mode):
     Near pairs cancel exactly. Far pairs cancel cell pair by cell pair: at order 1 the cells
     interact as point dipoles M_t, M_s; at order 2 the extra terms pair up, the force of Q_s on
     M_t (first-moment gradient) against that of M_t on Q_s (the H step of G at the particles),
-    both -d4(1/R) : M Q. A wrong sign or a missing term leaves an imbalance of the order of the
+    both -d4(1/R) : M Q; at order 3 likewise S_s on M_t (in G) against M_t on S_s (K step),
+    and Q_s on Q_t (in H) with Q_t on Q_s. A wrong sign or a missing term leaves an imbalance of the order of the
     far-field error (1e-3 of the clusters' mutual force); float32 leaves ~2e-5.
     """
     rng = np.random.default_rng(42)
@@ -378,13 +678,13 @@ def test_far_forces_obey_newtons_third_law(device, mode):
     px, pm = wp.array(x, dtype=wp.vec3, device=device), wp.array(m, dtype=wp.vec3, device=device)
     f_ref, _ = dipole_forces_direct(x, m)
     f_ab = f_ref[:64].sum(0)  # net force of B on A (A's internal forces cancel)
-    for order in (1, 2):
+    for order in (1, 2, 3):
         dip = DipoleInteractions(2.0e-3, far_field=mode, far_order=order, device=device)
         f = dip.forces(px, pm)[0].numpy().astype(np.float64)
         imbalance = np.linalg.norm(f.sum(0)) / np.linalg.norm(f_ab)
         assert imbalance < 1.0e-4, (order, imbalance)
-        # the far part carries the mutual force (within the ~3 % error of the second moment,
-        # which neither order has): a far field that dropped it would balance trivially
+        # the far part carries the mutual force (within the ~3 % error of the second moment at
+        # orders 1 and 2): a far field that dropped it would balance trivially
         assert np.linalg.norm(f[:64].sum(0) - f_ab) < 0.1 * np.linalg.norm(f_ab)
 
 
@@ -395,7 +695,7 @@ def test_defaults_and_argument_validation():
     """Default to the paper's method (order 1, far field every call) and reject bad settings."""
     dip = DipoleInteractions(1e-3, far_field="cells", device="cpu")
     assert dip.far_order == 1 and dip.far_every == 1
-    for kw in (dict(far_order=3), dict(far_order=0), dict(far_order=True), dict(far_every=0), dict(far_every=2.5), dict(far_every=True)):
+    for kw in (dict(far_order=4), dict(far_order=0), dict(far_order=True), dict(far_every=0), dict(far_every=2.5), dict(far_every=True)):
         with pytest.raises(ValueError, match=next(iter(kw))):
             DipoleInteractions(1e-3, far_field="cells", device="cpu", **kw)
 
@@ -428,14 +728,18 @@ def _taylor_from_cells(cells, x, h, order):
     d = x - cells["pos"][rows].astype(np.float64)
     g = cells["field_grad"][rows].astype(np.float64)
     b = cells["field"][rows].astype(np.float64) + np.einsum("iab,ib->ia", g, d)
-    if order == 2:
+    if order >= 2:
         hd = np.einsum("icad,ic->iad", cells["field_hess"][rows].astype(np.float64), d)
         b = b + 0.5 * np.einsum("iad,id->ia", hd, d)
         g = g + hd
+    if order == 3:
+        kdd = np.einsum("iacde,id,ie->iac", cells["field_d3"][rows].astype(np.float64), d, d)
+        b = b + np.einsum("iac,ic->ia", kdd, d) / 6.0
+        g = g + 0.5 * kdd
     return b, g, rows
 
 
-@pytest.mark.parametrize("mode,order", [("cells", 1), ("cells", 2), ("fft", 2)])
+@pytest.mark.parametrize("mode,order", [("cells", 1), ("cells", 2), ("fft", 2), ("cells", 3), ("fft", 3)])
 def test_far_every_reuses_the_last_far_part(device, mode, order):
     """Check far_every = 3: recompute on binds 0, 3, 6; in between fresh near field + reused far part.
 
@@ -500,7 +804,7 @@ def test_far_every_reuses_the_last_far_part(device, mode, order):
     assert pattern == [True, False, False, True, False, False, True]
 
 
-@pytest.mark.parametrize("mode, order", [("cells", 1), ("cells", 2), ("fft", 1)])
+@pytest.mark.parametrize("mode, order", [("cells", 1), ("cells", 2), ("fft", 1), ("cells", 3)])
 def test_far_every_keeps_capturable_honest(device, mode, order, monkeypatch):
     """Check ``capturable``: with a fixed domain, "cells" at far_every = 3 reads nothing back.
 
@@ -565,7 +869,7 @@ B = [0.0, 0.0, 0.02]
 
 
 @pytest.mark.parametrize("text, key", [
-    ("far_order = 3", "far_order"),
+    ("far_order = 4", "far_order"),
     ("far_order = 0", "far_order"),
     ('far_order = "2"', "far_order"),
     ("far_order = 1.5", "far_order"),
@@ -578,6 +882,12 @@ def test_scene_keys_reject_bad_values(text, key):
     """Reject a bad far_order / far_every with a message naming the key."""
     with pytest.raises(SceneError, match=f"magnetics.{key}"):
         parse_scene(STAGE_SCENE.format(far="cells", extra=text), path="<test>")
+
+
+def test_scene_accepts_far_order_3():
+    """Accept far_order = 3 in the scene."""
+    scene = parse_scene(STAGE_SCENE.format(far="fft", extra="far_order = 3"), path="<test>")
+    assert scene.magnetics.far_order == 3
 
 
 @pytest.mark.parametrize("far, capturable", [("cells", True), ("fft", False)])

@@ -8,7 +8,8 @@ The field at particle i from all other particles is split into
   over the occupied cells outside i's block, either directly (``"cells"``, O(M^2) in the number
   M of occupied cells) or by an FFT convolution on the cell lattice (``"fft"``, O(P log P) in
   the padded lattice size P, numpy/scipy FFT on the host). ``far_order=2`` adds each cell's
-  first moment and a second-order Taylor step to the particles; ``far_every=k`` recomputes the
+  first moment and a second-order Taylor step to the particles, ``far_order=3`` also the
+  second moment and a third-order step; ``far_every=k`` recomputes the
   far part on every k-th ``bind`` only and reuses it in between.
 
 See ``warpmag.kernels.dipole`` for the formulas and sign conventions and
@@ -39,7 +40,7 @@ from warpmag.kernels import dipole as kd
 MU0_OVER_4PI = 1.0e-7  # mu0 / (4 pi) [T·m/A], same constant as warpmag.kernels.dipole
 
 FAR_FIELD_MODES = ("none", "cells", "fft")
-FAR_ORDERS = (1, 2)
+FAR_ORDERS = (1, 2, 3)
 _CELL_SOURCES = {"moment": 0, "centroid": 1, "lattice": 2}
 _FAR_ASSIGN = {"constant": 0, "taylor": 1}
 _QUERY_PAD = 1.0e-3  # query radius = h (1 + pad): covers the 3x3x3 block despite float32 rounding
@@ -75,7 +76,10 @@ class DipoleInteractions:
             ``2``: each cell also carries its first moment Q = sum_j m_j (x_j - x_cell)^T
             [A·m³], and the far field goes to the particle with a second-order Taylor step
             (B_far = B + G d + 1/2 d·H d, G_far = G + H d, H the second derivatives of the far
-            field at the cell). Both far-field modes. See ``warpmag.kernels.dipole``.
+            field at the cell). ``3``: also the second moment S_bcd = sum_j m_j,b d_j,c d_j,d
+            [A·m⁴] (d_j = x_j - x_cell), and a third-order Taylor step with the third
+            derivatives K of the far field (B_far += 1/6 K ddd, G_far += 1/2 K dd). Both
+            far-field modes. See ``warpmag.kernels.dipole``.
         far_every: Recompute the far part (cell fields and their derivatives) only on every
             ``far_every``-th ``bind`` (the first included), for all ``evaluate`` calls until the
             next bind; the calls after other binds reuse the last recomputed cell fields, looked
@@ -219,10 +223,15 @@ class DipoleInteractions:
             self._cell_grad = wp.zeros(n, dtype=wp.mat33, device=d)
             self._far_b = wp.zeros(n, dtype=wp.vec3, device=d)
             self._far_g = wp.zeros(n, dtype=wp.mat33, device=d)
-            # order 2 only: first moments and second derivatives (placeholders at order 1)
-            m2 = n if self.far_order == 2 else 1
+            # order >= 2: first moments and second derivatives; order 3: second moments and
+            # third derivatives (placeholders below that order)
+            m2 = n if self.far_order >= 2 else 1
+            m3 = n if self.far_order == 3 else 1
             self._cell_quad = wp.zeros(m2, dtype=wp.mat33, device=d)
             self._cell_hess = wp.zeros((m2, 3), dtype=wp.mat33, device=d)
+            self._cell_oct = wp.zeros(m3, dtype=kd.vec10f, device=d)
+            self._cell_oct_raw = wp.zeros((m3 if self.cell_source == "lattice" else 1, 3), dtype=wp.mat33, device=d)
+            self._cell_d3 = wp.zeros(m3, dtype=kd.vec15f, device=d)
             # far_every: device clock and the cache of the last recomputation (placeholders at 1)
             self._far_clock = wp.zeros(1, dtype=wp.int32, device=d)
             self._far_due = wp.ones(1, dtype=wp.int32, device=d)
@@ -233,7 +242,8 @@ class DipoleInteractions:
             self._cache_pos = wp.zeros(c, dtype=wp.vec3, device=d)
             self._cache_field = wp.zeros(c, dtype=wp.vec3, device=d)
             self._cache_grad = wp.zeros(c, dtype=wp.mat33, device=d)
-            self._cache_hess = wp.zeros((c if self.far_order == 2 else 1, 3), dtype=wp.mat33, device=d)
+            self._cache_hess = wp.zeros((c if self.far_order >= 2 else 1, 3), dtype=wp.mat33, device=d)
+            self._cache_d3 = wp.zeros(c if self.far_order == 3 else 1, dtype=kd.vec15f, device=d)
             self._cache_particle_cell = wp.full(c, -1, dtype=wp.int32, device=d)
         if self.domain is not None and n > 0:
             # build once on placeholder points so the grid's buffers exist before any capture
@@ -363,6 +373,8 @@ class DipoleInteractions:
                 self._cell_offset,
                 self._cell_moment,
                 self._cell_quad,
+                self._cell_oct,
+                self._cell_oct_raw,
                 self._particle_cell_index,
             ],
             device=self.device,
@@ -378,12 +390,21 @@ class DipoleInteractions:
             wp.launch(
                 kd.compute_lattice_cell_pos,
                 dim=n,
-                inputs=[self._cell_coord, self._run_count, self._lattice_offset, self.cell_size, self.far_order, self._cell_moment],
-                outputs=[self._cell_pos, self._cell_quad],
+                inputs=[self._cell_coord, self._run_count, self._lattice_offset, self.cell_size, self.far_order, self._cell_moment, self._cell_oct_raw],
+                outputs=[self._cell_pos, self._cell_quad, self._cell_oct],
                 device=self.device,
             )
 
     def _far_direct(self, n: int, want_grad: bool):
+        if self.far_order == 3:
+            wp.launch(
+                kd.eval_far_cells_direct_order3,
+                dim=n,
+                inputs=[self._cell_coord, self._cell_pos, self._cell_moment, self._cell_quad, self._cell_oct, self._run_count, self._far_due],
+                outputs=[self._cell_field, self._cell_grad, self._cell_hess, self._cell_d3],
+                device=self.device,
+            )
+            return
         if self.far_order == 2:
             wp.launch(
                 kd.eval_far_cells_direct_order2,
@@ -409,18 +430,25 @@ class DipoleInteractions:
         inside = keys < int(np.prod(self._dims))  # drop the run of particles outside the lattice
         self.cell_count = int(inside.sum())
         moment = self._cell_moment.numpy()[:m_count].astype(np.float64)
-        quad = self._cell_quad.numpy()[:m_count][inside].astype(np.float64) if self.far_order == 2 else None
-        out = far_field_fft_lattice(keys[inside], moment[inside], self._dims, self.cell_size, cache=self._fft_cache, quads=quad)
+        quad = self._cell_quad.numpy()[:m_count][inside].astype(np.float64) if self.far_order >= 2 else None
+        octs = _sym3_full(self._cell_oct.numpy()[:m_count][inside].astype(np.float64)) if self.far_order == 3 else None
+        out = far_field_fft_lattice(
+            keys[inside], moment[inside], self._dims, self.cell_size, cache=self._fft_cache, quads=quad, octs=octs
+        )
         f = np.zeros((self._capacity, 3), dtype=np.float32)
         g = np.zeros((self._capacity, 3, 3), dtype=np.float32)
         f[:m_count][inside] = out[0]
         g[:m_count][inside] = out[1]
         self._cell_field.assign(f)
         self._cell_grad.assign(g)
-        if self.far_order == 2:
+        if self.far_order >= 2:
             hs = np.zeros((self._capacity, 3, 3, 3), dtype=np.float32)
             hs[:m_count][inside] = out[2]
             self._cell_hess.assign(hs)
+        if self.far_order == 3:
+            k3 = np.zeros((self._capacity, 15), dtype=np.float32)
+            k3[:m_count][inside] = out[3][:, _SYM4_A, _SYM4_B, _SYM4_C, _SYM4_D]
+            self._cell_d3.assign(k3)
 
     # ------------------------------------------------------------------ public
     def bind(self, positions: wp.array):
@@ -453,7 +481,7 @@ class DipoleInteractions:
             want_grad: ``False`` skips the gradient (the returned gradient array is then stale).
                 At ``far_order=1``, ``far_every=1`` the ``"cells"`` far field then has no cell
                 gradient either, so its Taylor step drops out (as ``far_assign="constant"``);
-                at ``far_order=2`` or ``far_every > 1`` the cell gradient is always computed.
+                at ``far_order >= 2`` or ``far_every > 1`` the cell gradient is always computed.
 
         Returns:
             ``(field, field_grad)``: B [T], shape (N,), vec3, and G = dB/dx [T/m], shape (N,),
@@ -492,6 +520,7 @@ class DipoleInteractions:
                     self._cell_field,
                     self._cell_grad,
                     self._cell_hess,
+                    self._cell_d3,
                     self._particle_cell_index,
                 ],
                 outputs=[
@@ -502,13 +531,14 @@ class DipoleInteractions:
                     self._cache_field,
                     self._cache_grad,
                     self._cache_hess,
+                    self._cache_d3,
                     self._cache_particle_cell,
                 ],
                 device=self.device,
             )
-            cells = (self._cache_pos, self._cache_field, self._cache_grad, self._cache_hess)
+            cells = (self._cache_pos, self._cache_field, self._cache_grad, self._cache_hess, self._cache_d3)
         else:
-            cells = (self._cell_pos, self._cell_field, self._cell_grad, self._cell_hess)
+            cells = (self._cell_pos, self._cell_field, self._cell_grad, self._cell_hess, self._cell_d3)
         t0 = self._mark("far", t0)
         wp.launch(
             kd.add_far_field,
@@ -573,7 +603,9 @@ class DipoleInteractions:
             ``field`` (M, 3) [T] and ``field_grad`` (M, 3, 3) [T/m] far field at ``pos``; at
             ``far_order=2`` also ``quad`` (M, 3, 3) [A·m³], the symmetric traceless first moment
             about ``pos``, and ``field_hess`` (M, 3, 3, 3) [T/m²], ``[t, c, a, d]`` =
-            d²B_a/dx_c dx_d. Particles outside a fixed domain are not part of any cell. With
+            d²B_a/dx_c dx_d; at ``far_order=3`` also ``oct`` (M, 3, 3, 3) [A·m⁴], the
+            symmetric traceless second moment, and ``field_d3`` (M, 3, 3, 3, 3) [T/m³],
+            ``[t, a, c, d, e]`` = d³B_a/dx_c dx_d dx_e. Particles outside a fixed domain are not part of any cell. With
             ``far_every > 1`` the field entries are meaningful only after a recomputing call.
         """
         if self.far_field == "none" or self._capacity <= 0:
@@ -588,9 +620,12 @@ class DipoleInteractions:
             "field": self._cell_field.numpy()[:count][keep],
             "field_grad": self._cell_grad.numpy()[:count][keep],
         }
-        if self.far_order == 2:
+        if self.far_order >= 2:
             out["quad"] = self._cell_quad.numpy()[:count][keep]
             out["field_hess"] = self._cell_hess.numpy()[:count][keep]
+        if self.far_order == 3:
+            out["oct"] = _sym3_full(self._cell_oct.numpy()[:count][keep])
+            out["field_d3"] = _sym4_full(self._cell_d3.numpy()[:count][keep])
         return out
 
     def forces(self, positions: wp.array, moments: wp.array) -> tuple[wp.array, wp.array]:
@@ -661,16 +696,53 @@ def _lattice_kernels(dims: tuple[int, int, int], h: float) -> tuple[tuple[int, .
 
 _SYM2 = tuple(itertools.combinations_with_replacement(range(3), 2))  # 6 index pairs a <= b
 _SYM3 = tuple(itertools.combinations_with_replacement(range(3), 3))  # 10 index triples
+_SYM4 = tuple(itertools.combinations_with_replacement(range(3), 4))  # 15 index quadruples
+_SYM4_A, _SYM4_B, _SYM4_C, _SYM4_D = (np.array(v) for v in zip(*_SYM4))
+
+
+def _sym_full(distinct: np.ndarray, table) -> np.ndarray:
+    """Full fully-symmetric tensors (..., 3, ..., 3) from their distinct components (..., len(table))."""
+    rank = len(table[0])
+    out = np.zeros(distinct.shape[:-1] + (3,) * rank, dtype=distinct.dtype)
+    for k, idx in enumerate(table):
+        for perm in set(itertools.permutations(idx)):
+            out[(Ellipsis,) + perm] = distinct[..., k]
+    return out
+
+
+def _sym3_full(distinct: np.ndarray) -> np.ndarray:
+    """(..., 3, 3, 3) from the 10 components in the order 000 001 002 011 012 022 111 112 122 222."""
+    return _sym_full(distinct, _SYM3)
+
+
+def _sym4_full(distinct: np.ndarray) -> np.ndarray:
+    """(..., 3, 3, 3, 3) from the 15 sorted components 0000 0001 ... 2222."""
+    return _sym_full(distinct, _SYM4)
 
 
 def _inverse_power_derivative(nvec: np.ndarray, idx: tuple[int, ...]) -> np.ndarray:
-    """r^(n+1) d^n(1/r)/dx_idx[0]..dx_idx[n-1] for n = len(idx) in 2..4, as a function of n = r/|r|.
+    """r^(n+1) d^n(1/r)/dx_idx[0]..dx_idx[n-1] for n = len(idx) in 2..5, as a function of n = r/|r|.
 
     n = 2: 3 n_a n_b - d_ab;  n = 3: -15 n_a n_b n_c + 3 (n_a d_bc + n_b d_ac + n_c d_ab);
-    n = 4: 105 n_a n_b n_c n_d - 15 (six n n d terms) + 3 (three d d terms).
+    n = 4: 105 n_a n_b n_c n_d - 15 (six n n d terms) + 3 (three d d terms);
+    n = 5: -945 n^5 + 105 (ten n n n d terms) - 15 (fifteen n d d terms).
     """
     n = [nvec[i] for i in idx]
     dl = lambda a, b: float(idx[a] == idx[b])  # noqa: E731
+    if len(idx) == 5:
+        # -945 n^5 + 105 (ten n n n d terms) - 15 (fifteen n d d terms)
+        nnnd = 0.0
+        for a, b in itertools.combinations(range(5), 2):
+            if dl(a, b):
+                rest = [n[c] for c in range(5) if c not in (a, b)]
+                nnnd = nnnd + rest[0] * rest[1] * rest[2]
+        ndd = 0.0
+        for i in range(5):
+            r = [c for c in range(5) if c != i]
+            w = dl(r[0], r[1]) * dl(r[2], r[3]) + dl(r[0], r[2]) * dl(r[1], r[3]) + dl(r[0], r[3]) * dl(r[1], r[2])
+            if w:
+                ndd = ndd + w * n[i]
+        return -945.0 * n[0] * n[1] * n[2] * n[3] * n[4] + 105.0 * nnnd - 15.0 * ndd
     if len(idx) == 2:
         return 3.0 * n[0] * n[1] - dl(0, 1)
     if len(idx) == 3:
@@ -681,11 +753,12 @@ def _inverse_power_derivative(nvec: np.ndarray, idx: tuple[int, ...]) -> np.ndar
     return 105.0 * n[0] * n[1] * n[2] * n[3] - 15.0 * nnd + 3.0 * dd
 
 
-def _lattice_kernels_order2(dims: tuple[int, int, int], h: float) -> tuple[tuple[int, ...], dict]:
-    """Spectra of the order-2 far-field kernels k d^n(1/r), n = 2, 3, 4, on the padded lattice.
+def _lattice_kernels_order2(dims: tuple[int, int, int], h: float, orders=(2, 3, 4)) -> tuple[tuple[int, ...], dict]:
+    """Spectra of the far-field kernels k d^n(1/r), n in ``orders``, on the padded lattice.
 
     Returns (padded shape, {sorted index tuple: spectrum}), one spectrum per distinct component
-    (6 + 10 + 15; every derivative tensor of 1/r is fully symmetric), zero on the 3x3x3 block.
+    (6 + 10 + 15 for n = 2, 3, 4 at order 2, + 21 for n = 5 at order 3; every derivative tensor
+    of 1/r is fully symmetric), zero on the 3x3x3 block.
     """
     nx, ny, nz = dims
     shape = tuple(scipy.fft.next_fast_len(2 * n - 1, real=True) for n in (nz, ny, nx))
@@ -702,7 +775,7 @@ def _lattice_kernels_order2(dims: tuple[int, int, int], h: float) -> tuple[tuple
     inv_r = keep / (safe * h)
     ax = (-3, -2, -1)
     spectra = {}
-    for order in (2, 3, 4):
+    for order in orders:
         scale = MU0_OVER_4PI * inv_r ** (order + 1)
         for idx in itertools.combinations_with_replacement(range(3), order):
             spectra[idx] = scipy.fft.rfftn(scale * _inverse_power_derivative(nvec, idx), axes=ax)
@@ -754,8 +827,76 @@ def _far_field_fft_order2(keys, moments, quads, dims, h, cache):
     return field, grad, hess
 
 
+def _far_field_fft_order3(keys, moments, quads, octs, dims, h, cache):
+    """``far_field_fft_lattice`` with first and second moments: B, G, H and K (M, 3, 3, 3, 3).
+
+    With T^(n) = k d^n(1/r) (fully symmetric) and S = ``octs`` (fully symmetric):
+    B_a = T2_ab M_b - T3_abc Q_bc + 1/2 T4_abcd S_bcd,  G_ae = T3_aeb M_b - T4_aebc Q_bc + 1/2 T5_aebcd S_bcd,
+    H_aef = T4_aefb M_b - T5_aefbc Q_bc,  K_aefg = T5_aefgb M_b (third derivatives of B). Each
+    sum over a symmetric source index set runs over its sorted components with their number of
+    permutations as weight. 3 + 6 + 10 forward and 3 + 6 + 10 + 15 inverse FFTs, 6 + 10 + 15 + 21
+    kernel spectra.
+    """
+    nx, ny, nz = (int(v) for v in dims)
+    ck = ((nx, ny, nz), float(h), 3)
+    if cache is not None and ck in cache:
+        shape, spec = cache[ck]
+    else:
+        shape, spec = _lattice_kernels_order2((nx, ny, nz), h, orders=(2, 3, 4, 5))
+        if cache is not None:
+            cache.clear()
+            cache[ck] = (shape, spec)
+    t = lambda *idx: spec[tuple(sorted(idx))]  # noqa: E731
+    ax = (-3, -2, -1)
+
+    def forward(values):
+        grid = np.zeros(nz * ny * nx)
+        grid[keys] = values
+        return scipy.fft.rfftn(grid.reshape(nz, ny, nx), s=shape, axes=ax)
+
+    def inverse(spectrum):
+        return scipy.fft.irfftn(spectrum, s=shape, axes=ax)[:nz, :ny, :nx].reshape(-1)[keys]
+
+    mh = [forward(moments[:, b]) for b in range(3)]
+    qh = {bc: (1.0 if bc[0] == bc[1] else 2.0) * forward(quads[:, bc[0], bc[1]]) for bc in _SYM2}
+    sh = {bcd: float(len(set(itertools.permutations(bcd)))) * forward(octs[:, bcd[0], bcd[1], bcd[2]]) for bcd in _SYM3}
+    count = len(keys)
+    field = np.zeros((count, 3))
+    grad = np.zeros((count, 3, 3))
+    hess = np.zeros((count, 3, 3, 3))
+    d3 = np.zeros((count, 3, 3, 3, 3))
+
+    def source_terms(*out, with_s=True, with_q=True):
+        acc = sum(t(*out, b) * mh[b] for b in range(3))
+        if with_q:
+            acc = acc - sum(t(*out, *bc) * q for bc, q in qh.items())
+        if with_s:
+            acc = acc + 0.5 * sum(t(*out, *bcd) * v for bcd, v in sh.items())
+        return acc
+
+    for a in range(3):
+        field[:, a] = inverse(source_terms(a))
+    for a, d in _SYM2:
+        grad[:, a, d] = grad[:, d, a] = inverse(source_terms(a, d))
+    for idx in _SYM3:
+        v = inverse(source_terms(*idx, with_s=False))
+        for perm in set(itertools.permutations(idx)):
+            hess[(slice(None),) + perm] = v
+    for idx in _SYM4:
+        v = inverse(source_terms(*idx, with_s=False, with_q=False))
+        for perm in set(itertools.permutations(idx)):
+            d3[(slice(None),) + perm] = v
+    return field, grad, hess, d3
+
+
 def far_field_fft_lattice(
-    keys: np.ndarray, moments: np.ndarray, dims, h: float, cache: dict | None = None, quads: np.ndarray | None = None
+    keys: np.ndarray,
+    moments: np.ndarray,
+    dims,
+    h: float,
+    cache: dict | None = None,
+    quads: np.ndarray | None = None,
+    octs: np.ndarray | None = None,
 ) -> tuple[np.ndarray, ...]:
     """Far field of lattice virtual dipoles at occupied cells, by zero-padded FFT convolution.
 
@@ -767,12 +908,20 @@ def far_field_fft_lattice(
         cache: Optional dict that keeps kernel spectra per (dims, h) between calls.
         quads: Optional first moments [A·m³] about the lattice points, shape (M, 3, 3),
             symmetric and traceless (``far_order=2``; see ``kernels.dipole``).
+        octs: Optional second moments [A·m⁴] about the lattice points, shape (M, 3, 3, 3),
+            fully symmetric and traceless (``far_order=3``; needs ``quads``).
 
     Returns:
         ``(field, field_grad)`` at the occupied cells' centres: (M, 3) [T] and (M, 3, 3) [T/m],
         float64, each the sum over occupied cells outside the cell's 3x3x3 block; with
-        ``quads`` also ``field_hess`` (M, 3, 3, 3) [T/m²], ``[t, c, a, d]`` = d²B_a/dx_c dx_d.
+        ``quads`` also ``field_hess`` (M, 3, 3, 3) [T/m²], ``[t, c, a, d]`` = d²B_a/dx_c dx_d;
+        with ``octs`` also ``field_d3`` (M, 3, 3, 3, 3) [T/m³], the third derivatives of B
+        (fully symmetric).
     """
+    if octs is not None:
+        if quads is None:
+            raise ValueError("octs needs quads")
+        return _far_field_fft_order3(keys, moments, quads, octs, dims, h, cache)
     if quads is not None:
         return _far_field_fft_order2(keys, moments, quads, dims, h, cache)
     nx, ny, nz = (int(v) for v in dims)

@@ -384,12 +384,17 @@ class MagneticsSection(_Strict):
     far_field: Literal["none", "cells", "fft"] = "none"
     """Field of the particles beyond the 27 cells around each particle: none, the paper's
     per-cell virtual dipoles summed directly ("cells"), or the same by FFT convolution."""
-    far_order: Literal[1, 2] = 1
+    far_order: Literal[1, 2, 3] = 1
     """Order of the cell far field: 1, the paper's one dipole per cell with a first-order Taylor
     step to the particles; 2 adds each cell's first moment sum m (x - x_cell) [A m^3] and a
     second-order Taylor step: in a plate layer 1.8x smaller field and 3x smaller force errors,
-    for 1.4x (fft) to 2.2x (cells) the step time in bar_magnet (docs/design/dipole.md). No
-    effect with far_field = "none"."""
+    for 1.4x (fft) to 2.2x (cells) the step time in bar_magnet (docs/design/dipole.md). 3 adds
+    the second moment sum m (x - x_cell)(x - x_cell) [A m^4] and a third-order Taylor step:
+    plate layer, N = 5000, cell 2 pitches, relative RMS error of B / F 0.0122 / 0.0107 (1),
+    0.0066 / 0.0027 (2), 0.0015 / 0.0023 (3): B 4.5x better than at 2, F only 1.2x; far-field
+    time per evaluation on one CPU thread 34 / 62 / 150 ms ("cells") and 1.5 / 3.1 / 6.3 ms
+    ("fft"), total with the near field 6.6 / 8.0 / 11.1 ms ("fft") (docs/design/dipole.md).
+    No effect with far_field = "none"."""
     far_every: Annotated[int, Field(gt=0)] = 1
     """Recompute the far field every this many steps and reuse it in between: each particle takes
     the stored far field of its current cell with a fresh Taylor step to its position; the near
