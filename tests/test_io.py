@@ -126,3 +126,16 @@ def test_alignment_angle_is_sign_agnostic_and_exact():
     np.testing.assert_allclose(alignment_angles(q, b), [0.0, 0.0, 90.0, 90.0], atol=1e-6)
     q30 = np.array([[0, 0, np.sin(np.pi / 12), np.cos(np.pi / 12)]])  # 30 deg about z
     np.testing.assert_allclose(alignment_angles(q30, b[:1]), [30.0], atol=1e-6)
+
+
+def test_inplane_angle_ignores_the_field_tilt_out_of_the_plate():
+    """A flat filing along the plate projection of a tilted field: 0 deg in the plane, the tilt in 3-D."""
+    from warpmag.metrics import alignment_angles, inplane_angles
+
+    tilt = np.radians([10.0, 25.0, 60.0])
+    b = np.stack([np.cos(tilt), np.zeros(3), np.sin(tilt)], 1)  # B in the x-z plane, tilted up
+    flat_x = np.tile([0.0, 0.0, 0.0, 1.0], (3, 1))  # long axis along +x, lying flat
+    np.testing.assert_allclose(inplane_angles(flat_x, b), 0.0, atol=1e-6)
+    np.testing.assert_allclose(alignment_angles(flat_x, b), np.degrees(tilt), atol=1e-6)
+    q30 = np.array([[0, 0, np.sin(np.pi / 12), np.cos(np.pi / 12)]])  # flat, 30 deg about z
+    np.testing.assert_allclose(inplane_angles(q30, b[1:2]), [30.0], atol=1e-6)

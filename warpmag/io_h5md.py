@@ -11,7 +11,8 @@ Trajectory layout (``trajectory.h5``)::
     /parameters/scene          the scene's TOML text
     /parameters/run            attrs seed, particles, dt, device, ...
     /observables/<name>        {value (T,), step (T,), time (T,)}: alignment_median_deg,
-                               alignment_p90_deg, chain_contacts, on_plate, off_plate, above_plate, below_plate
+                               alignment_p90_deg, alignment_inplane_median_deg,
+                               alignment_inplane_p90_deg, chain_contacts, on_plate, off_plate, above_plate, below_plate
 
 Frames are appended as the run goes and the file is flushed after each, so a crash loses at most
 the frame being written. The checkpoint (``checkpoint.h5``) holds the full state (velocities

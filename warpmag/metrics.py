@@ -4,6 +4,9 @@
   field's direction at its centre, sign-agnostic (0 to 90 degrees), summarised by the median and
   90th percentile over the particles on the plate where |B| is not negligible (at least
   ``field_floor`` times the median |B| of the particles on the plate).
+* **In-plane alignment**: the same angle with the long axis and the field both projected onto
+  the plate, what a photograph from above shows (a filing lying flat cannot follow a field
+  tilted out of the plate, and the 3-D angle counts that tilt against it).
 * **Chains**: the mean number of touching neighbours per particle that lie along the field,
   i.e. whose centre-to-centre direction is within ``chain_cone_deg`` of the field direction at
   the pair's midpoint. Touching is decided by the exact ellipsoid test of ``warpmag.geometry``
@@ -21,7 +24,7 @@ from scipy.spatial import cKDTree
 
 from .strew import quat_rotate_np
 
-__all__ = ["Fidelity", "fidelity", "alignment_angles"]
+__all__ = ["Fidelity", "fidelity", "alignment_angles", "inplane_angles"]
 
 
 @dataclass
@@ -40,6 +43,11 @@ class Fidelity:
     above_plate: int = 0
     """Particles over the plate but higher than 4 long semi-axes above it: resting on a collider
     (the coils' windings, a wire), in a tall pile, or in flight."""
+    median_inplane_deg: float = float("nan")
+    """Median angle between the long axis and B both projected onto the plate: what a top view
+    shows. A filing lying flat in a field tilted out of the plate by e has a 3-D angle of at
+    least e however well it follows the field lines."""
+    p90_inplane_deg: float = float("nan")
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -47,7 +55,8 @@ class Fidelity:
     def summary(self) -> str:
         return (
             f"alignment with B: median {self.median_angle_deg:.1f} deg, 90th percentile {self.p90_angle_deg:.1f} deg "
-            f"({self.counted:,d} particles); {self.chain_contacts:.2f} contacts per particle along B; "
+            f"({self.counted:,d} particles; in the plate's plane {self.median_inplane_deg:.1f} / {self.p90_inplane_deg:.1f} deg); "
+            f"{self.chain_contacts:.2f} contacts per particle along B; "
             f"{self.on_plate:,d} on the plate, {self.above_plate:,d} above it, {self.off_plate:,d} off it, {self.below_plate:,d} below it"
         )
 
@@ -59,6 +68,15 @@ def alignment_angles(orientations: np.ndarray, field: np.ndarray) -> np.ndarray:
     b = np.asarray(field, dtype=np.float64)
     bn = np.linalg.norm(b, axis=1)
     c = np.abs(np.einsum("ij,ij->i", ex, b)) / np.maximum(bn * np.linalg.norm(ex, axis=1), 1e-300)
+    return np.degrees(np.arccos(np.clip(c, 0.0, 1.0)))
+
+
+def inplane_angles(orientations: np.ndarray, field: np.ndarray) -> np.ndarray:
+    """Angle [deg] in [0, 90] between the long axis and the field, both projected onto the plate (x-y)."""
+    q = np.asarray(orientations, dtype=np.float64)
+    ex = quat_rotate_np(q, np.broadcast_to([1.0, 0.0, 0.0], (len(q), 3)))[:, :2]
+    b = np.asarray(field, dtype=np.float64)[:, :2]
+    c = np.abs(np.einsum("ij,ij->i", ex, b)) / np.maximum(np.linalg.norm(ex, axis=1) * np.linalg.norm(b, axis=1), 1e-300)
     return np.degrees(np.arccos(np.clip(c, 0.0, 1.0)))
 
 
@@ -78,7 +96,7 @@ def fidelity(positions, orientations, semi_axes, scene, field_floor: float = 0.0
     inside = finite & (np.abs(pos[:, 0]) <= hx) & (np.abs(pos[:, 1]) <= hy)
     below = inside & (pos[:, 2] < z0)  # through the plate (past its edge they just fall: "off")
     on = inside & ~below & (pos[:, 2] < z0 + 4.0 * axes[:, 0])
-    median = p90 = float("nan")
+    median = p90 = median_ip = p90_ip = float("nan")
     counted = 0
     chain = 0.0
     idx = np.nonzero(on)[0]
@@ -91,9 +109,19 @@ def fidelity(positions, orientations, semi_axes, scene, field_floor: float = 0.0
         if counted:
             median = float(np.median(ang))
             p90 = float(np.percentile(ang, 90))
+        # in-plane: where the plate's share of B is itself not negligible
+        bp = np.linalg.norm(b[:, :2], axis=1)
+        keep_ip = keep & (bp >= field_floor * np.median(bn))
+        if keep_ip.any():
+            ang_ip = inplane_angles(quat[idx][keep_ip], b[keep_ip])
+            median_ip = float(np.median(ang_ip))
+            p90_ip = float(np.percentile(ang_ip, 90))
         chain = _chain_contacts(pos[idx], quat[idx], axes[idx], scene, chain_cone_deg, touch_tol)
     above = inside & ~below & ~on
-    return Fidelity(median, p90, counted, chain, int(on.sum()), int(below.sum()), int((finite & ~inside).sum()), int((~finite).sum()), int(above.sum()))
+    return Fidelity(
+        median, p90, counted, chain, int(on.sum()), int(below.sum()), int((finite & ~inside).sum()), int((~finite).sum()),
+        int(above.sum()), median_ip, p90_ip,
+    )  # fmt: skip
 
 
 def _chain_contacts(pos, quat, axes, scene, cone_deg, touch_tol) -> float:

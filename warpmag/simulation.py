@@ -278,6 +278,8 @@ class Simulation:
                     {
                         "alignment_median_deg": fid.median_angle_deg,
                         "alignment_p90_deg": fid.p90_angle_deg,
+                        "alignment_inplane_median_deg": fid.median_inplane_deg,
+                        "alignment_inplane_p90_deg": fid.p90_inplane_deg,
                         "chain_contacts": fid.chain_contacts,
                         "on_plate": fid.on_plate,
                         "off_plate": fid.off_plate,
