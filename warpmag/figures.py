@@ -46,7 +46,8 @@ def field_line_figure(ax, scene, resolution: int = 160, height: float = 1.0e-4):
 
 
 def settling_curve(ax, h5_path):
-    """Plot median and 90th-percentile alignment angles against step from ``/observables``."""
+    """Plot median and 90th-percentile alignment angles (3-D, and in the plate's plane when the
+    trajectory has them) against step from ``/observables``."""
     with h5py.File(h5_path, "r") as f:
         if "observables/alignment_median_deg" not in f:
             ax.text(0.5, 0.5, "no observables in this trajectory", ha="center", transform=ax.transAxes)
@@ -54,8 +55,13 @@ def settling_curve(ax, h5_path):
         step = f["observables/alignment_median_deg/step"][:]
         med = f["observables/alignment_median_deg/value"][:]
         p90 = f["observables/alignment_p90_deg/value"][:]
+        ip = "observables/alignment_inplane_median_deg"
+        inplane = (f[ip + "/value"][:], f["observables/alignment_inplane_p90_deg/value"][:]) if ip in f else None
     ax.plot(step, med, label="median", color="#333")
     ax.plot(step, p90, label="90th percentile", color="#a55", ls="--")
+    if inplane is not None:
+        ax.plot(step, inplane[0], label="median, in the plate's plane", color="#333", lw=0.8, alpha=0.55)
+        ax.plot(step, inplane[1], label="90th percentile, in the plane", color="#a55", ls="--", lw=0.8, alpha=0.55)
     ax.axhline(5.0, color="#333", lw=0.5, ls=":")
     ax.axhline(15.0, color="#a55", lw=0.5, ls=":")
     ax.set_xlabel("step")
