@@ -47,6 +47,7 @@ elif [ "$part" = bench ]; then
   t 40 python3 -m warpmag bench --device $dev -f "bar_magnet_1e6" --output "$OUT/json/step_1e6.json"
   t 100 python3 benchmarks/bench_contacts.py --device $dev --n 10000 100000 1000000 --json "$OUT/json/contacts.json"
   t 50 python3 benchmarks/bench_contacts.py --device $dev --n 1000000 --spread 1 --order shuffled --json "$OUT/json/contacts_shuffled.json"
+  t 60 python3 benchmarks/bench_pile.py --device $dev --n 10000 --json "$OUT/json/pile.json"
   t 60 python3 benchmarks/bench_magnetics.py --device $dev --n 10000 100000 --far none fft --json "$OUT/json/magnetics.json"
   t 60 python3 benchmarks/bench_magnetics.py --device $dev --n 1000000 --far none --json "$OUT/json/magnetics_1e6.json"
   t 80 python3 benchmarks/bench_render.py --device $dev --particles 100000 1000000 --width 1920 --height 1080 --output "$OUT/json/render.json"
