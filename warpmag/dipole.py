@@ -43,6 +43,7 @@ FAR_FIELD_MODES = ("none", "cells", "fft")
 FAR_ORDERS = (1, 2, 3)
 _CELL_SOURCES = {"moment": 0, "centroid": 1, "lattice": 2}
 _FAR_ASSIGN = {"constant": 0, "taylor": 1}
+_GRID_CELLS_MAX = 1 << 23  # hash-grid cells (8 bytes each) of the near-field grid
 _QUERY_PAD = 1.0e-3  # query radius = h (1 + pad): covers the 3x3x3 block despite float32 rounding
 
 
@@ -110,7 +111,7 @@ class DipoleInteractions:
         far_order: int = 1,
         far_every: int = 1,
         device=None,
-        grid_dim_max: int = 128,
+        grid_dim_max: int = 1024,
         profile: bool = False,
         domain=None,
     ):
@@ -286,8 +287,14 @@ class DipoleInteractions:
             self._dims = (b[3:] - b[:3] + 1).astype(np.int64)
 
     def _build_grid(self, positions: wp.array, dims: np.ndarray):
-        # >= 4 cells per axis: a padded query spans up to 4 cells, which must not alias
-        gd = tuple(int(v) for v in np.clip(dims + 2, 4, self.grid_dim_max))
+        # >= 4 cells per axis: a padded query spans up to 4 cells, which must not alias; the
+        # lattice itself where it fits (a grid smaller than the plate aliases distant cells,
+        # and every query then walks their particles too), at most _GRID_CELLS_MAX cells
+        gd = np.clip(np.asarray(dims, dtype=np.int64) + 2, 4, self.grid_dim_max)
+        total = float(np.prod(gd))
+        if total > _GRID_CELLS_MAX:
+            gd = np.maximum(4, (gd / (total / _GRID_CELLS_MAX) ** (1.0 / 3.0)).astype(np.int64))
+        gd = tuple(int(v) for v in gd)
         if self._grid is None or gd != self._grid_dims:
             self._grid = wp.HashGrid(*gd, device=self.device)
             self._grid_dims = gd
