@@ -106,6 +106,18 @@ def pair_contact_wrench(
     return True, f_a, tau_a, tau_b, lam, depth, r_eff
 
 
+@wp.func
+def stored_contact_radius(history_partner: wp.array2d[wp.int32], history_radius: wp.array2d[float], i: int, j: int):
+    """R* [m] that particle i stored for its contact with j at the previous step, 0 if none."""
+    for k in range(history_partner.shape[1]):
+        partner = history_partner[i, k]
+        if partner < 0:  # the list is packed: the rest is free
+            break
+        if partner == j:
+            return history_radius[i, k]
+    return 0.0
+
+
 @wp.kernel
 def eval_contact_ellipsoid(
     # Model:
@@ -159,14 +171,7 @@ def eval_contact_ellipsoid(
             continue
         # cold Perram-Wertheim start (a stored lambda per contact did not pay: docs/design/contacts.md)
         lam0 = float(-1.0)
-        # R* of a contact that was touching at the previous step
-        r_fixed = float(0.0)
-        for k in range(slots):
-            partner = history_partner[i, k]
-            if partner < 0:  # the list is packed: the rest is free
-                break
-            if partner == j:
-                r_fixed = history_radius[i, k]
+        r_fixed = stored_contact_radius(history_partner, history_radius, i, j)
         # one call site for both orders: the i-thread and the j-thread run the same instructions
         # on the same (A, B) inputs (two inlined copies may be contracted into FMAs differently)
         a = wp.min(i, j)
@@ -281,7 +286,6 @@ def eval_contact_owned_pairs(
     tid = wp.tid()
     i = wp.hash_grid_point_id(grid, tid)
     slots = pair_partner.shape[1]
-    hslots = history_partner.shape[1]
     xi = particle_pos[i]
     qi = particle_quat[i]
     hi = particle_axes[i]
@@ -301,13 +305,7 @@ def eval_contact_owned_pairs(
         reach = hi[0] + hj[0]
         if wp.dot(r, r) >= reach * reach:
             continue
-        r_fixed = float(0.0)
-        for k in range(hslots):
-            partner = history_partner[i, k]
-            if partner < 0:
-                break
-            if partner == j:
-                r_fixed = history_radius[i, k]
+        r_fixed = stored_contact_radius(history_partner, history_radius, i, j)
         touching, fa, ta, tb, lam, depth, r_eff = pair_contact_wrench(
             xi, qi, hi, vi, wi, mi, ii,
             xj, particle_quat[j], hj, particle_vel[j], particle_omega[j], particle_mass[j], particle_inertia[j],

@@ -220,47 +220,27 @@ def shift_second_moment(s_b: wp.mat33d, q_b: wp.vec3d, m_b: wp.float64, o: wp.ve
 
 
 @wp.func
+def _count01(a: int, counts: wp.vec2i):
+    """Add index ``a`` to the tally (number of 0s, number of 1s) of a symmetric multi-index."""
+    if a == 0:
+        counts[0] += 1
+    elif a == 1:
+        counts[1] += 1
+    return counts
+
+
+@wp.func
 def sym3_index(a: int, b: int, c: int):
     """Position of the symmetric 3-index (a, b, c) in the order 000 001 002 011 012 022 111 112 122 222."""
-    n0 = int(0)
-    n1 = int(0)
-    if a == 0:
-        n0 += 1
-    elif a == 1:
-        n1 += 1
-    if b == 0:
-        n0 += 1
-    elif b == 1:
-        n1 += 1
-    if c == 0:
-        n0 += 1
-    elif c == 1:
-        n1 += 1
-    return (3 - n0) * (4 - n0) / 2 + (3 - n0 - n1)
+    n = _count01(c, _count01(b, _count01(a, wp.vec2i(0, 0))))
+    return (3 - n[0]) * (4 - n[0]) / 2 + (3 - n[0] - n[1])
 
 
 @wp.func
 def sym4_index(a: int, b: int, c: int, d: int):
     """Position of the symmetric 4-index (a, b, c, d) among the 15 sorted ones (0000 0001 ... 2222)."""
-    n0 = int(0)
-    n1 = int(0)
-    if a == 0:
-        n0 += 1
-    elif a == 1:
-        n1 += 1
-    if b == 0:
-        n0 += 1
-    elif b == 1:
-        n1 += 1
-    if c == 0:
-        n0 += 1
-    elif c == 1:
-        n1 += 1
-    if d == 0:
-        n0 += 1
-    elif d == 1:
-        n1 += 1
-    return (4 - n0) * (5 - n0) / 2 + (4 - n0 - n1)
+    n = _count01(d, _count01(c, _count01(b, _count01(a, wp.vec2i(0, 0)))))
+    return (4 - n[0]) * (5 - n[0]) / 2 + (4 - n[0] - n[1])
 
 
 @wp.func

@@ -24,7 +24,7 @@ tau_i + tau_j + r_ij x F_ij = 0 hold to rounding.
 **Smeared charges.** A charge can sit close to its particle's surface (moments off the long
 axis), so two touching or slightly overlapping particles could bring charges within micrometres
 and a near-singular 1/|p|² force would overpower the contact (the cause of filings ejected at
-tens of m/s from bar_magnet piles). With ``r_soft`` > 0 the kernel is that of a uniformly charged
+up to 7e3 m/s: tests/test_magnetics_charges.py::test_dense_patch_at_a_pole_ejects_no_filing). With ``r_soft`` > 0 the kernel is that of a uniformly charged
 ball of radius ``r_soft`` inside it: p / max(|p|, r_soft)³, potential (3 r_soft² - |p|²) /
 (2 r_soft³) inside (continuous, still a potential). The simulation takes r_soft = rho_i + rho_j
 with rho = CHARGE_SMEAR c per particle, which two charges on the long axes of non-overlapping

@@ -74,8 +74,8 @@ class ContactStage:
         k = self.history_slots
         self.history_partner = wp.full((n, k), -1, dtype=wp.int32, device=dev)
         self.history_radius = wp.zeros((n, k), dtype=float, device=dev)
-        self._partner_out = wp.full((n, k), -1, dtype=wp.int32, device=dev)
-        self._radius_out = wp.zeros((n, k), dtype=float, device=dev)
+        self._partner_out = None  # the one-kernel variant's write lists (allocated on first use)
+        self._radius_out = None
         self.mode = "pairs"
         """``"pairs"``: two passes, each pair's narrow phase once (by its lower-index particle),
         then a gather in query order; ``"gather"``: one kernel in which both particles of a pair
@@ -121,6 +121,10 @@ class ContactStage:
             self.history_radius,
         ]
         if self.mode == "gather":
+            # one kernel reads last step's lists and writes this step's: two sets, then a copy
+            if self._partner_out is None:
+                self._partner_out = wp.full(self.history_partner.shape, -1, dtype=wp.int32, device=model.device)
+                self._radius_out = wp.zeros(self.history_radius.shape, dtype=float, device=model.device)
             wp.launch(
                 kcontact.eval_contact_ellipsoid,
                 dim=n,
@@ -128,18 +132,19 @@ class ContactStage:
                 outputs=[state.particle_f, state.particle_tau, self.contact_count, self._partner_out, self._radius_out],
                 device=model.device,
             )
+            wp.copy(self.history_partner, self._partner_out)
+            wp.copy(self.history_radius, self._radius_out)
         else:
+            # pass 1 reads last step's lists, pass 2 (a later launch) overwrites them in place
             pairs = [self._pair_partner, self._pair_force, self._pair_torque_a, self._pair_torque_b, self._pair_radius, self._pair_count]
             wp.launch(kcontact.eval_contact_owned_pairs, dim=n, inputs=common, outputs=[*pairs, self.overflow], device=model.device)
             wp.launch(
                 kcontact.gather_contact_pairs,
                 dim=n,
                 inputs=[self.grid.id, self.cell, model.particle_axes, state.particle_pos, *pairs],
-                outputs=[state.particle_f, state.particle_tau, self.contact_count, self._partner_out, self._radius_out],
+                outputs=[state.particle_f, state.particle_tau, self.contact_count, self.history_partner, self.history_radius],
                 device=model.device,
             )
-        wp.copy(self.history_partner, self._partner_out)
-        wp.copy(self.history_radius, self._radius_out)
 
     def eval(self, model, state):
         self.build_grid(state)

@@ -663,13 +663,10 @@ class DipoleInteractions:
 # ---------------------------------------------------------------------------------------------
 
 
-def _lattice_kernels(dims: tuple[int, int, int], h: float) -> tuple[tuple[int, ...], np.ndarray, np.ndarray]:
-    """Spectra of the far-field dipole kernels on the zero-padded (z, y, x) lattice.
-
-    Returns (padded shape, T_hat (3, 3, ...), T3_hat (3, 3, 3, ...)) with
-    T_ab = k/r^3 (3 n_a n_b - delta_ab) and T3_abc = 3k/r^4 (n_a d_bc + n_b d_ac + n_c d_ab - 5 n_a n_b n_c),
-    so B_a = T_ab m_b and G_ab = T3_abc m_c; both are zero on the 3x3x3 block |d|_inf <= 1.
-    """
+def _lattice_offsets(dims):
+    """Cell offsets of the zero-padded (z, y, x) lattice: (padded shape, unit directions
+    (3, Pz, Py, Px) in world order x, y, z, distances in cells (1 inside the block), mask of the
+    offsets outside the 3x3x3 block |d|_inf <= 1)."""
     nx, ny, nz = dims
     shape = tuple(scipy.fft.next_fast_len(2 * n - 1, real=True) for n in (nz, ny, nx))
     axes_d = []
@@ -677,11 +674,21 @@ def _lattice_kernels(dims: tuple[int, int, int], h: float) -> tuple[tuple[int, .
         i = np.arange(p)
         axes_d.append(np.where(i < n, i, i - p).astype(np.float64))
     dz, dy, dx = np.meshgrid(*axes_d, indexing="ij")
-    d = np.stack([dx, dy, dz])  # (3, Pz, Py, Px), world axis order x, y, z
+    d = np.stack([dx, dy, dz])
     dist = np.sqrt((d * d).sum(0))
     keep = np.abs(d).max(0) > 1.0
     safe = np.where(keep, dist, 1.0)
-    nvec = d / safe
+    return shape, d / safe, safe, keep
+
+
+def _lattice_kernels(dims: tuple[int, int, int], h: float) -> tuple[tuple[int, ...], np.ndarray, np.ndarray]:
+    """Spectra of the far-field dipole kernels on the zero-padded (z, y, x) lattice.
+
+    Returns (padded shape, T_hat (3, 3, ...), T3_hat (3, 3, 3, ...)) with
+    T_ab = k/r^3 (3 n_a n_b - delta_ab) and T3_abc = 3k/r^4 (n_a d_bc + n_b d_ac + n_c d_ab - 5 n_a n_b n_c),
+    so B_a = T_ab m_b and G_ab = T3_abc m_c; both are zero on the 3x3x3 block |d|_inf <= 1.
+    """
+    shape, nvec, safe, keep = _lattice_offsets(dims)
     r = safe * h
     eye = np.eye(3)[:, :, None, None, None]
     t2 = MU0_OVER_4PI / r**3 * (3.0 * nvec[:, None] * nvec[None, :] - eye) * keep
@@ -760,25 +767,14 @@ def _inverse_power_derivative(nvec: np.ndarray, idx: tuple[int, ...]) -> np.ndar
     return 105.0 * n[0] * n[1] * n[2] * n[3] - 15.0 * nnd + 3.0 * dd
 
 
-def _lattice_kernels_order2(dims: tuple[int, int, int], h: float, orders=(2, 3, 4)) -> tuple[tuple[int, ...], dict]:
+def _lattice_derivative_spectra(dims: tuple[int, int, int], h: float, orders=(2, 3, 4)) -> tuple[tuple[int, ...], dict]:
     """Spectra of the far-field kernels k d^n(1/r), n in ``orders``, on the padded lattice.
 
     Returns (padded shape, {sorted index tuple: spectrum}), one spectrum per distinct component
     (6 + 10 + 15 for n = 2, 3, 4 at order 2, + 21 for n = 5 at order 3; every derivative tensor
     of 1/r is fully symmetric), zero on the 3x3x3 block.
     """
-    nx, ny, nz = dims
-    shape = tuple(scipy.fft.next_fast_len(2 * n - 1, real=True) for n in (nz, ny, nx))
-    axes_d = []
-    for p, n in zip(shape, (nz, ny, nx)):
-        i = np.arange(p)
-        axes_d.append(np.where(i < n, i, i - p).astype(np.float64))
-    dz, dy, dx = np.meshgrid(*axes_d, indexing="ij")
-    d = np.stack([dx, dy, dz])
-    dist = np.sqrt((d * d).sum(0))
-    keep = np.abs(d).max(0) > 1.0
-    safe = np.where(keep, dist, 1.0)
-    nvec = d / safe
+    shape, nvec, safe, keep = _lattice_offsets(dims)
     inv_r = keep / (safe * h)
     ax = (-3, -2, -1)
     spectra = {}
@@ -789,19 +785,28 @@ def _lattice_kernels_order2(dims: tuple[int, int, int], h: float, orders=(2, 3, 
     return shape, spectra
 
 
-def _far_field_fft_order2(keys, moments, quads, dims, h, cache):
-    """``far_field_fft_lattice`` with first moments: returns (B (M, 3), G (M, 3, 3), H (M, 3, 3, 3)).
+def _far_field_fft_moments(keys, moments, quads, octs, dims, h, cache):
+    """``far_field_fft_lattice`` with first moments (order 2) and, given ``octs``, second moments (order 3).
 
-    With T^(n) = k d^n(1/r) (fully symmetric): B_a = T2_ab M_b - T3_abc Q_bc,
-    G_ad = T3_adb M_b - T4_adbc Q_bc, H_cad = T4_acdb M_b; Q symmetric, so each sum over (b, c)
-    runs over b <= c with weight 2 off the diagonal. 3 + 6 forward and 3 + 6 + 10 inverse FFTs.
+    With T^(n) = k d^n(1/r) (fully symmetric), Q = ``quads`` (symmetric) and S = ``octs`` (fully
+    symmetric):
+
+    * order 2: B_a = T2_ab M_b - T3_abc Q_bc, G_ad = T3_adb M_b - T4_adbc Q_bc, H_cad = T4_acdb M_b;
+    * order 3: B and G also + 1/2 T4_abcd S_bcd and + 1/2 T5_aebcd S_bcd, H_aef = T4_aefb M_b -
+      T5_aefbc Q_bc, and K_aefg = T5_aefgb M_b (third derivatives of B).
+
+    Each sum over a symmetric source index set runs over its sorted components with their number
+    of permutations as weight. Order 2: 3 + 6 forward and 3 + 6 + 10 inverse FFTs, 6 + 10 + 15
+    kernel spectra; order 3: 3 + 6 + 10 forward and 3 + 6 + 10 + 15 inverse, + 21 spectra.
+    Returns (B, G, H) at order 2 and (B, G, H, K) at order 3.
     """
+    order = 2 if octs is None else 3
     nx, ny, nz = (int(v) for v in dims)
-    ck = ((nx, ny, nz), float(h), 2)
+    ck = ((nx, ny, nz), float(h), order)
     if cache is not None and ck in cache:
         shape, spec = cache[ck]
     else:
-        shape, spec = _lattice_kernels_order2((nx, ny, nz), h)
+        shape, spec = _lattice_derivative_spectra((nx, ny, nz), h, orders=tuple(range(2, order + 3)))
         if cache is not None:
             cache.clear()
             cache[ck] = (shape, spec)
@@ -818,66 +823,19 @@ def _far_field_fft_order2(keys, moments, quads, dims, h, cache):
 
     mh = [forward(moments[:, b]) for b in range(3)]
     qh = {bc: (1.0 if bc[0] == bc[1] else 2.0) * forward(quads[:, bc[0], bc[1]]) for bc in _SYM2}
+    sh = {}
+    if order == 3:
+        sh = {bcd: float(len(set(itertools.permutations(bcd)))) * forward(octs[:, bcd[0], bcd[1], bcd[2]]) for bcd in _SYM3}
     count = len(keys)
     field = np.zeros((count, 3))
     grad = np.zeros((count, 3, 3))
     hess = np.zeros((count, 3, 3, 3))
-    for a in range(3):
-        field[:, a] = inverse(sum(t(a, b) * mh[b] for b in range(3)) - sum(t(a, *bc) * q for bc, q in qh.items()))
-    for a, d in _SYM2:
-        g = inverse(sum(t(a, d, b) * mh[b] for b in range(3)) - sum(t(a, d, *bc) * q for bc, q in qh.items()))
-        grad[:, a, d] = grad[:, d, a] = g
-    for idx in _SYM3:
-        v = inverse(sum(t(*idx, b) * mh[b] for b in range(3)))
-        for c, a, d in set(itertools.permutations(idx)):
-            hess[:, c, a, d] = v
-    return field, grad, hess
-
-
-def _far_field_fft_order3(keys, moments, quads, octs, dims, h, cache):
-    """``far_field_fft_lattice`` with first and second moments: B, G, H and K (M, 3, 3, 3, 3).
-
-    With T^(n) = k d^n(1/r) (fully symmetric) and S = ``octs`` (fully symmetric):
-    B_a = T2_ab M_b - T3_abc Q_bc + 1/2 T4_abcd S_bcd,  G_ae = T3_aeb M_b - T4_aebc Q_bc + 1/2 T5_aebcd S_bcd,
-    H_aef = T4_aefb M_b - T5_aefbc Q_bc,  K_aefg = T5_aefgb M_b (third derivatives of B). Each
-    sum over a symmetric source index set runs over its sorted components with their number of
-    permutations as weight. 3 + 6 + 10 forward and 3 + 6 + 10 + 15 inverse FFTs, 6 + 10 + 15 + 21
-    kernel spectra.
-    """
-    nx, ny, nz = (int(v) for v in dims)
-    ck = ((nx, ny, nz), float(h), 3)
-    if cache is not None and ck in cache:
-        shape, spec = cache[ck]
-    else:
-        shape, spec = _lattice_kernels_order2((nx, ny, nz), h, orders=(2, 3, 4, 5))
-        if cache is not None:
-            cache.clear()
-            cache[ck] = (shape, spec)
-    t = lambda *idx: spec[tuple(sorted(idx))]  # noqa: E731
-    ax = (-3, -2, -1)
-
-    def forward(values):
-        grid = np.zeros(nz * ny * nx)
-        grid[keys] = values
-        return scipy.fft.rfftn(grid.reshape(nz, ny, nx), s=shape, axes=ax)
-
-    def inverse(spectrum):
-        return scipy.fft.irfftn(spectrum, s=shape, axes=ax)[:nz, :ny, :nx].reshape(-1)[keys]
-
-    mh = [forward(moments[:, b]) for b in range(3)]
-    qh = {bc: (1.0 if bc[0] == bc[1] else 2.0) * forward(quads[:, bc[0], bc[1]]) for bc in _SYM2}
-    sh = {bcd: float(len(set(itertools.permutations(bcd)))) * forward(octs[:, bcd[0], bcd[1], bcd[2]]) for bcd in _SYM3}
-    count = len(keys)
-    field = np.zeros((count, 3))
-    grad = np.zeros((count, 3, 3))
-    hess = np.zeros((count, 3, 3, 3))
-    d3 = np.zeros((count, 3, 3, 3, 3))
 
     def source_terms(*out, with_s=True, with_q=True):
         acc = sum(t(*out, b) * mh[b] for b in range(3))
         if with_q:
             acc = acc - sum(t(*out, *bc) * q for bc, q in qh.items())
-        if with_s:
+        if with_s and sh:
             acc = acc + 0.5 * sum(t(*out, *bcd) * v for bcd, v in sh.items())
         return acc
 
@@ -886,9 +844,12 @@ def _far_field_fft_order3(keys, moments, quads, octs, dims, h, cache):
     for a, d in _SYM2:
         grad[:, a, d] = grad[:, d, a] = inverse(source_terms(a, d))
     for idx in _SYM3:
-        v = inverse(source_terms(*idx, with_s=False))
+        v = inverse(source_terms(*idx, with_s=False, with_q=order == 3))
         for perm in set(itertools.permutations(idx)):
             hess[(slice(None),) + perm] = v
+    if order == 2:
+        return field, grad, hess
+    d3 = np.zeros((count, 3, 3, 3, 3))
     for idx in _SYM4:
         v = inverse(source_terms(*idx, with_s=False, with_q=False))
         for perm in set(itertools.permutations(idx)):
@@ -928,9 +889,8 @@ def far_field_fft_lattice(
     if octs is not None:
         if quads is None:
             raise ValueError("octs needs quads")
-        return _far_field_fft_order3(keys, moments, quads, octs, dims, h, cache)
     if quads is not None:
-        return _far_field_fft_order2(keys, moments, quads, dims, h, cache)
+        return _far_field_fft_moments(keys, moments, quads, octs, dims, h, cache)
     nx, ny, nz = (int(v) for v in dims)
     ck = ((nx, ny, nz), float(h))
     if cache is not None and ck in cache:
