@@ -4,6 +4,7 @@
 #   part "scenes": bar_magnet and two_solenoids at full size, pictures and figures (about 5 minutes)
 #   part "scenes2": four_wires at full size, the settings table and the tapped bar magnet (about 9 minutes)
 #   part "short":  tests, step, renderer and contact benchmarks, one full bar_magnet run (one call)
+#   part "probe":  the test suite, step times, contacts (with kernel registers/spills), renderer (about 8 minutes)
 #   part "tiny":   step, contact and renderer benchmarks and one bar_magnet run (a few minutes)
 # usage: OUT=/tmp/out benchmarks/gpu_session.sh tiny|short|bench|scenes|scenes2
 #
@@ -40,6 +41,14 @@ elif [ "$part" = short ]; then
   t 80 python3 benchmarks/bench_contacts.py --device $dev --n 10000 100000 1000000 --repeat 5 --json "$OUT/json/contacts.json"
   t 80 python3 -m warpmag run bar_magnet --device $dev --out "$OUT/bar_magnet" --frames 30 --no-usd --quiet
   cp "$OUT/bar_magnet/final.png" "$OUT/bar_magnet_final.png" 2>/dev/null
+elif [ "$part" = probe ]; then
+  # first look in a session: the GPU tests, step times (1e6 included), contacts with kernel resources, renderer
+  nvidia-smi -L
+  t 150 python3 -m pytest tests -q -x --device $dev -p no:cacheprovider --deselect tests/test_scenes.py 2>&1 | grep -E "^(FAILED|ERROR|E )|passed|failed" | head -40
+  t 100 python3 -m warpmag bench --device $dev -f "bar_magnet$|two_solenoids|four_wires" --output "$OUT/json/step.json"
+  t 60 python3 -m warpmag bench --device $dev -f "bar_magnet_1e6" --output "$OUT/json/step_1e6.json"
+  t 100 python3 benchmarks/bench_contacts.py --device $dev --n 100000 1000000 --spread 1 --json "$OUT/json/contacts.json"
+  t 80 python3 benchmarks/bench_render.py --device $dev --particles 100000 1000000 --width 1920 --height 1080 --output "$OUT/json/render.json"
 elif [ "$part" = bench ]; then
   nvidia-smi -L
   t 120 python3 -m pytest tests -q -x --device $dev -p no:cacheprovider --deselect tests/test_scenes.py 2>&1 | grep -E "^(FAILED|ERROR|E )|passed|failed" | head -40
