@@ -136,7 +136,7 @@ def run_case(n: int, aspect: float, spread: float, device: str, repeat: int, see
         from kernel_resources import kernel_resources
 
         out["kernel_resources"] = kernel_resources(
-            [kcontact.count_contact_candidates, count_separation_tests, kcontact.eval_contact_owned_pairs, kcontact.gather_contact_pairs, kcontact.eval_contact_ellipsoid], device
+            [kcontact.count_contact_candidates, count_separation_tests, kcontact.find_contact_candidates, kcontact.pair_list_kernel(CONTACT_METHODS['depth']), kcontact.pair_list_kernel(CONTACT_METHODS['perram_wertheim']), kcontact.gather_contact_pair_list, kcontact.eval_contact_ellipsoid], device
         )
 
     # touching pairs (host KD-tree over bounding spheres, then the narrow phase)

@@ -6,7 +6,7 @@ is what to look at first when a kernel is far slower than its arithmetic.
 
 Usage (after the kernels have been launched once on the device):
     from kernel_resources import kernel_resources
-    print(kernel_resources([kcontact.eval_contact_owned_pairs], "cuda:0"))
+    print(kernel_resources([kcontact.find_contact_candidates], "cuda:0"))
 """
 
 from __future__ import annotations

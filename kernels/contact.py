@@ -39,7 +39,7 @@ from .math import ellipsoid_gaussian_radius, safe_normalize
 wp.set_module_options({"enable_backward": False})
 
 
-@wp.func
+@wp.func(inline=True)
 def pair_contact_wrench(
     xa: wp.vec3,
     qa: wp.quat,
@@ -242,62 +242,48 @@ def count_contact_candidates(
 
 
 # ---------------------------------------------------------------------------------------------
-# Two-pass variant: each pair's narrow phase once, then a deterministic gather
+# Pair-list pipeline: candidates, a compacted list of pairs, one narrow phase per pair, a gather
 # ---------------------------------------------------------------------------------------------
 
 
 @wp.kernel
-def eval_contact_owned_pairs(
+def find_contact_candidates(
     # Model:
     grid: wp.uint64,
     query_radius: float,
     particle_axes: wp.array[wp.vec3],
-    particle_mass: wp.array[float],
-    particle_inertia: wp.array[wp.vec3],
-    material: ContactMaterial,
-    method: int,
-    pw_iter_max: int,
-    newton_iter_max: int,
-    descent_iter_max: int,
     # State in:
     particle_pos: wp.array[wp.vec3],
     particle_quat: wp.array[wp.quat],
-    particle_vel: wp.array[wp.vec3],
-    particle_omega: wp.array[wp.vec3],
-    history_partner: wp.array2d[wp.int32],
-    history_radius: wp.array2d[float],
-    # Out: the touching pairs (i, j > i) that particle i owns, in its hash-grid query order
-    pair_partner: wp.array2d[wp.int32],
-    pair_force: wp.array2d[wp.vec3],
-    pair_torque_a: wp.array2d[wp.vec3],
-    pair_torque_b: wp.array2d[wp.vec3],
-    pair_radius: wp.array2d[float],
-    pair_count: wp.array[wp.int32],
+    # Out:
+    neighbor: wp.array2d[wp.int32],
+    neighbor_count: wp.array[wp.int32],
+    owned_partner: wp.array2d[wp.int32],
+    owned_count: wp.array[wp.int32],
+    owned_count_grid: wp.array[wp.int32],
     overflow: wp.array[wp.int32],
 ):
-    """Pass 1: the narrow phase of every candidate pair once, by its lower-index particle.
+    """Pass 1: the broad phase and the capsule prefilter, per particle i (thread in grid order).
 
-    Thread i (in grid order) evaluates the pairs (A, B) = (i, j) with j > i, exactly as
-    ``eval_contact_ellipsoid`` would (same function, same inputs, R* from i's history), and
-    keeps the touching ones in its ``pair_*`` slots (``pair_partner[i, k] = j``; force on A,
-    torques on A and B). A particle owning more touching pairs than slots counts the excess in
-    ``overflow`` (those contacts are then missing; the stage reports it).
+    Every neighbour j whose bounding sphere and enclosing capsule both reach i's goes to i's
+    ``neighbor`` list in hash-grid query order (the capsule test in canonical (min, max) order,
+    so that i lists j exactly when j lists i); those with j > i also go to i's ``owned`` list,
+    the pairs whose narrow phase i's slots will hold. ``owned_count_grid[tid]`` is the owned count
+    in thread order, for the compaction. Candidates beyond a list's length are counted in
+    ``overflow`` (their contacts would be missed; the simulation reports it).
     """
     tid = wp.tid()
     i = wp.hash_grid_point_id(grid, tid)
-    slots = pair_partner.shape[1]
+    nslots = neighbor.shape[1]
+    oslots = owned_partner.shape[1]
     xi = particle_pos[i]
-    qi = particle_quat[i]
     hi = particle_axes[i]
-    vi = particle_vel[i]
-    wi = particle_omega[i]
-    mi = particle_mass[i]
-    ii = particle_inertia[i]
-    count = int(0)
+    nn = int(0)
+    no = int(0)
     query = wp.hash_grid_query(grid, xi, query_radius)
     j = int(0)
     while wp.hash_grid_query_next(query, j):
-        if j <= i:
+        if j == i:
             continue
         xj = particle_pos[j]
         hj = particle_axes[j]
@@ -305,39 +291,129 @@ def eval_contact_owned_pairs(
         reach = hi[0] + hj[0]
         if wp.dot(r, r) >= reach * reach:
             continue
-        r_fixed = stored_contact_radius(history_partner, history_radius, i, j)
-        touching, fa, ta, tb, lam, depth, r_eff = pair_contact_wrench(
-            xi, qi, hi, vi, wi, mi, ii,
-            xj, particle_quat[j], hj, particle_vel[j], particle_omega[j], particle_mass[j], particle_inertia[j],
-            material, method, float(-1.0), pw_iter_max, newton_iter_max, descent_iter_max, r_fixed,
-        )  # fmt: skip
-        if touching:
-            if count < slots:
-                pair_partner[i, count] = j
-                pair_force[i, count] = fa
-                pair_torque_a[i, count] = ta
-                pair_torque_b[i, count] = tb
-                pair_radius[i, count] = r_eff
-                count += 1
+        a = wp.min(i, j)
+        b = wp.max(i, j)
+        gap, sa, sb = capsule_gap(particle_pos[a], particle_quat[a], particle_axes[a], particle_pos[b], particle_quat[b], particle_axes[b])
+        if gap > 0.0:
+            continue
+        if nn < nslots:
+            neighbor[i, nn] = j
+            nn += 1
+        else:
+            wp.atomic_add(overflow, 0, 1)
+            continue
+        if j > i:
+            if no < oslots:
+                owned_partner[i, no] = j
+                no += 1
             else:
                 wp.atomic_add(overflow, 0, 1)
-    pair_count[i] = count
+    neighbor_count[i] = nn
+    owned_count[i] = no
+    owned_count_grid[tid] = no
 
 
 @wp.kernel
-def gather_contact_pairs(
-    # Model:
+def compact_contact_pairs(
     grid: wp.uint64,
-    query_radius: float,
-    particle_axes: wp.array[wp.vec3],
-    # State in:
-    particle_pos: wp.array[wp.vec3],
-    pair_partner: wp.array2d[wp.int32],
+    owned_count: wp.array[wp.int32],
+    owned_offset_grid: wp.array[wp.int32],
+    pair_slot: wp.array[wp.int32],
+    pair_total: wp.array[wp.int32],
+):
+    """Pass 2 (after an exclusive scan of the owned counts in thread order): the flat list of
+    owned slots ``i * slots + k``, in grid order, so that neighbouring threads of the narrow
+    phase read neighbouring particles and every thread has a pair to evaluate."""
+    tid = wp.tid()
+    i = wp.hash_grid_point_id(grid, tid)
+    slots = pair_slot.shape[0] // owned_count.shape[0]
+    base = owned_offset_grid[tid]
+    c = owned_count[i]
+    for k in range(c):
+        pair_slot[base + k] = i * slots + k
+    if tid == owned_count.shape[0] - 1:
+        pair_total[0] = base + c
+
+
+_PAIR_LIST_KERNELS = {}
+
+
+def pair_list_kernel(method: int):
+    """Pass 3 with the overlap measure ``method`` fixed at compile time (one kernel per measure).
+
+    The narrow phase is inlined with ``method`` a literal, so the compiler drops the two
+    measures not asked for: a kernel with all three held their code and registers.
+    """
+    method = int(method)
+    if method in _PAIR_LIST_KERNELS:
+        return _PAIR_LIST_KERNELS[method]
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def eval_contact_pair_list(
+        # Model:
+        particle_axes: wp.array[wp.vec3],
+        particle_mass: wp.array[float],
+        particle_inertia: wp.array[wp.vec3],
+        material: ContactMaterial,
+        pw_iter_max: int,
+        newton_iter_max: int,
+        descent_iter_max: int,
+        # State in:
+        particle_pos: wp.array[wp.vec3],
+        particle_quat: wp.array[wp.quat],
+        particle_vel: wp.array[wp.vec3],
+        particle_omega: wp.array[wp.vec3],
+        history_partner: wp.array2d[wp.int32],
+        history_radius: wp.array2d[float],
+        owned_partner: wp.array2d[wp.int32],
+        pair_slot: wp.array[wp.int32],
+        pair_total: wp.array[wp.int32],
+        # Out, in the owner's slots:
+        pair_force: wp.array2d[wp.vec3],
+        pair_torque_a: wp.array2d[wp.vec3],
+        pair_torque_b: wp.array2d[wp.vec3],
+        pair_radius: wp.array2d[float],
+    ):
+        """Pass 3: one thread per candidate pair (A, B) = (i, j > i): the narrow phase and the
+        contact law, exactly as ``eval_contact_ellipsoid`` evaluates it (same function, same
+        inputs, R* from i's history). ``pair_radius`` is the contact's R*, 0 for a pair that
+        does not touch."""
+        p = wp.tid()
+        if p >= pair_total[0]:
+            return
+        s = pair_slot[p]
+        slots = owned_partner.shape[1]
+        i = s // slots
+        k = s - i * slots
+        j = owned_partner[i, k]
+        r_fixed = stored_contact_radius(history_partner, history_radius, i, j)
+        touching, fa, ta, tb, lam, depth, r_eff = pair_contact_wrench(
+            particle_pos[i], particle_quat[i], particle_axes[i], particle_vel[i], particle_omega[i], particle_mass[i], particle_inertia[i],
+            particle_pos[j], particle_quat[j], particle_axes[j], particle_vel[j], particle_omega[j], particle_mass[j], particle_inertia[j],
+            material, wp.static(method), float(-1.0), pw_iter_max, newton_iter_max, descent_iter_max, r_fixed,
+        )  # fmt: skip
+        if touching:
+            pair_force[i, k] = fa
+            pair_torque_a[i, k] = ta
+            pair_torque_b[i, k] = tb
+            pair_radius[i, k] = r_eff
+        else:
+            pair_radius[i, k] = 0.0
+
+    _PAIR_LIST_KERNELS[method] = eval_contact_pair_list
+    return eval_contact_pair_list
+
+
+@wp.kernel
+def gather_contact_pair_list(
+    neighbor: wp.array2d[wp.int32],
+    neighbor_count: wp.array[wp.int32],
+    owned_partner: wp.array2d[wp.int32],
+    owned_count: wp.array[wp.int32],
     pair_force: wp.array2d[wp.vec3],
     pair_torque_a: wp.array2d[wp.vec3],
     pair_torque_b: wp.array2d[wp.vec3],
     pair_radius: wp.array2d[float],
-    pair_count: wp.array[wp.int32],
     # State out:
     particle_f: wp.array[wp.vec3],
     particle_tau: wp.array[wp.vec3],
@@ -345,37 +421,36 @@ def gather_contact_pairs(
     history_partner_out: wp.array2d[wp.int32],
     history_radius_out: wp.array2d[float],
 ):
-    """Pass 2: each particle sums its touching pairs in its hash-grid query order (no atomics).
+    """Pass 4: each particle sums its touching pairs in its query order (no atomics).
 
     For a neighbour j > i the pair is in i's own slots, for j < i in j's (found by scanning
-    j's few slots for i); the sums run in the same order as in ``eval_contact_ellipsoid``, and
-    the touching partners with their R* go to the history lists for the next step.
+    j's few slots for i); the sums run in the same order as in ``eval_contact_ellipsoid``, so the
+    forces equal its forces bit for bit, and the touching partners with their R* go to the
+    history lists for the next step.
     """
-    tid = wp.tid()
-    i = wp.hash_grid_point_id(grid, tid)
+    i = wp.tid()
     hslots = history_partner_out.shape[1]
-    xi = particle_pos[i]
-    hi = particle_axes[i]
     f = wp.vec3(0.0)
     t = wp.vec3(0.0)
     count = int(0)
-    query = wp.hash_grid_query(grid, xi, query_radius)
-    j = int(0)
-    while wp.hash_grid_query_next(query, j):
-        if j == i:
-            continue
-        r = particle_pos[j] - xi
-        reach = hi[0] + particle_axes[j][0]
-        if wp.dot(r, r) >= reach * reach:
-            continue
-        owner = wp.min(i, j)
-        other = wp.max(i, j)
+    own = int(0)
+    for m in range(neighbor_count[i]):
+        j = neighbor[i, m]
+        owner = i
         slot = int(-1)
-        for k in range(pair_count[owner]):
-            if pair_partner[owner, k] == other:
-                slot = k
-                break
-        if slot < 0:
+        if j > i:
+            slot = own  # i's owned list is its neighbours j > i in the same order
+            own += 1
+        else:
+            owner = j
+            for k in range(owned_count[j]):
+                if owned_partner[j, k] == i:
+                    slot = k
+                    break
+        if slot < 0 or slot >= owned_count[owner]:
+            continue  # an owner whose list overflowed
+        r_eff = pair_radius[owner, slot]
+        if r_eff <= 0.0:
             continue
         if owner == i:
             f += pair_force[owner, slot]
@@ -385,7 +460,7 @@ def gather_contact_pairs(
             t += pair_torque_b[owner, slot]
         if count < hslots:
             history_partner_out[i, count] = j
-            history_radius_out[i, count] = pair_radius[owner, slot]
+            history_radius_out[i, count] = r_eff
         count += 1
     for k in range(count, hslots):
         history_partner_out[i, k] = -1

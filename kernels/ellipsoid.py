@@ -729,7 +729,7 @@ def penetration_depth(
 # ---------------------------------------------------------------------------------------------
 
 
-@wp.func
+@wp.func(inline=True)
 def ellipsoid_contact(
     ca: wp.vec3,
     qa: wp.quat,

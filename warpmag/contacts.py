@@ -56,7 +56,9 @@ class ContactStage:
     """Touching partners remembered per particle (R* kept per contact); a dense pile of
     ellipsoids touches at most about 12 neighbours."""
     pair_slots = 16
-    """Touching pairs a particle can own (partners of higher index) in the two-pass kernels."""
+    """Candidate pairs a particle can own (partners of higher index past the capsule test)."""
+    neighbor_slots = 32
+    """Neighbours past the capsule test a particle can list (both directions)."""
 
     def __init__(self, model):
         self.model = model
@@ -77,18 +79,26 @@ class ContactStage:
         self._partner_out = None  # the one-kernel variant's write lists (allocated on first use)
         self._radius_out = None
         self.mode = "pairs"
-        """``"pairs"``: two passes, each pair's narrow phase once (by its lower-index particle),
-        then a gather in query order; ``"gather"``: one kernel in which both particles of a pair
-        evaluate it (twice the narrow phases). Same forces bit for bit (tested)."""
-        p = self.pair_slots
-        self._pair_partner = wp.zeros((n, p), dtype=wp.int32, device=dev)
+        """``"pairs"``: the pair-list pipeline (candidates per particle, a compacted list of pairs,
+        one narrow phase per pair, a gather in query order); ``"gather"``: one kernel in which both
+        particles of a pair evaluate it (twice the narrow phases, and on a GPU each thread's loop
+        diverges). Same forces bit for bit (tested)."""
+        p, nb = self.pair_slots, self.neighbor_slots
+        self._neighbor = wp.zeros((n, nb), dtype=wp.int32, device=dev)
+        self._neighbor_count = wp.zeros(n, dtype=wp.int32, device=dev)
+        self._owned = wp.zeros((n, p), dtype=wp.int32, device=dev)
+        self._owned_count = wp.zeros(n, dtype=wp.int32, device=dev)
+        self._owned_count_grid = wp.zeros(n, dtype=wp.int32, device=dev)
+        self._owned_offset_grid = wp.zeros(n, dtype=wp.int32, device=dev)
+        self._pair_slot = wp.zeros(n * p, dtype=wp.int32, device=dev)
+        self._pair_total = wp.zeros(1, dtype=wp.int32, device=dev)
         self._pair_force = wp.zeros((n, p), dtype=wp.vec3, device=dev)
         self._pair_torque_a = wp.zeros((n, p), dtype=wp.vec3, device=dev)
         self._pair_torque_b = wp.zeros((n, p), dtype=wp.vec3, device=dev)
         self._pair_radius = wp.zeros((n, p), dtype=float, device=dev)
-        self._pair_count = wp.zeros(n, dtype=wp.int32, device=dev)
         self.overflow = wp.zeros(1, dtype=wp.int32, device=dev)
-        """Touching pairs dropped because a particle owned more than ``pair_slots`` (cumulative)."""
+        """Candidates dropped because a particle had more than ``neighbor_slots`` neighbours or
+        owned more than ``pair_slots`` pairs (cumulative over steps; 0 in every scene shipped)."""
 
     def persistent_arrays(self) -> dict[str, wp.array]:
         """The stage's state that a resumed run needs to repeat bit for bit (by name)."""
@@ -135,15 +145,39 @@ class ContactStage:
             wp.copy(self.history_partner, self._partner_out)
             wp.copy(self.history_radius, self._radius_out)
         else:
-            # pass 1 reads last step's lists, pass 2 (a later launch) overwrites them in place
-            pairs = [self._pair_partner, self._pair_force, self._pair_torque_a, self._pair_torque_b, self._pair_radius, self._pair_count]
-            wp.launch(kcontact.eval_contact_owned_pairs, dim=n, inputs=common, outputs=[*pairs, self.overflow], device=model.device)
+            dev = model.device
+            pairs = [self._pair_force, self._pair_torque_a, self._pair_torque_b, self._pair_radius]
             wp.launch(
-                kcontact.gather_contact_pairs,
+                kcontact.find_contact_candidates,
                 dim=n,
-                inputs=[self.grid.id, self.cell, model.particle_axes, state.particle_pos, *pairs],
+                inputs=[self.grid.id, self.cell, model.particle_axes, state.particle_pos, state.particle_quat],
+                outputs=[self._neighbor, self._neighbor_count, self._owned, self._owned_count, self._owned_count_grid, self.overflow],
+                device=dev,
+            )
+            wp.utils.array_scan(self._owned_count_grid, self._owned_offset_grid, inclusive=False)
+            wp.launch(
+                kcontact.compact_contact_pairs,
+                dim=n,
+                inputs=[self.grid.id, self._owned_count, self._owned_offset_grid],
+                outputs=[self._pair_slot, self._pair_total],
+                device=dev,
+            )
+            # the pair list's length stays on the device (no sync, capturable): the launch covers
+            # every slot, and threads past the list's end return at once
+            wp.launch(
+                kcontact.pair_list_kernel(common[6]),
+                dim=n * self.pair_slots,
+                inputs=common[2:6] + common[7:] + [self._owned, self._pair_slot, self._pair_total],
+                outputs=pairs,
+                device=dev,
+            )
+            # pass 3 read last step's lists, the gather (a later launch) overwrites them in place
+            wp.launch(
+                kcontact.gather_contact_pair_list,
+                dim=n,
+                inputs=[self._neighbor, self._neighbor_count, self._owned, self._owned_count, *pairs],
                 outputs=[state.particle_f, state.particle_tau, self.contact_count, self.history_partner, self.history_radius],
-                device=model.device,
+                device=dev,
             )
 
     def eval(self, model, state):
