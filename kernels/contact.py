@@ -33,7 +33,7 @@ the ones beyond its list each step (still deterministic; the pair's two R* may t
 import warp as wp
 
 from .contact_law import ContactMaterial, contact_friction_force, contact_normal_force, contact_rolling_torque, inv_inertia_along
-from .ellipsoid import capsule_gap, ellipsoid_contact
+from .ellipsoid import CONTACT_METHOD_DEPTH, capsule_gap, ellipsoid_contact
 from .math import ellipsoid_gaussian_radius, safe_normalize
 
 wp.set_module_options({"enable_backward": False})
@@ -62,25 +62,27 @@ def pair_contact_wrench(
     newton_iter_max: int,
     descent_iter_max: int,
     r_fixed: float,
+    multistart: bool,
 ):
     """Contact of ellipsoids A and B (A pushed along -n, n from A to B).
 
     ``r_fixed > 0`` is the contact's R* [m] stored at its first step (see the module docstring);
     ``r_fixed <= 0`` computes R* from the curvature at the contact points (a new contact).
+    ``multistart``: see ``ellipsoid_contact``.
 
     Returns:
-        (touching, f_a, tau_a, tau_b, lam, depth, r_eff): the force on A [N] (B gets -f_a), the
-        torques on A and on B about their centres [N m], the Perram-Wertheim lambda, the overlap
-        [m], the R* used [m].
+        (touching, f_a, tau_a, tau_b, lam, depth, r_eff, deep): the force on A [N] (B gets
+        -f_a), the torques on A and on B about their centres [N m], the Perram-Wertheim lambda,
+        the overlap [m], the R* used [m], whether the overlap is in the multi-start's range.
     """
     f_a = wp.vec3(0.0)
     tau_a = wp.vec3(0.0)
     tau_b = wp.vec3(0.0)
-    separated, depth, n, pa, pb, dist, lam, iters = ellipsoid_contact(
-        xa, qa, ha, xb, qb, hb, method, lam0, pw_iter_max, descent_iter_max, newton_iter_max, False
+    separated, depth, n, pa, pb, dist, lam, iters, deep = ellipsoid_contact(
+        xa, qa, ha, xb, qb, hb, method, lam0, pw_iter_max, descent_iter_max, newton_iter_max, False, multistart
     )
     if separated or depth <= 0.0:
-        return False, f_a, tau_a, tau_b, lam, 0.0, 0.0
+        return False, f_a, tau_a, tau_b, lam, 0.0, 0.0, deep
     p = 0.5 * (pa + pb)
     arm_a = p - xa
     arm_b = p - xb
@@ -103,7 +105,7 @@ def pair_contact_wrench(
     roll = contact_rolling_torque(mat, fn, r_eff, w_rel, n, inv_i_r)
     tau_a = wp.cross(arm_a, f_a) + roll
     tau_b = wp.cross(arm_b, -f_a) - roll
-    return True, f_a, tau_a, tau_b, lam, depth, r_eff
+    return True, f_a, tau_a, tau_b, lam, depth, r_eff, deep
 
 
 @wp.func
@@ -176,10 +178,10 @@ def eval_contact_ellipsoid(
         # on the same (A, B) inputs (two inlined copies may be contracted into FMAs differently)
         a = wp.min(i, j)
         b = wp.max(i, j)
-        touching, fa, ta, tb, lam, depth, r_eff = pair_contact_wrench(
+        touching, fa, ta, tb, lam, depth, r_eff, deep = pair_contact_wrench(
             particle_pos[a], particle_quat[a], particle_axes[a], particle_vel[a], particle_omega[a], particle_mass[a], particle_inertia[a],
             particle_pos[b], particle_quat[b], particle_axes[b], particle_vel[b], particle_omega[b], particle_mass[b], particle_inertia[b],
-            material, method, lam0, pw_iter_max, newton_iter_max, descent_iter_max, r_fixed,
+            material, method, lam0, pw_iter_max, newton_iter_max, descent_iter_max, r_fixed, True,
         )  # fmt: skip
         if touching:
             if i == a:
@@ -338,15 +340,20 @@ def compact_contact_pairs(
 _PAIR_LIST_KERNELS = {}
 
 
-def pair_list_kernel(method: int):
+def pair_list_kernel(method: int, deep_pass: bool = False):
     """Pass 3 with the overlap measure ``method`` fixed at compile time (one kernel per measure).
 
-    The narrow phase is inlined with ``method`` a literal, so the compiler drops the two
-    measures not asked for: a kernel with all three held their code and registers.
+    The narrow phase is inlined with ``method`` a literal, so the compiler drops the measures
+    not asked for. For "depth" the pass runs in two kernels: the first (``deep_pass=False``)
+    solves every pair from one seed and hands the pairs deeper than DEEP_OVERLAP to a list, the
+    second (``deep_pass=True``) solves those again with the multi-start. A lane that needs the
+    multi-start thus no longer holds up the 31 others of its warp; the result of each pair is the
+    one-kernel reference's, bit for bit (same function, same inputs, same branch).
     """
-    method = int(method)
-    if method in _PAIR_LIST_KERNELS:
-        return _PAIR_LIST_KERNELS[method]
+    key = (int(method), bool(deep_pass))
+    if key in _PAIR_LIST_KERNELS:
+        return _PAIR_LIST_KERNELS[key]
+    method_c, deep_c = key
 
     @wp.kernel(enable_backward=False, module="unique")
     def eval_contact_pair_list(
@@ -373,25 +380,37 @@ def pair_list_kernel(method: int):
         pair_torque_a: wp.array2d[wp.vec3],
         pair_torque_b: wp.array2d[wp.vec3],
         pair_radius: wp.array2d[float],
+        deep_slot: wp.array[wp.int32],
+        deep_total: wp.array[wp.int32],
     ):
         """Pass 3: one thread per candidate pair (A, B) = (i, j > i): the narrow phase and the
         contact law, exactly as ``eval_contact_ellipsoid`` evaluates it (same function, same
         inputs, R* from i's history). ``pair_radius`` is the contact's R*, 0 for a pair that
-        does not touch."""
+        does not touch. The deep pass reads its pairs from (``deep_slot``, ``deep_total``)."""
         p = wp.tid()
-        if p >= pair_total[0]:
-            return
-        s = pair_slot[p]
+        s = int(0)
+        if wp.static(deep_c):
+            if p >= deep_total[0]:
+                return
+            s = deep_slot[p]
+        else:
+            if p >= pair_total[0]:
+                return
+            s = pair_slot[p]
         slots = owned_partner.shape[1]
         i = s // slots
         k = s - i * slots
         j = owned_partner[i, k]
         r_fixed = stored_contact_radius(history_partner, history_radius, i, j)
-        touching, fa, ta, tb, lam, depth, r_eff = pair_contact_wrench(
+        touching, fa, ta, tb, lam, depth, r_eff, deep = pair_contact_wrench(
             particle_pos[i], particle_quat[i], particle_axes[i], particle_vel[i], particle_omega[i], particle_mass[i], particle_inertia[i],
             particle_pos[j], particle_quat[j], particle_axes[j], particle_vel[j], particle_omega[j], particle_mass[j], particle_inertia[j],
-            material, wp.static(method), float(-1.0), pw_iter_max, newton_iter_max, descent_iter_max, r_fixed,
+            material, wp.static(method_c), float(-1.0), pw_iter_max, newton_iter_max, descent_iter_max, r_fixed, wp.static(deep_c),
         )  # fmt: skip
+        if wp.static(not deep_c and method_c == CONTACT_METHOD_DEPTH):
+            if deep:  # the multi-start's case: the deep pass writes this pair
+                deep_slot[wp.atomic_add(deep_total, 0, 1)] = s
+                return
         if touching:
             pair_force[i, k] = fa
             pair_torque_a[i, k] = ta
@@ -400,7 +419,7 @@ def pair_list_kernel(method: int):
         else:
             pair_radius[i, k] = 0.0
 
-    _PAIR_LIST_KERNELS[method] = eval_contact_pair_list
+    _PAIR_LIST_KERNELS[key] = eval_contact_pair_list
     return eval_contact_pair_list
 
 

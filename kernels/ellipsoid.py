@@ -659,7 +659,7 @@ def _seed_candidate(k: int, rab: wp.mat33, r: wp.vec3, m0: wp.vec3):
 
 
 @wp.func
-def support_gap_newton(rab: wp.mat33, r: wp.vec3, da: wp.vec3, db: wp.vec3, m0: wp.vec3, max_iter: int):
+def support_gap_newton(rab: wp.mat33, r: wp.vec3, da: wp.vec3, db: wp.vec3, m0: wp.vec3, max_iter: int, multistart: bool):
     """Minimise phi(m) = |diag(da) m| + |diag(db) rab^T m| - m.r over unit m (local frame, float32).
 
     Riemannian Newton on the sphere: tangent gradient P g, Hessian P (H_A + H_B) P - phi P
@@ -670,15 +670,19 @@ def support_gap_newton(rab: wp.mat33, r: wp.vec3, da: wp.vec3, db: wp.vec3, m0: 
     phi can have several local minima when the overlap is deep; when the result is deeper than
     DEEP_OVERLAP, Newton also runs from every candidate more than 10 degrees away from the
     first result, and the smallest minimum wins (rare in a simulation, so cheap on average).
+    ``multistart=False`` skips those reruns (the GPU pipeline runs them in a second pass over
+    the deep pairs only, so that the warps of the first stay coherent).
 
     Returns:
-        (m, phi, iters): unit minimiser (local frame), phi [sigma], Newton iterations (all runs).
+        (m, phi, iters, deep): unit minimiser (local frame), phi [sigma], Newton iterations (all
+        runs), whether the first result was deeper than DEEP_OVERLAP (the multi-start's case).
     """
     sa = wp.diag(wp.cw_mul(da, da))
     sb = rab * wp.diag(wp.cw_mul(db, db)) * wp.transpose(rab)
     seed, seed_phi = _best_seed(rab, r, da, db, m0)
     m, phi, iters = _gap_newton(seed, rab, r, da, db, sa, sb, max_iter)
-    if phi > DEEP_OVERLAP:
+    deep = bool(phi > DEEP_OVERLAP)
+    if deep and multistart:
         m1 = m
         candidates = int(SEED_CANDIDATES)  # runtime trip count: one inlined Newton, not nine
         for k in range(candidates):
@@ -692,7 +696,7 @@ def support_gap_newton(rab: wp.mat33, r: wp.vec3, da: wp.vec3, db: wp.vec3, m0: 
                     if phi2 < phi:
                         m = m2
                         phi = phi2
-    return m, phi, iters
+    return m, phi, iters, deep
 
 
 @wp.func
@@ -705,23 +709,26 @@ def penetration_depth(
     hb: wp.vec3,
     n0: wp.vec3,
     max_iter: int,
+    multistart: bool,
 ):
     """Signed depth min_n phi(n) along the common normal (penetration depth, or minus the distance).
 
     Args:
         n0: seed normal A -> B (world), e.g. the Perram-Wertheim normal or the capsule seed.
         max_iter: Newton iteration cap.
+        multistart: rerun from the other seeds when the overlap is deep (``support_gap_newton``).
 
     Returns:
-        (depth, n, p_a, p_b, iters): signed depth [m] (float64-evaluated), unit normal A -> B,
-        common-normal points p_a on A and p_b on B [m] with p_a - p_b = depth n, iterations.
+        (depth, n, p_a, p_b, iters, deep): signed depth [m] (float64-evaluated), unit normal
+        A -> B, common-normal points p_a on A and p_b on B [m] with p_a - p_b = depth n,
+        iterations, whether the overlap is deep enough for the multi-start.
     """
     rab, r, da, db, sigma = pair_local_frame(ca, qa, ha, cb, qb, hb)
     qan = wp.normalize(qa)
-    m, phi, iters = support_gap_newton(rab, r, da, db, wp.quat_rotate_inv(qan, n0), max_iter)
+    m, phi, iters, deep = support_gap_newton(rab, r, da, db, wp.quat_rotate_inv(qan, n0), max_iter, multistart)
     n = wp.quat_rotate(qan, m)
     depth, pa, pb = support_gap_f64(ca, qa, ha, cb, qb, hb, n)
-    return depth, n, pa, pb, iters
+    return depth, n, pa, pb, iters, deep
 
 
 # ---------------------------------------------------------------------------------------------
@@ -743,6 +750,7 @@ def ellipsoid_contact(
     descent_iter_max: int,
     newton_iter_max: int,
     closest_points: bool,
+    multistart: bool,
 ):
     """Full narrow phase of one pair: capsule prefilter, exact separation test, contact measure.
 
@@ -751,13 +759,15 @@ def ellipsoid_contact(
         lam0: Perram-Wertheim warm start (outside (0, 1): cold start).
         closest_points: for separated pairs, also find the closest points and the distance
             (the simulation passes False and skips that work).
+        multistart: for "depth", rerun Newton from the other seeds when the overlap is deep
+            (False: leave that to a second pass, told by ``deep``).
 
     Returns:
-        (separated, depth, n, p_a, p_b, distance, lam, iters): depth [m] >= 0 (0 when separated),
+        (separated, depth, n, p_a, p_b, distance, lam, iters, deep): depth [m] >= 0 (0 when separated),
         unit normal A -> B, contact points [m] (common-normal points for "depth", support points
         along the normal for "perram_wertheim", the walks' end points for "descent"; closest points
         for separated pairs), distance [m] (separated pairs, else 0), PW lambda, iterations
-        (PW, descent, Newton).
+        (PW, descent, Newton), whether "depth" found the overlap deep (the multi-start's case).
     """
     gap, sa, sb = capsule_gap(ca, qa, ha, cb, qb, hb)
     n0 = contact_seed_normal(ca, qa, ha, cb, qb, sa, sb)
@@ -771,9 +781,10 @@ def ellipsoid_contact(
     pb = sb
     lam = lam0
     iters = wp.vec3i(0, 0, 0)
+    deep = bool(False)
     if separated:
         if closest_points:
-            d, n, pa, pb, k = penetration_depth(ca, qa, ha, cb, qb, hb, n0, newton_iter_max)
+            d, n, pa, pb, k, far = penetration_depth(ca, qa, ha, cb, qb, hb, n0, newton_iter_max, True)
             distance = wp.max(-d, 0.0)
             iters[2] = k
     elif method == CONTACT_METHOD_DESCENT:
@@ -787,11 +798,11 @@ def ellipsoid_contact(
             n = npw
             depth, pa, pb = support_gap_f64(ca, qa, ha, cb, qb, hb, npw)
         else:
-            depth, n, pa, pb, k2 = penetration_depth(ca, qa, ha, cb, qb, hb, npw, newton_iter_max)
+            depth, n, pa, pb, k2, deep = penetration_depth(ca, qa, ha, cb, qb, hb, npw, newton_iter_max, multistart)
             iters[2] = k2
         # the algebraic test has the last word at touching: no negative depth for a touching pair
         depth = wp.max(depth, 0.0)
-    return separated, depth, n, pa, pb, distance, lam, iters
+    return separated, depth, n, pa, pb, distance, lam, iters, deep
 
 
 @wp.kernel
@@ -826,7 +837,7 @@ def eval_ellipsoid_overlap(
     launch (no divergence) and one module compiles instead of three, which matters on 2-core CI.
     """
     i = wp.tid()
-    sep, depth, n, pa, pb, dist, lam, iters = ellipsoid_contact(
+    sep, depth, n, pa, pb, dist, lam, iters, deep = ellipsoid_contact(
         pos_a[i],
         quat_a[i],
         axes_a[i],
@@ -839,6 +850,7 @@ def eval_ellipsoid_overlap(
         descent_iter_max,
         newton_iter_max,
         closest_points != 0,
+        True,
     )
     separated_out[i] = wp.where(sep, 1, 0)
     depth_out[i] = depth

@@ -559,3 +559,24 @@ def test_two_pass_pairs_equal_the_one_kernel_gather(device):
     assert st.contact_count.numpy().sum() > 10 and int(st.overflow.numpy()[0]) == 0
     np.testing.assert_array_equal(st.contact_count.numpy(), sims[1].solver.stages[0].contact_count.numpy())
     np.testing.assert_array_equal(st.history_radius.numpy(), sims[1].solver.stages[0].history_radius.numpy())
+
+
+def test_deep_pairs_second_pass_equals_the_one_kernel_gather(device):
+    """Pairs deeper than DEEP_OVERLAP go to the multi-start pass; forces equal the one-kernel reference bit for bit."""
+    # needles 0.25 x 0.05 mm, rows 0.09 mm apart, turned +-15 degrees: many tips sink deep into the next row
+    rng = np.random.default_rng(11)
+    ix, iy = np.meshgrid(np.arange(6), np.arange(12), indexing="ij")
+    pos = np.stack([ix.ravel() * 0.49e-3 + 0.25e-3 * (iy.ravel() % 2), iy.ravel() * 0.09e-3, np.full(ix.size, 0.05e-3)], 1)
+    ang = np.radians(rng.uniform(-15, 15, ix.size))
+    quat = np.stack([0 * ang, 0 * ang, np.sin(ang / 2), np.cos(ang / 2)], 1)
+    axes = np.tile([0.25e-3, 0.05e-3, 0.05e-3], (ix.size, 1))
+    sim = warpmag.Simulation.from_arrays(make_scene(), pos, quat, axes, device=device)
+    stage = sim.solver.stages[0]
+    f_pairs, t_pairs = stage_wrench(sim, "contacts")
+    deep = int(stage._deep_total.numpy()[0])
+    touching = int(stage.contact_count.numpy().sum()) // 2
+    assert 0 < deep < touching, (deep, touching)  # both passes have work
+    stage.mode = "gather"
+    f_ref, t_ref = stage_wrench(sim, "contacts")
+    np.testing.assert_array_equal(f_pairs, f_ref)
+    np.testing.assert_array_equal(t_pairs, t_ref)

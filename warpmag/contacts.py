@@ -92,6 +92,8 @@ class ContactStage:
         self._owned_offset_grid = wp.zeros(n, dtype=wp.int32, device=dev)
         self._pair_slot = wp.zeros(n * p, dtype=wp.int32, device=dev)
         self._pair_total = wp.zeros(1, dtype=wp.int32, device=dev)
+        self._deep_slot = wp.zeros(n * p, dtype=wp.int32, device=dev)
+        self._deep_total = wp.zeros(1, dtype=wp.int32, device=dev)
         self._pair_force = wp.zeros((n, p), dtype=wp.vec3, device=dev)
         self._pair_torque_a = wp.zeros((n, p), dtype=wp.vec3, device=dev)
         self._pair_torque_b = wp.zeros((n, p), dtype=wp.vec3, device=dev)
@@ -162,15 +164,14 @@ class ContactStage:
                 outputs=[self._pair_slot, self._pair_total],
                 device=dev,
             )
-            # the pair list's length stays on the device (no sync, capturable): the launch covers
-            # every slot, and threads past the list's end return at once
-            wp.launch(
-                kcontact.pair_list_kernel(common[6]),
-                dim=n * self.pair_slots,
-                inputs=common[2:6] + common[7:] + [self._owned, self._pair_slot, self._pair_total],
-                outputs=pairs,
-                device=dev,
-            )
+            # the lists' lengths stay on the device (no sync, capturable): the launches cover
+            # every slot, and threads past a list's end return at once
+            code = common[6]
+            inputs = common[2:6] + common[7:] + [self._owned, self._pair_slot, self._pair_total]
+            self._deep_total.zero_()
+            wp.launch(kcontact.pair_list_kernel(code), dim=n * self.pair_slots, inputs=inputs, outputs=[*pairs, self._deep_slot, self._deep_total], device=dev)
+            if code == kell.CONTACT_METHOD_DEPTH:
+                wp.launch(kcontact.pair_list_kernel(code, True), dim=n * self.pair_slots, inputs=inputs, outputs=[*pairs, self._deep_slot, self._deep_total], device=dev)
             # pass 3 read last step's lists, the gather (a later launch) overwrites them in place
             wp.launch(
                 kcontact.gather_contact_pair_list,
