@@ -28,7 +28,7 @@ import warp as wp
 from warpmag.kernels import ellipsoid as kell
 
 
-def monolayer(n: int, aspect: float, spread: float, rng: np.random.Generator, b0: float = 0.05e-3):
+def monolayer(n: int, aspect: float, spread: float, rng: np.random.Generator, b0: float = 0.05e-3, jitter: float = 10.0):
     """Positions, quaternions and semi-axes of a dense flat layer of n needles."""
     scale = np.exp(rng.uniform(-np.log(spread), np.log(spread), n)) if spread > 1 else np.ones(n)
     axes = np.stack([aspect * b0 * scale, b0 * scale, b0 * scale], 1)
@@ -39,7 +39,7 @@ def monolayer(n: int, aspect: float, spread: float, rng: np.random.Generator, b0
     ix, iy = ix.ravel()[:n], iy.ravel()[:n]
     sx, sy = 2 * a_lat * 0.995, 2 * b_lat * 0.995
     pos = np.stack([(ix - nx / 2) * sx + 0.5 * sx * (iy % 2), (iy - ny / 2) * sy, axes[:, 2]], 1)
-    ang = np.radians(rng.uniform(-10, 10, n))
+    ang = np.radians(rng.uniform(-jitter, jitter, n))
     quat = np.stack([np.zeros(n), np.zeros(n), np.sin(ang / 2), np.cos(ang / 2)], 1)
     return pos, quat, axes, (nx * sx, ny * sy)
 
@@ -90,7 +90,7 @@ def _time(fn, device, repeat):
     return float(np.median(best))
 
 
-def run_case(n: int, aspect: float, spread: float, device: str, repeat: int, seed: int = 42, order: str = "lattice") -> dict:
+def run_case(n: int, aspect: float, spread: float, device: str, repeat: int, seed: int = 42, order: str = "lattice", jitter: float = 10.0) -> dict:
     import warpmag
     from warpmag.contacts import CONTACT_METHODS
     from warpmag.geometry import ellipsoid_overlap
@@ -98,7 +98,7 @@ def run_case(n: int, aspect: float, spread: float, device: str, repeat: int, see
     from warpmag.scene import parse_scene
 
     rng = np.random.default_rng(seed)
-    pos, quat, axes, extent = monolayer(n, aspect, spread, rng)
+    pos, quat, axes, extent = monolayer(n, aspect, spread, rng, jitter=jitter)
     if order == "shuffled":  # memory order unrelated to space, as in a freshly strewn run
         perm = rng.permutation(n)
         pos, quat, axes = pos[perm], quat[perm], axes[perm]
@@ -107,7 +107,7 @@ def run_case(n: int, aspect: float, spread: float, device: str, repeat: int, see
     sim = warpmag.Simulation.from_arrays(scene, pos, quat, axes, device=device)
     model, state = sim.model, sim.wp_state
     stage = next(s for s in sim.solver.stages if s.name == "contacts")
-    out = {"n": n, "aspect": aspect, "spread": spread, "order": order}
+    out = {"n": n, "aspect": aspect, "spread": spread, "order": order, "jitter_deg": jitter}
 
     out["grid_build_us"] = 1e6 * _time(lambda: stage.build_grid(state), device, repeat)
     cand = wp.zeros(n, dtype=wp.int32, device=device)
@@ -166,6 +166,7 @@ def run_case(n: int, aspect: float, spread: float, device: str, repeat: int, see
     out["unordered_force_mismatch_max"] = float(np.max(1.5 * dd)) if dd.size else 0.0
     out["unordered_normal_mismatch_max_deg"] = float(np.degrees(np.arccos(np.clip(np.sum(ab.normal[both] * -ba.normal[both], 1), -1, 1))).max()) if dd.size else 0.0
     out["touching_pairs"] = int(touch.sum())
+    out["deep_fraction"] = float(np.mean(ref.depth[touch] > 0.25 * np.minimum(axes[i, 2], axes[j, 2])[touch])) if touch.any() else 0.0
     return out
 
 
@@ -177,18 +178,21 @@ def main():
     p.add_argument("--spread", type=float, nargs="+", default=[1.0, 2.0], help="size spread factors (1: uniform sizes)")
     p.add_argument("--repeat", type=int, default=5)
     p.add_argument("--order", nargs="+", default=["lattice"], choices=["lattice", "shuffled"], help="particle memory order: lattice rows, or a random permutation")
+    p.add_argument("--jitter", type=float, nargs="+", default=[10.0], help="orientation jitter [deg]: 10 sinks many tips deep into the next row (a quarter of the touching pairs deeper than 0.25 minor axes), 2 gives shallow contacts")
     p.add_argument("--json", default=None, help="write the results to this JSON file")
     args = p.parse_args()
     wp.config.quiet = True
     wp.init()
-    rows = [run_case(n, args.aspect, s, args.device, args.repeat, order=o) for o in args.order for s in args.spread for n in args.n]
+    rows = [run_case(n, args.aspect, s, args.device, args.repeat, order=o, jitter=jit) for jit in args.jitter for o in args.order for s in args.spread for n in args.n]
     cols = [
         ("N", "n", "{:d}"),
         ("spread", "spread", "{:.1f}"),
         ("order", "order", "{}"),
+        ("jitter", "jitter_deg", "{:.0f}"),
         ("cand/p", "candidates_per_particle", "{:.1f}"),
         ("caps/p", "capsule_pass_per_particle", "{:.1f}"),
         ("touch/p", "touching_per_particle", "{:.2f}"),
+        ("deep", "deep_fraction", "{:.2f}"),
         ("grid us", "grid_build_us", "{:.0f}"),
         ("broad us", "broad_only_us", "{:.0f}"),
         ("+sep test us", "separation_test_us", "{:.0f}"),

@@ -47,7 +47,7 @@ elif [ "$part" = probe ]; then
   t 150 python3 -m pytest tests -q -x --device $dev -p no:cacheprovider --deselect tests/test_scenes.py 2>&1 | grep -E "^(FAILED|ERROR|E )|passed|failed" | head -40
   t 100 python3 -m warpmag bench --device $dev -f "bar_magnet$|two_solenoids|four_wires" --output "$OUT/json/step.json"
   t 60 python3 -m warpmag bench --device $dev -f "bar_magnet_1e6" --output "$OUT/json/step_1e6.json"
-  t 100 python3 benchmarks/bench_contacts.py --device $dev --n 100000 1000000 --spread 1 --json "$OUT/json/contacts.json"
+  t 150 python3 benchmarks/bench_contacts.py --device $dev --n 100000 1000000 --spread 1 --jitter 10 2 --json "$OUT/json/contacts.json"
   t 80 python3 benchmarks/bench_render.py --device $dev --particles 100000 1000000 --width 1920 --height 1080 --output "$OUT/json/render.json"
 elif [ "$part" = bench ]; then
   nvidia-smi -L
