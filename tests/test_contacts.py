@@ -580,3 +580,20 @@ def test_deep_pairs_second_pass_equals_the_one_kernel_gather(device):
     f_ref, t_ref = stage_wrench(sim, "contacts")
     np.testing.assert_array_equal(f_pairs, f_ref)
     np.testing.assert_array_equal(t_pairs, t_ref)
+
+
+def test_full_contact_lists_are_counted_and_reported(device, monkeypatch):
+    """Candidates beyond a particle's list length are counted (the run summary reports them), none when the lists suffice."""
+    from warpmag.contacts import ContactStage
+
+    ix, iy = np.meshgrid(np.arange(6), np.arange(10), indexing="ij")
+    pos = np.stack([ix.ravel() * 0.4975e-3 + 0.25e-3 * (iy.ravel() % 2), iy.ravel() * 0.0995e-3, np.full(ix.size, 0.05e-3)], 1)
+    quat = np.tile([0.0, 0.0, 0.0, 1.0], (ix.size, 1))
+    axes = np.tile([0.25e-3, 0.05e-3, 0.05e-3], (ix.size, 1))
+    counts = {}
+    for slots in (32, 2):
+        monkeypatch.setattr(ContactStage, "neighbor_slots", slots)
+        sim = warpmag.Simulation.from_arrays(make_scene(), pos, quat, axes, device=device)
+        counts[slots] = sim.run(steps=2, progress=False).contact_overflow
+    assert counts[32] == 0
+    assert counts[2] > 0

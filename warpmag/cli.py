@@ -164,6 +164,12 @@ def cmd_run(args) -> int:
                 where += f", {out}/trajectory.usdc"
         except Exception as exc:  # the run itself succeeded and its trajectory is kept
             print(f"warpmag: warning: writing the picture or USD failed: {exc}", file=sys.stderr)
+    if summary.contact_overflow:
+        print(
+            f"warpmag: warning: {summary.contact_overflow:,d} contact candidates were dropped (a particle had more neighbours than "
+            "its lists hold: a denser pile than the contact stage is sized for); its contacts were missed",
+            file=sys.stderr,
+        )
     print(
         f"{sim.scene.name}: {summary.particle_count:,d} particles, {summary.steps:,d} steps in {summary.wall_s:.1f} s "
         f"({summary.steps_per_s:,.0f} steps/s, {summary.particle_steps_per_s:.3g} particle-steps/s) on {summary.device}{where}"

@@ -58,6 +58,9 @@ class RunSummary:
     particle_count: int
     frames_written: int
     device: str
+    contact_overflow: int = 0
+    """Contact candidates dropped over the run because a particle's lists were full (0 normally;
+    a non-zero count means contacts were missed: a pile denser than the lists are sized for)."""
 
     @property
     def steps_per_s(self) -> float:
@@ -245,7 +248,9 @@ class Simulation:
             if writer is not None:
                 writer.close()
         wall = _time.perf_counter() - t0
-        return RunSummary(state.step - start, wall, self.particle_count, frames_written, self.device)
+        contacts = next((st for st in self.solver.stages if st.name == "contacts"), None)
+        overflow = int(contacts.overflow.numpy()[0]) if contacts is not None else 0
+        return RunSummary(state.step - start, wall, self.particle_count, frames_written, self.device, overflow)
 
     def _check_finite(self, snap: Snapshot | None = None) -> Snapshot:
         snap = snap or self.state
