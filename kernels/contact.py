@@ -63,26 +63,28 @@ def pair_contact_wrench(
     descent_iter_max: int,
     r_fixed: float,
     multistart: bool,
+    n_warm: wp.vec3,
 ):
     """Contact of ellipsoids A and B (A pushed along -n, n from A to B).
 
     ``r_fixed > 0`` is the contact's R* [m] stored at its first step (see the module docstring);
     ``r_fixed <= 0`` computes R* from the curvature at the contact points (a new contact).
-    ``multistart``: see ``ellipsoid_contact``.
+    ``multistart`` and ``n_warm`` (the stored normal): see ``ellipsoid_contact``.
 
     Returns:
-        (touching, f_a, tau_a, tau_b, lam, depth, r_eff, deep): the force on A [N] (B gets
+        (touching, f_a, tau_a, tau_b, lam, depth, r_eff, deep, n): the force on A [N] (B gets
         -f_a), the torques on A and on B about their centres [N m], the Perram-Wertheim lambda,
-        the overlap [m], the R* used [m], whether the overlap is in the multi-start's range.
+        the overlap [m], the R* used [m], whether the overlap is in the multi-start's range,
+        the unit normal A -> B.
     """
     f_a = wp.vec3(0.0)
     tau_a = wp.vec3(0.0)
     tau_b = wp.vec3(0.0)
     separated, depth, n, pa, pb, dist, lam, iters, deep = ellipsoid_contact(
-        xa, qa, ha, xb, qb, hb, method, lam0, pw_iter_max, descent_iter_max, newton_iter_max, False, multistart
+        xa, qa, ha, xb, qb, hb, method, lam0, pw_iter_max, descent_iter_max, newton_iter_max, False, multistart, n_warm
     )
     if separated or depth <= 0.0:
-        return False, f_a, tau_a, tau_b, lam, 0.0, 0.0, deep
+        return False, f_a, tau_a, tau_b, lam, 0.0, 0.0, deep, n
     p = 0.5 * (pa + pb)
     arm_a = p - xa
     arm_b = p - xb
@@ -105,19 +107,22 @@ def pair_contact_wrench(
     roll = contact_rolling_torque(mat, fn, r_eff, w_rel, n, inv_i_r)
     tau_a = wp.cross(arm_a, f_a) + roll
     tau_b = wp.cross(arm_b, -f_a) - roll
-    return True, f_a, tau_a, tau_b, lam, depth, r_eff, deep
+    return True, f_a, tau_a, tau_b, lam, depth, r_eff, deep, n
 
 
 @wp.func
-def stored_contact_radius(history_partner: wp.array2d[wp.int32], history_radius: wp.array2d[float], i: int, j: int):
-    """R* [m] that particle i stored for its contact with j at the previous step, 0 if none."""
+def stored_contact(
+    history_partner: wp.array2d[wp.int32], history_radius: wp.array2d[float], history_normal: wp.array2d[wp.vec3], i: int, j: int
+):
+    """R* [m] and unit normal (min id -> max id) that particle i stored for its contact with j at
+    the previous step; (0, zero vector) if none."""
     for k in range(history_partner.shape[1]):
         partner = history_partner[i, k]
         if partner < 0:  # the list is packed: the rest is free
             break
         if partner == j:
-            return history_radius[i, k]
-    return 0.0
+            return history_radius[i, k], history_normal[i, k]
+    return 0.0, wp.vec3(0.0)
 
 
 @wp.kernel
@@ -140,12 +145,14 @@ def eval_contact_ellipsoid(
     particle_omega: wp.array[wp.vec3],
     history_partner: wp.array2d[wp.int32],
     history_radius: wp.array2d[float],
+    history_normal: wp.array2d[wp.vec3],
     # State out:
     particle_f: wp.array[wp.vec3],
     particle_tau: wp.array[wp.vec3],
     contact_count: wp.array[wp.int32],
     history_partner_out: wp.array2d[wp.int32],
     history_radius_out: wp.array2d[float],
+    history_normal_out: wp.array2d[wp.vec3],
 ):
     tid = wp.tid()
     i = wp.hash_grid_point_id(grid, tid)
@@ -173,15 +180,15 @@ def eval_contact_ellipsoid(
             continue
         # cold Perram-Wertheim start (a stored lambda per contact did not pay: docs/design/contacts.md)
         lam0 = float(-1.0)
-        r_fixed = stored_contact_radius(history_partner, history_radius, i, j)
+        r_fixed, n_warm = stored_contact(history_partner, history_radius, history_normal, i, j)
         # one call site for both orders: the i-thread and the j-thread run the same instructions
         # on the same (A, B) inputs (two inlined copies may be contracted into FMAs differently)
         a = wp.min(i, j)
         b = wp.max(i, j)
-        touching, fa, ta, tb, lam, depth, r_eff, deep = pair_contact_wrench(
+        touching, fa, ta, tb, lam, depth, r_eff, deep, n = pair_contact_wrench(
             particle_pos[a], particle_quat[a], particle_axes[a], particle_vel[a], particle_omega[a], particle_mass[a], particle_inertia[a],
             particle_pos[b], particle_quat[b], particle_axes[b], particle_vel[b], particle_omega[b], particle_mass[b], particle_inertia[b],
-            material, method, lam0, pw_iter_max, newton_iter_max, descent_iter_max, r_fixed, True,
+            material, method, lam0, pw_iter_max, newton_iter_max, descent_iter_max, r_fixed, True, n_warm,
         )  # fmt: skip
         if touching:
             if i == a:
@@ -194,6 +201,7 @@ def eval_contact_ellipsoid(
             if count < slots:
                 history_partner_out[i, count] = j
                 history_radius_out[i, count] = r_eff
+                history_normal_out[i, count] = n
             count += 1
     for k in range(count, slots):
         history_partner_out[i, k] = -1
@@ -372,6 +380,7 @@ def pair_list_kernel(method: int, deep_pass: bool = False):
         particle_omega: wp.array[wp.vec3],
         history_partner: wp.array2d[wp.int32],
         history_radius: wp.array2d[float],
+        history_normal: wp.array2d[wp.vec3],
         owned_partner: wp.array2d[wp.int32],
         pair_slot: wp.array[wp.int32],
         pair_total: wp.array[wp.int32],
@@ -380,6 +389,7 @@ def pair_list_kernel(method: int, deep_pass: bool = False):
         pair_torque_a: wp.array2d[wp.vec3],
         pair_torque_b: wp.array2d[wp.vec3],
         pair_radius: wp.array2d[float],
+        pair_normal: wp.array2d[wp.vec3],
         deep_slot: wp.array[wp.int32],
         deep_total: wp.array[wp.int32],
     ):
@@ -401,11 +411,11 @@ def pair_list_kernel(method: int, deep_pass: bool = False):
         i = s // slots
         k = s - i * slots
         j = owned_partner[i, k]
-        r_fixed = stored_contact_radius(history_partner, history_radius, i, j)
-        touching, fa, ta, tb, lam, depth, r_eff, deep = pair_contact_wrench(
+        r_fixed, n_warm = stored_contact(history_partner, history_radius, history_normal, i, j)
+        touching, fa, ta, tb, lam, depth, r_eff, deep, n = pair_contact_wrench(
             particle_pos[i], particle_quat[i], particle_axes[i], particle_vel[i], particle_omega[i], particle_mass[i], particle_inertia[i],
             particle_pos[j], particle_quat[j], particle_axes[j], particle_vel[j], particle_omega[j], particle_mass[j], particle_inertia[j],
-            material, wp.static(method_c), float(-1.0), pw_iter_max, newton_iter_max, descent_iter_max, r_fixed, wp.static(deep_c),
+            material, wp.static(method_c), float(-1.0), pw_iter_max, newton_iter_max, descent_iter_max, r_fixed, wp.static(deep_c), n_warm,
         )  # fmt: skip
         if wp.static(not deep_c and method_c == CONTACT_METHOD_DEPTH):
             if deep:  # the multi-start's case: the deep pass writes this pair
@@ -416,6 +426,7 @@ def pair_list_kernel(method: int, deep_pass: bool = False):
             pair_torque_a[i, k] = ta
             pair_torque_b[i, k] = tb
             pair_radius[i, k] = r_eff
+            pair_normal[i, k] = n
         else:
             pair_radius[i, k] = 0.0
 
@@ -433,12 +444,14 @@ def gather_contact_pair_list(
     pair_torque_a: wp.array2d[wp.vec3],
     pair_torque_b: wp.array2d[wp.vec3],
     pair_radius: wp.array2d[float],
+    pair_normal: wp.array2d[wp.vec3],
     # State out:
     particle_f: wp.array[wp.vec3],
     particle_tau: wp.array[wp.vec3],
     contact_count: wp.array[wp.int32],
     history_partner_out: wp.array2d[wp.int32],
     history_radius_out: wp.array2d[float],
+    history_normal_out: wp.array2d[wp.vec3],
 ):
     """Pass 4: each particle sums its touching pairs in its query order (no atomics).
 
@@ -480,6 +493,7 @@ def gather_contact_pair_list(
         if count < hslots:
             history_partner_out[i, count] = j
             history_radius_out[i, count] = r_eff
+            history_normal_out[i, count] = pair_normal[owner, slot]
         count += 1
     for k in range(count, hslots):
         history_partner_out[i, k] = -1

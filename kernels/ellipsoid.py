@@ -751,6 +751,7 @@ def ellipsoid_contact(
     newton_iter_max: int,
     closest_points: bool,
     multistart: bool,
+    n_warm: wp.vec3,
 ):
     """Full narrow phase of one pair: capsule prefilter, exact separation test, contact measure.
 
@@ -761,6 +762,10 @@ def ellipsoid_contact(
             (the simulation passes False and skips that work).
         multistart: for "depth", rerun Newton from the other seeds when the overlap is deep
             (False: leave that to a second pass, told by ``deep``).
+        n_warm: for "depth", the contact's normal A -> B at the previous step (the simulation
+            keeps it per contact), or zero for a new contact. A warm normal seeds the Newton
+            refinement in place of the Perram-Wertheim normal, whose solve is then skipped; the
+            result is the same minimum to the Newton tolerance (tested).
 
     Returns:
         (separated, depth, n, p_a, p_b, distance, lam, iters, deep): depth [m] >= 0 (0 when separated),
@@ -791,6 +796,10 @@ def ellipsoid_contact(
         d, n, pa, pb, k = descent_contact(ca, qa, ha, cb, qb, hb, n0, descent_iter_max)
         depth = d
         iters[1] = k
+    elif method == CONTACT_METHOD_DEPTH and wp.dot(n_warm, n_warm) > 0.25:
+        depth, n, pa, pb, k2, deep = penetration_depth(ca, qa, ha, cb, qb, hb, n_warm, newton_iter_max, multistart)
+        iters[2] = k2
+        depth = wp.max(depth, 0.0)
     else:
         f, lam, npw, k = perram_wertheim(ca, qa, ha, cb, qb, hb, lam0, pw_iter_max)
         iters[0] = k
@@ -851,6 +860,7 @@ def eval_ellipsoid_overlap(
         newton_iter_max,
         closest_points != 0,
         True,
+        wp.vec3(0.0),
     )
     separated_out[i] = wp.where(sep, 1, 0)
     depth_out[i] = depth

@@ -576,10 +576,22 @@ def test_deep_pairs_second_pass_equals_the_one_kernel_gather(device):
     deep = int(stage._deep_total.numpy()[0])
     touching = int(stage.contact_count.numpy().sum()) // 2
     assert 0 < deep < touching, (deep, touching)  # both passes have work
+    # the same step again from the same (warm) contact lists, once per mode
+    saved = {k: a.numpy().copy() for k, a in stage.persistent_arrays().items()}
+    f_warm, t_warm = stage_wrench(sim, "contacts")
     stage.mode = "gather"
+    for k, a in stage.persistent_arrays().items():
+        a.assign(saved[k])
     f_ref, t_ref = stage_wrench(sim, "contacts")
-    np.testing.assert_array_equal(f_pairs, f_ref)
-    np.testing.assert_array_equal(t_pairs, t_ref)
+    np.testing.assert_array_equal(f_warm, f_ref)
+    np.testing.assert_array_equal(t_warm, t_ref)
+    # the warm start (stored normals seed the depth's Newton, no Perram-Wertheim solve) finds the
+    # cold start's minima: forces equal to the Newton tolerance (1e-6 rad on the normal; the
+    # force's components are differences of that size relative to its magnitude; measured 4e-5
+    # of the largest force in this deep-overlap layer)
+    scale = np.abs(f_pairs).max()
+    np.testing.assert_allclose(f_warm, f_pairs, rtol=0, atol=1e-4 * scale)
+    assert not np.array_equal(f_warm, f_pairs)  # the warm path did run
 
 
 def test_full_contact_lists_are_counted_and_reported(device, monkeypatch):

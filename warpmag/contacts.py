@@ -76,8 +76,10 @@ class ContactStage:
         k = self.history_slots
         self.history_partner = wp.full((n, k), -1, dtype=wp.int32, device=dev)
         self.history_radius = wp.zeros((n, k), dtype=float, device=dev)
+        self.history_normal = wp.zeros((n, k), dtype=wp.vec3, device=dev)
         self._partner_out = None  # the one-kernel variant's write lists (allocated on first use)
         self._radius_out = None
+        self._normal_out = None
         self.mode = "pairs"
         """``"pairs"``: the pair-list pipeline (candidates per particle, a compacted list of pairs,
         one narrow phase per pair, a gather in query order); ``"gather"``: one kernel in which both
@@ -98,13 +100,14 @@ class ContactStage:
         self._pair_torque_a = wp.zeros((n, p), dtype=wp.vec3, device=dev)
         self._pair_torque_b = wp.zeros((n, p), dtype=wp.vec3, device=dev)
         self._pair_radius = wp.zeros((n, p), dtype=float, device=dev)
+        self._pair_normal = wp.zeros((n, p), dtype=wp.vec3, device=dev)
         self.overflow = wp.zeros(1, dtype=wp.int32, device=dev)
         """Candidates dropped because a particle had more than ``neighbor_slots`` neighbours or
         owned more than ``pair_slots`` pairs (cumulative over steps; 0 in every scene shipped)."""
 
     def persistent_arrays(self) -> dict[str, wp.array]:
         """The stage's state that a resumed run needs to repeat bit for bit (by name)."""
-        return {"history_partner": self.history_partner, "history_radius": self.history_radius}
+        return {"history_partner": self.history_partner, "history_radius": self.history_radius, "history_normal": self.history_normal}
 
     def build_grid(self, state):
         """Bin the particle centres (the first half of :meth:`eval`)."""
@@ -131,24 +134,27 @@ class ContactStage:
             state.particle_omega,
             self.history_partner,
             self.history_radius,
+            self.history_normal,
         ]
         if self.mode == "gather":
             # one kernel reads last step's lists and writes this step's: two sets, then a copy
             if self._partner_out is None:
                 self._partner_out = wp.full(self.history_partner.shape, -1, dtype=wp.int32, device=model.device)
                 self._radius_out = wp.zeros(self.history_radius.shape, dtype=float, device=model.device)
+                self._normal_out = wp.zeros(self.history_normal.shape, dtype=wp.vec3, device=model.device)
             wp.launch(
                 kcontact.eval_contact_ellipsoid,
                 dim=n,
                 inputs=common,
-                outputs=[state.particle_f, state.particle_tau, self.contact_count, self._partner_out, self._radius_out],
+                outputs=[state.particle_f, state.particle_tau, self.contact_count, self._partner_out, self._radius_out, self._normal_out],
                 device=model.device,
             )
             wp.copy(self.history_partner, self._partner_out)
             wp.copy(self.history_radius, self._radius_out)
+            wp.copy(self.history_normal, self._normal_out)
         else:
             dev = model.device
-            pairs = [self._pair_force, self._pair_torque_a, self._pair_torque_b, self._pair_radius]
+            pairs = [self._pair_force, self._pair_torque_a, self._pair_torque_b, self._pair_radius, self._pair_normal]
             wp.launch(
                 kcontact.find_contact_candidates,
                 dim=n,
@@ -177,7 +183,7 @@ class ContactStage:
                 kcontact.gather_contact_pair_list,
                 dim=n,
                 inputs=[self._neighbor, self._neighbor_count, self._owned, self._owned_count, *pairs],
-                outputs=[state.particle_f, state.particle_tau, self.contact_count, self.history_partner, self.history_radius],
+                outputs=[state.particle_f, state.particle_tau, self.contact_count, self.history_partner, self.history_radius, self.history_normal],
                 device=dev,
             )
 

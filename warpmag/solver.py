@@ -123,8 +123,9 @@ class SolverSoftDEM:
             for key, arr in getattr(stage, "persistent_arrays", dict)().items():
                 src = arrays.get(f"{stage.name}/{key}")
                 if src is not None:
-                    if src.shape != arr.shape:
-                        raise ValueError(f"checkpoint: {stage.name}/{key} has shape {src.shape}, expected {arr.shape}")
+                    expected = tuple(arr.shape) + tuple(getattr(arr.dtype, "_shape_", ()))  # vector dtypes add a dimension
+                    if tuple(src.shape) != expected:
+                        raise ValueError(f"checkpoint: {stage.name}/{key} has shape {src.shape}, expected {expected}")
                     arr.assign(wp.array(src, dtype=arr.dtype, device=arr.device))
 
     def step(self, state: State):
