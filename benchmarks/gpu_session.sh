@@ -42,13 +42,14 @@ elif [ "$part" = short ]; then
   t 80 python3 -m warpmag run bar_magnet --device $dev --out "$OUT/bar_magnet" --frames 30 --no-usd --quiet
   cp "$OUT/bar_magnet/final.png" "$OUT/bar_magnet_final.png" 2>/dev/null
 elif [ "$part" = probe ]; then
-  # first look in a session: the GPU tests, step times (1e6 included), contacts with kernel resources, renderer
+  # first look in a session (about 7 minutes): the GPU tests, step times (1e6 included),
+  # contacts with kernel registers/spills, the renderer at 1e6
   nvidia-smi -L
-  t 150 python3 -m pytest tests -q -x --device $dev -p no:cacheprovider --deselect tests/test_scenes.py 2>&1 | grep -E "^(FAILED|ERROR|E )|passed|failed" | head -40
-  t 100 python3 -m warpmag bench --device $dev -f "bar_magnet$|two_solenoids|four_wires" --output "$OUT/json/step.json"
-  t 60 python3 -m warpmag bench --device $dev -f "bar_magnet_1e6" --output "$OUT/json/step_1e6.json"
-  t 150 python3 benchmarks/bench_contacts.py --device $dev --n 100000 1000000 --spread 1 --jitter 10 2 --json "$OUT/json/contacts.json"
-  t 80 python3 benchmarks/bench_render.py --device $dev --particles 100000 1000000 --width 1920 --height 1080 --output "$OUT/json/render.json"
+  t 110 python3 -m pytest tests -q -x --device $dev -p no:cacheprovider --deselect tests/test_scenes.py 2>&1 | grep -E "^(FAILED|ERROR|E )|passed|failed" | head -40
+  t 70 python3 -m warpmag bench --device $dev -f "bar_magnet$|two_solenoids|four_wires" --steps 300 --output "$OUT/json/step.json"
+  t 50 python3 -m warpmag bench --device $dev -f "bar_magnet_1e6" --steps 100 --output "$OUT/json/step_1e6.json"
+  t 120 python3 benchmarks/bench_contacts.py --device $dev --n 1000000 --spread 1 --jitter 2 10 --repeat 3 --json "$OUT/json/contacts.json"
+  t 60 python3 benchmarks/bench_render.py --device $dev --particles 1000000 --width 1920 --height 1080 --frames 3 --output "$OUT/json/render.json"
 elif [ "$part" = bench ]; then
   nvidia-smi -L
   t 120 python3 -m pytest tests -q -x --device $dev -p no:cacheprovider --deselect tests/test_scenes.py 2>&1 | grep -E "^(FAILED|ERROR|E )|passed|failed" | head -40
