@@ -41,6 +41,13 @@ elif [ "$part" = short ]; then
   t 80 python3 benchmarks/bench_contacts.py --device $dev --n 10000 100000 1000000 --repeat 5 --json "$OUT/json/contacts.json"
   t 80 python3 -m warpmag run bar_magnet --device $dev --out "$OUT/bar_magnet" --frames 30 --no-usd --quiet
   cp "$OUT/bar_magnet/final.png" "$OUT/bar_magnet_final.png" 2>/dev/null
+elif [ "$part" = mini ]; then
+  # when only minutes are left: contact tests on cuda, contacts at 1e6, the 1e6 step, one 1e6 frame
+  nvidia-smi -L
+  t 60 python3 -m pytest tests/test_contacts.py -q -x --device $dev -p no:cacheprovider 2>&1 | grep -E "^(FAILED|ERROR|E )|passed|failed" | head -20
+  t 120 python3 benchmarks/bench_contacts.py --device $dev --n 1000000 --spread 1 --jitter 2 10 --repeat 3 --json "$OUT/json/contacts.json"
+  t 40 python3 -m warpmag bench --device $dev -f "bar_magnet_1e6" --steps 50 --output "$OUT/json/step_1e6.json"
+  t 40 python3 benchmarks/bench_render.py --device $dev --particles 1000000 --width 1920 --height 1080 --frames 2 --output "$OUT/json/render.json"
 elif [ "$part" = probe ]; then
   # first look in a session (about 7 minutes): the GPU tests, step times (1e6 included),
   # contacts with kernel registers/spills, the renderer at 1e6
