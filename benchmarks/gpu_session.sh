@@ -41,6 +41,11 @@ elif [ "$part" = short ]; then
   t 80 python3 benchmarks/bench_contacts.py --device $dev --n 10000 100000 1000000 --repeat 5 --json "$OUT/json/contacts.json"
   t 80 python3 -m warpmag run bar_magnet --device $dev --out "$OUT/bar_magnet" --frames 30 --no-usd --quiet
   cp "$OUT/bar_magnet/final.png" "$OUT/bar_magnet_final.png" 2>/dev/null
+elif [ "$part" = last ]; then
+  # the contacts at 1e6 (shallow layer) with the kernels' registers, and the contact tests on cuda
+  nvidia-smi -L
+  t 100 python3 benchmarks/bench_contacts.py --device $dev --n 1000000 --spread 1 --jitter 2 --repeat 2 --json "$OUT/json/contacts.json"
+  t 60 python3 -m pytest tests/test_contacts.py -q -x --device $dev -p no:cacheprovider 2>&1 | grep -E "^(FAILED|ERROR|E )|passed|failed" | head -20
 elif [ "$part" = mini ]; then
   # when only minutes are left: contact tests on cuda, contacts at 1e6, the 1e6 step, one 1e6 frame
   nvidia-smi -L
