@@ -25,7 +25,6 @@ import time
 
 import numpy as np
 import warp as wp
-from warpmag.kernels import ellipsoid as kell
 
 
 def monolayer(n: int, aspect: float, spread: float, rng: np.random.Generator, b0: float = 0.05e-3, jitter: float = 10.0):
@@ -42,40 +41,6 @@ def monolayer(n: int, aspect: float, spread: float, rng: np.random.Generator, b0
     ang = np.radians(rng.uniform(-jitter, jitter, n))
     quat = np.stack([np.zeros(n), np.zeros(n), np.sin(ang / 2), np.cos(ang / 2)], 1)
     return pos, quat, axes, (nx * sx, ny * sy)
-
-
-@wp.kernel
-def count_separation_tests(
-    grid: wp.uint64,
-    query_radius: float,
-    particle_axes: wp.array[wp.vec3],
-    particle_pos: wp.array[wp.vec3],
-    particle_quat: wp.array[wp.quat],
-    touching_count: wp.array[wp.int32],
-):
-    """Broad phase + capsule prefilter + the float64 separation test (pairs j > i), no overlap."""
-    tid = wp.tid()
-    i = wp.hash_grid_point_id(grid, tid)
-    xi = particle_pos[i]
-    qi = particle_quat[i]
-    hi = particle_axes[i]
-    n = int(0)
-    query = wp.hash_grid_query(grid, xi, query_radius)
-    j = int(0)
-    while wp.hash_grid_query_next(query, j):
-        if j <= i:
-            continue
-        xj = particle_pos[j]
-        hj = particle_axes[j]
-        r = xj - xi
-        reach = hi[0] + hj[0]
-        if wp.dot(r, r) >= reach * reach:
-            continue
-        gap, sa, sb = kell.capsule_gap(xi, qi, hi, xj, particle_quat[j], hj)
-        if gap <= 0.0:
-            if not kell.ellipsoids_separated(xi, qi, hi, xj, particle_quat[j], hj):
-                n += 1
-    touching_count[i] = n
 
 
 def _time(fn, device, repeat):
@@ -113,16 +78,19 @@ def run_case(n: int, aspect: float, spread: float, device: str, repeat: int, see
     cand = wp.zeros(n, dtype=wp.int32, device=device)
     caps = wp.zeros(n, dtype=wp.int32, device=device)
 
-    def broad():
-        wp.launch(kcontact.count_contact_candidates, dim=n, inputs=[stage.grid.id, stage.cell, model.particle_axes, state.particle_pos, state.particle_quat], outputs=[cand, caps], device=device)
-
-    out["broad_only_us"] = 1e6 * _time(broad, device, repeat)
     sep = wp.zeros(n, dtype=wp.int32, device=device)
 
-    def separation():
-        wp.launch(count_separation_tests, dim=n, inputs=[stage.grid.id, stage.cell, model.particle_axes, state.particle_pos, state.particle_quat], outputs=[sep], device=device)
+    def broad(separation_test=0):
+        wp.launch(
+            kcontact.count_contact_candidates,
+            dim=n,
+            inputs=[stage.grid.id, stage.cell, model.particle_axes, separation_test, state.particle_pos, state.particle_quat],
+            outputs=[cand, caps, sep],
+            device=device,
+        )
 
-    out["separation_test_us"] = 1e6 * _time(separation, device, repeat)
+    out["broad_only_us"] = 1e6 * _time(broad, device, repeat)
+    out["separation_test_us"] = 1e6 * _time(lambda: broad(1), device, repeat)
     out["candidates_per_particle"] = float(cand.numpy().mean())
     out["capsule_pass_per_particle"] = float(caps.numpy().mean())
     for name, code in CONTACT_METHODS.items():
@@ -136,7 +104,7 @@ def run_case(n: int, aspect: float, spread: float, device: str, repeat: int, see
         from kernel_resources import kernel_resources
 
         out["kernel_resources"] = kernel_resources(
-            [kcontact.count_contact_candidates, count_separation_tests, kcontact.find_contact_candidates, kcontact.pair_list_kernel(CONTACT_METHODS['depth']), kcontact.pair_list_kernel(CONTACT_METHODS['perram_wertheim']), kcontact.gather_contact_pair_list, kcontact.eval_contact_ellipsoid], device
+            [kcontact.count_contact_candidates, kcontact.find_contact_candidates, kcontact.pair_list_kernel(CONTACT_METHODS['depth']), kcontact.pair_list_kernel(CONTACT_METHODS['depth'], True), kcontact.pair_list_kernel(CONTACT_METHODS['perram_wertheim']), kcontact.gather_contact_pair_list, kcontact.eval_contact_ellipsoid], device
         )
 
     # touching pairs (host KD-tree over bounding spheres, then the narrow phase)
@@ -195,7 +163,7 @@ def main():
         ("deep", "deep_fraction", "{:.2f}"),
         ("grid us", "grid_build_us", "{:.0f}"),
         ("broad us", "broad_only_us", "{:.0f}"),
-        ("+sep test us", "separation_test_us", "{:.0f}"),
+        ("broad + sep test us", "separation_test_us", "{:.0f}"),
         ("depth us", "kernel_depth_us", "{:.0f}"),
         ("depth 1-kernel us", "kernel_depth_onekernel_us", "{:.0f}"),
         ("PW us", "kernel_perram_wertheim_us", "{:.0f}"),

@@ -73,7 +73,13 @@ def run_case(kind: str, n: int, steps: int, repeat: int, device: str) -> dict:
     cand = wp.zeros(n, dtype=wp.int32, device=device)
     caps = wp.zeros(n, dtype=wp.int32, device=device)
     stage.build_grid(state)
-    wp.launch(kcontact.count_contact_candidates, dim=n, inputs=[stage.grid.id, stage.cell, model.particle_axes, state.particle_pos, state.particle_quat], outputs=[cand, caps], device=device)
+    wp.launch(
+        kcontact.count_contact_candidates,
+        dim=n,
+        inputs=[stage.grid.id, stage.cell, model.particle_axes, 0, state.particle_pos, state.particle_quat],
+        outputs=[cand, caps, wp.zeros(n, dtype=wp.int32, device=device)],
+        device=device,
+    )
     times = []
     for _ in range(repeat):
         wp.synchronize_device(device)

@@ -33,7 +33,7 @@ the ones beyond its list each step (still deterministic; the pair's two R* may t
 import warp as wp
 
 from .contact_law import ContactMaterial, contact_friction_force, contact_normal_force, contact_rolling_torque, inv_inertia_along
-from .ellipsoid import CONTACT_METHOD_DEPTH, capsule_gap, ellipsoid_contact
+from .ellipsoid import CONTACT_METHOD_DEPTH, capsule_gap, ellipsoid_contact, ellipsoids_separated
 from .math import ellipsoid_gaussian_radius, safe_normalize
 
 wp.set_module_options({"enable_backward": False})
@@ -216,15 +216,19 @@ def count_contact_candidates(
     grid: wp.uint64,
     query_radius: float,
     particle_axes: wp.array[wp.vec3],
+    separation_test: int,
     # State in:
     particle_pos: wp.array[wp.vec3],
     particle_quat: wp.array[wp.quat],
     # Outputs:
     candidate_count: wp.array[wp.int32],
     capsule_count: wp.array[wp.int32],
+    overlap_count: wp.array[wp.int32],
 ):
     """Broad phase only (benchmark): neighbours within the bounding spheres, and those the capsule
-    prefilter keeps, per particle. Same loop as ``eval_contact_ellipsoid`` without the narrow phase."""
+    prefilter keeps, per particle. Same loop as ``eval_contact_ellipsoid`` without the narrow phase.
+    With ``separation_test`` = 1 the float64 separation test also runs, once per pair (j > i),
+    and ``overlap_count`` counts the overlapping pairs i owns."""
     tid = wp.tid()
     i = wp.hash_grid_point_id(grid, tid)
     xi = particle_pos[i]
@@ -232,6 +236,7 @@ def count_contact_candidates(
     hi = particle_axes[i]
     n_sphere = int(0)
     n_capsule = int(0)
+    n_overlap = int(0)
     query = wp.hash_grid_query(grid, xi, query_radius)
     j = int(0)
     while wp.hash_grid_query_next(query, j):
@@ -244,11 +249,16 @@ def count_contact_candidates(
         if wp.dot(r, r) >= reach * reach:
             continue
         n_sphere += 1
-        gap, sa, sb = capsule_gap(xi, qi, hi, xj, particle_quat[j], hj)
+        qj = particle_quat[j]
+        gap, sa, sb = capsule_gap(xi, qi, hi, xj, qj, hj)
         if gap <= 0.0:
             n_capsule += 1
+            if separation_test != 0 and j > i:
+                if not ellipsoids_separated(xi, qi, hi, xj, qj, hj):
+                    n_overlap += 1
     candidate_count[i] = n_sphere
     capsule_count[i] = n_capsule
+    overlap_count[i] = n_overlap
 
 
 # ---------------------------------------------------------------------------------------------
