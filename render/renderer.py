@@ -377,16 +377,16 @@ class Renderer:
     def _axes_stats(self, semi_axes, axes: wp.array) -> tuple[float, float]:
         """(smallest c, median a) [m] of the particles: the shadow-ray offset and the AO reach.
 
-        Kept for the last device array seen (its address and length), so a live simulation or
-        a benchmark re-rendering the same particles does no per-frame host work: semi-axes do not
+        Kept for the last device array seen (the array object itself is held, so its memory
+        cannot be reused by another array that would then match), so a live simulation or a
+        benchmark re-rendering the same particles does no per-frame host work: semi-axes do not
         change during a run. Host arrays are read directly.
         """
-        key = (axes.ptr, axes.shape[0])
-        if not isinstance(semi_axes, np.ndarray) and self._axes_key == key:
+        if not isinstance(semi_axes, np.ndarray) and self._axes_key is axes:
             return self._axes_value
         a = np.asarray(semi_axes, dtype=np.float64).reshape(-1, 3) if isinstance(semi_axes, np.ndarray) else axes.numpy()
         value = (float(a[:, 2].min()), float(np.median(a[:, 0])))
-        self._axes_key, self._axes_value = key, value
+        self._axes_key, self._axes_value = (None if isinstance(semi_axes, np.ndarray) else axes), value
         return value
 
     def _particles(self, positions, orientations, semi_axes):

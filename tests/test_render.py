@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+import warp as wp
 from scipy.spatial.transform import Rotation
 
 from warpmag.render import Camera, Renderer, RenderScene, color_by_alignment, colormap, save_animation, save_png
@@ -284,3 +285,14 @@ def test_shadow_map_agrees_with_shadow_rays(device):
     np.testing.assert_array_equal(r.render(*e, scene, cam, shadow_method="map"), r.render(*e, scene, cam, ambient_occlusion=False))
     with pytest.raises(ValueError, match="shadow_method"):
         r.render(pos, quat, axes, scene, cam, shadow_method="stencil")
+
+
+def test_axes_stats_follow_a_new_device_array(device):
+    """The cached shadow offset / AO reach are kept for the same device array and recomputed for another one."""
+    r = Renderer(device)
+    a1 = wp.array(np.array([[0.2, 0.02, 0.02], [0.3, 0.03, 0.01]]), dtype=wp.vec3, device=device)
+    assert r._axes_stats(a1, a1) == (pytest.approx(0.01), pytest.approx(0.25))
+    del a1  # its memory may now be handed to the next array
+    a2 = wp.array(np.array([[0.4, 0.05, 0.05], [0.6, 0.05, 0.04]]), dtype=wp.vec3, device=device)
+    assert r._axes_stats(a2, a2) == (pytest.approx(0.04), pytest.approx(0.5))
+    assert r._axes_stats(a2, a2) == (pytest.approx(0.04), pytest.approx(0.5))
