@@ -113,3 +113,56 @@ def test_random_quaternions_are_uniform():
     # 20000 samples: the mean of a uniform unit vector component has std 1/sqrt(3 * 20000) = 0.004
     assert np.all(np.abs(v.mean(axis=0)) < 0.02)
     np.testing.assert_allclose((v**2).mean(axis=0), 1 / 3, atol=0.01)
+
+
+def test_no_filing_is_strewn_into_a_collider():
+    """The wires (capsules), a cylinder and a box: uniform draws reach into them, strewn filings do not."""
+    from warpmag.strew import collider_overlaps
+
+    scene = parse_scene(
+        """
+[plate]
+size = [0.02, 0.02]
+[particles]
+count = 3000
+[[particles.shapes]]
+a = [0.2e-3, 0.4e-3]
+b = [0.05e-3, 0.08e-3]
+c = [0.04e-3, 0.06e-3]
+[strew]
+height = [0.1e-3, 2.0e-3]
+[physics]
+wire_colliders = true
+[[sources]]
+type = "wire"
+start = [-0.004, 0.0, -0.5]
+end = [-0.004, 0.0, 0.5]
+current = 10.0
+radius = 1.0e-3
+[[colliders]]
+type = "cylinder"
+center = [0.004, 0.004, 0.0]
+axis = [0.0, 0.0, 1.0]
+radius = 1.5e-3
+height = 0.01
+[[colliders]]
+type = "box"
+center = [0.004, -0.005, 0.0005]
+dimensions = [0.004, 0.002, 0.001]
+""",
+        path="<test>",
+    )
+    rng = np.random.default_rng(0)
+    pts = np.column_stack([rng.uniform(-0.009, 0.009, (20000, 2)), rng.uniform(0.1e-3, 2e-3, 20000)])
+    axes = np.tile([0.3e-3, 0.06e-3, 0.05e-3], (len(pts), 1))
+    hit = collider_overlaps(pts, axes, scene)
+    # brute force: distance from each centre to each solid, against the reach a = 0.3 mm
+    d_wire = np.hypot(pts[:, 0] + 0.004, pts[:, 1]) - 1.0e-3
+    d_cyl = np.hypot(pts[:, 0] - 0.004, pts[:, 1] - 0.004) - 1.5e-3  # the plate layer lies well inside its height
+    box_d = np.maximum(np.abs(pts - [0.004, -0.005, 0.0005]) - [0.002, 0.001, 0.0005], 0.0)
+    d_box = np.linalg.norm(box_d, axis=1)
+    expect = (d_wire < 0.3e-3) | (d_cyl < 0.3e-3) | (d_box < 0.3e-3)
+    assert expect.sum() > 1000
+    np.testing.assert_array_equal(hit, expect)
+    pos, quat, ax = strew(scene, scene.particles.count, 0)
+    assert not collider_overlaps(pos, ax, scene).any()

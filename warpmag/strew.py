@@ -6,7 +6,9 @@ so that a >= b >= c. Centres are uniform in the strewing box, orientations unifo
 segment half-length a - b along its long axis and radius b (for x = a - b + t, t in [0, b], the
 ellipsoid's radius b sqrt(1 - x^2/a^2) never leaves the capsule's end cap), so two particles whose
 capsules are disjoint cannot overlap; any pair whose capsules intersect, and any particle that
-would reach below the plate, has its later particle redrawn, until none is left. Everything
+would reach below the plate or into a collider (the scene's colliders and, with
+``physics.wire_colliders``, its wires; tested by the bounding sphere), has its later particle
+redrawn, until none is left. Everything
 comes from one numpy PCG64 generator seeded with ``seed``, so the same scene and seed strew the
 same filings on every machine.
 """
@@ -102,6 +104,31 @@ def lowest_offset(quat: np.ndarray, axes: np.ndarray) -> np.ndarray:
     return np.linalg.norm(axes * ez_body, axis=1)
 
 
+def collider_overlaps(pos: np.ndarray, axes: np.ndarray, scene: Scene) -> np.ndarray:
+    """Boolean (n,): the particle's bounding sphere (radius a) reaches into one of the scene's
+    colliders (``warpmag.contacts.collider_arrays``: capsules, cylinders, boxes)."""
+    from .contacts import collider_arrays  # the contact module imports the Warp kernels
+
+    col = collider_arrays(scene)
+    bad = np.zeros(len(pos), dtype=bool)
+    reach = axes[:, 0]
+    for kind, center, q, size in zip(col["kind"], col["center"], col["quat"], col["size"]):
+        # the centre in the collider's frame (body z: the capsule's or cylinder's axis)
+        local = quat_rotate_np(np.broadcast_to(q * np.array([-1.0, -1.0, -1.0, 1.0]), (len(pos), 4)), pos - center)
+        if kind == 0 or kind == 1:  # capsule, cylinder: (half-length, radius, 0)
+            half, radius = size[0], size[1]
+            rho = np.hypot(local[:, 0], local[:, 1])
+            if kind == 0:
+                dz = np.maximum(np.abs(local[:, 2]) - half, 0.0)
+                bad |= np.hypot(rho, dz) < radius + reach
+            else:
+                bad |= (rho < radius + reach) & (np.abs(local[:, 2]) < half + reach)
+        else:  # box: half extents
+            d = np.maximum(np.abs(local) - size, 0.0)
+            bad |= np.linalg.norm(d, axis=1) < reach
+    return bad
+
+
 def strew(scene: Scene, n: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Return (positions (n,3), orientations (n,4) xyzw, semi_axes (n,3)) in float64.
 
@@ -127,7 +154,7 @@ def strew(scene: Scene, n: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.n
     for _ in range(scene.strew.max_rounds):
         below = pos[:, 2] - lowest_offset(quat, axes) < z0
         pairs = capsule_overlaps(pos, quat, axes)
-        bad = np.zeros(n, dtype=bool)
+        bad = collider_overlaps(pos, axes, scene)
         bad[below] = True
         bad[pairs[:, 1]] = True
         todo = np.nonzero(bad)[0]
