@@ -395,3 +395,17 @@ def test_fft_far_field_equals_direct_lattice(device):
     np.testing.assert_array_equal(res["fft"]["coord"], res["cells"]["coord"])
     for key in ("field", "field_grad"):
         assert _rel_rms(res["fft"][key].astype(np.float64), res["cells"][key].astype(np.float64)) <= FLOAT32_RTOL
+
+
+def test_direct_reference_in_small_chunks_is_the_same_sum(monkeypatch):
+    """The O(N^2) reference gives the same field when large N forces fewer rows per chunk."""
+    import warpmag.dipole as wd
+
+    rng = np.random.default_rng(5)
+    x = rng.uniform(-1e-3, 1e-3, (300, 3))
+    m = rng.normal(size=(300, 3)) * 1e-9
+    b0, g0 = wd.dipole_fields_direct(x, m)
+    monkeypatch.setattr(wd, "_PAIR_BLOCK_ENTRIES", 1000)  # 3 rows per chunk instead of 128
+    b1, g1 = wd.dipole_fields_direct(x, m)
+    np.testing.assert_allclose(b1, b0, rtol=1e-12, atol=1e-12 * np.abs(b0).max())
+    np.testing.assert_allclose(g1, g0, rtol=1e-12, atol=1e-12 * np.abs(g0).max())

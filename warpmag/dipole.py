@@ -948,8 +948,14 @@ def _pair_blocks(positions, rows, cutoff):
     return r / safe[..., None], safe, valid
 
 
+_PAIR_BLOCK_ENTRIES = 1 << 24
+"""Pairs per chunk of the O(N^2) references at the most (~30 doubles each: about 4 GB)."""
+
+
 def _target_rows(n, targets, block):
     t = np.arange(n) if targets is None else np.asarray(targets, dtype=np.int64)
+    # fewer rows per chunk for large N, so that a chunk's (rows x N) temporaries stay bounded
+    block = max(1, min(int(block), _PAIR_BLOCK_ENTRIES // max(n, 1)))
     for s in range(0, len(t), block):
         yield slice(s, min(s + block, len(t))), t[s : s + block]
 
@@ -968,7 +974,8 @@ def dipole_fields_direct(
         moments: (N, 3) [A·m²].
         cutoff: If given, only pairs with |r_ij| < cutoff [m] count.
         targets: Optional particle indices (T,) to evaluate at; default all N.
-        block: Rows per chunk (memory ~ block * N * 9 doubles).
+        block: Rows per chunk (memory ~ block * N * 30 doubles; fewer for large N, so that a
+            chunk holds at most ``_PAIR_BLOCK_ENTRIES`` pairs).
 
     Returns:
         ``(field (T, 3) [T], field_grad (T, 3, 3) [T/m])``, G[i, a, b] = dB_a/dx_b.
