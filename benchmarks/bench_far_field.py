@@ -70,7 +70,7 @@ def _git_commit():
 # ------------------------------------------------------------------ speed against error
 
 
-def bench_speed(n, spacing, cell, repeat, sample, device, rng):
+def bench_speed(n, spacing, cell, repeat, sample, device, rng, methods=None):
     x, m = sample_plate_layer(n, spacing, rng)
     x = x.astype(np.float32).astype(np.float64)
     m = m.astype(np.float32).astype(np.float64)
@@ -81,6 +81,8 @@ def bench_speed(n, spacing, cell, repeat, sample, device, rng):
     f_ref, _ = dipole_forces_direct(x, m, targets=targets)
     rows = []
     for name, kw in METHODS:
+        if methods and name not in methods:
+            continue
         dip = DipoleInteractions(cell * spacing, device=device, profile=True, **kw)
         dip.forces(px, pm)  # JIT + allocation
         dip.stage_times.clear()
@@ -384,6 +386,7 @@ def main(argv=None):
     sp.add_argument("--cell", type=float, default=2.0, help="cell size h in units of the pitch")
     sp.add_argument("--repeat", type=int, default=3)
     sp.add_argument("--sample", type=int, default=2000, help="particles checked against the float64 sum")
+    sp.add_argument("--methods", nargs="+", default=None, choices=[m[0] for m in METHODS], help="only these rows (default all); the direct \"cells\" rows are O(M^2) in the cells")
     ev = sub.add_parser("every", help="error of far_every = k in a bar_magnet run")
     ev.add_argument("--particles", type=int, default=3000)
     ev.add_argument("--far", default="cells", choices=["cells", "fft"])
@@ -405,7 +408,7 @@ def main(argv=None):
     wp.init()
     if args.part == "speed":
         rng = np.random.default_rng(args.seed)
-        rows = [r for n in args.n for r in bench_speed(n, args.spacing, args.cell, args.repeat, args.sample, args.device, rng)]
+        rows = [r for n in args.n for r in bench_speed(n, args.spacing, args.cell, args.repeat, args.sample, args.device, rng, args.methods)]
         print_speed(rows, args)
     elif args.part == "diagnose":
         rows, ncell = diagnose(args.n, args.spacing, args.cell, args.sample, args.seed)
