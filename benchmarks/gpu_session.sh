@@ -13,6 +13,8 @@
 #   ../shared/device/prepare-wheels warp-lang==1.19.0 usd-core==26.11 pydantic==2.13.4 \
 #       pydantic-core==2.46.4 annotated-types==0.7.0 typing-inspection==0.4.2 \
 #       typing-extensions==4.15.0 tqdm==4.67.1 imageio==2.37.0 magpylib==6.3.0
+# (then `bash benchmarks/device_resplit.sh` when the 60 MB parts no longer fit beside the tracked
+# tree: it writes 46 MB parts to .device/q1 .. q4, with the calls to make in its header)
 # and make its calls back to back; the last one runs
 #   .device/p4/install && export PYTHONPATH=/tmp/site && python3 -m pip install -q --no-deps \
 #       --no-build-isolation --no-index -e . && OUT=$OUT bash benchmarks/gpu_session.sh tiny
