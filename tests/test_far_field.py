@@ -124,12 +124,11 @@ def _sym_traceless(q):
     return s - np.trace(s, axis1=-2, axis2=-1)[..., None, None] / 3.0 * np.eye(3)
 
 
-def _cells_order2_numpy(x, m, h, source):
-    """Float64 re-implementation of near + far at order 2 (``"cells"``, moment or lattice source).
-
-    Returns (B (N, 3), G (N, 3, 3)): exact near field over the 27-cell block plus the far field
-    of every outside cell's M and Q at the cell point, Taylor-expanded to second order.
-    """
+def _cells_and_points(x, m, h, source):
+    """Float64 binning as the kernels do it (float32 cell coordinates): per particle its cell
+    (N, 3), the occupied cells' keys (M, 3), each particle's cell index (N,), the cells' summed
+    moments (M, 3) and expansion points (M, 3): the moment-weighted centre clipped to the cell
+    (``"moment"``) or the lattice's common offset from the cell centres (``"lattice"``)."""
     inv = np.float32(1.0) / np.float32(h)
     c = np.floor(x.astype(np.float32) * inv).astype(np.int64)
     keys, cell_of = np.unique(c, axis=0, return_inverse=True)
@@ -145,6 +144,27 @@ def _cells_order2_numpy(x, m, h, source):
         pos = center + np.clip(first / np.sum(m_cell**2, 1, keepdims=True), -0.5 * h, 0.5 * h)
     else:
         pos = center + (x - center[cell_of]).mean(0)
+    return c, keys, cell_of, m_cell, pos
+
+
+def _near_numpy(x, m, c):
+    """Exact dipole field and gradient at each particle from the others in its 27-cell block."""
+    near = np.abs(c[:, None, :] - c[None, :, :]).max(-1) <= 1
+    np.fill_diagonal(near, False)
+    rr = np.where(near[..., None], x[:, None, :] - x[None, :, :], 1.0)
+    t2n, t3n, _ = _derivative_tensors(rr)
+    wn = near.astype(float)
+    return np.einsum("ij,ijab,jb->ia", wn, t2n, m), np.einsum("ij,ijabc,jb->iac", wn, t3n, m)
+
+
+def _cells_order2_numpy(x, m, h, source):
+    """Float64 re-implementation of near + far at order 2 (``"cells"``, moment or lattice source).
+
+    Returns (B (N, 3), G (N, 3, 3)): exact near field over the 27-cell block plus the far field
+    of every outside cell's M and Q at the cell point, Taylor-expanded to second order.
+    """
+    c, keys, cell_of, m_cell, pos = _cells_and_points(x, m, h, source)
+    ncell = len(keys)
     q = np.zeros((ncell, 3, 3))
     np.add.at(q, cell_of, m[:, :, None] * (x - pos[cell_of])[:, None, :])
     q = _sym_traceless(q)
@@ -160,13 +180,7 @@ def _cells_order2_numpy(x, m, h, source):
     hd = np.einsum("iacd,ic->iad", h_cell[cell_of], d)
     b_far = b_cell[cell_of] + np.einsum("iab,ib->ia", g_cell[cell_of], d) + 0.5 * np.einsum("iad,id->ia", hd, d)
     g_far = g_cell[cell_of] + hd
-    near = np.abs(c[:, None, :] - c[None, :, :]).max(-1) <= 1
-    np.fill_diagonal(near, False)
-    rr = np.where(near[..., None], x[:, None, :] - x[None, :, :], 1.0)
-    t2n, t3n, _ = _derivative_tensors(rr)
-    wn = near.astype(float)
-    b_near = np.einsum("ij,ijab,jb->ia", wn, t2n, m)
-    g_near = np.einsum("ij,ijabc,jb->iac", wn, t3n, m)
+    b_near, g_near = _near_numpy(x, m, c)
     return b_near + b_far, g_near + g_far
 
 
@@ -177,21 +191,8 @@ def _cells_order3_numpy(x, m, h, source):
     cell point (not reduced: only its symmetric traceless part may matter), in B and G, the first
     moment in H, and the third derivatives K = T5 M with a third-order Taylor step.
     """
-    inv = np.float32(1.0) / np.float32(h)
-    c = np.floor(x.astype(np.float32) * inv).astype(np.int64)
-    keys, cell_of = np.unique(c, axis=0, return_inverse=True)
-    cell_of = cell_of.ravel()
+    c, keys, cell_of, m_cell, pos = _cells_and_points(x, m, h, source)
     ncell = len(keys)
-    m_cell = np.zeros((ncell, 3))
-    np.add.at(m_cell, cell_of, m)
-    center = (keys + 0.5) * h
-    if source == "moment":
-        w = np.einsum("ij,ij->i", m, m_cell[cell_of])
-        first = np.zeros((ncell, 3))
-        np.add.at(first, cell_of, w[:, None] * (x - center[cell_of]))
-        pos = center + np.clip(first / np.sum(m_cell**2, 1, keepdims=True), -0.5 * h, 0.5 * h)
-    else:
-        pos = center + (x - center[cell_of]).mean(0)
     dj = x - pos[cell_of]
     q = np.zeros((ncell, 3, 3))
     np.add.at(q, cell_of, m[:, :, None] * dj[:, None, :])
@@ -225,13 +226,7 @@ def _cells_order3_numpy(x, m, h, source):
         + np.einsum("iac,ic->ia", kdd, d) / 6.0
     )
     g_far = g_cell[cell_of] + hd + 0.5 * kdd
-    near = np.abs(c[:, None, :] - c[None, :, :]).max(-1) <= 1
-    np.fill_diagonal(near, False)
-    rr = np.where(near[..., None], x[:, None, :] - x[None, :, :], 1.0)
-    t2n, t3n, _ = _derivative_tensors(rr)
-    wn = near.astype(float)
-    b_near = np.einsum("ij,ijab,jb->ia", wn, t2n, m)
-    g_near = np.einsum("ij,ijabc,jb->iac", wn, t3n, m)
+    b_near, g_near = _near_numpy(x, m, c)
     return b_near + b_far, g_near + g_far
 
 
