@@ -111,6 +111,15 @@ def pair_contact_wrench(
 
 
 @wp.func
+def bounding_spheres_overlap(xi: wp.vec3, hi: wp.vec3, xj: wp.vec3, hj: wp.vec3):
+    """The spheres of radius a (the long semi-axis) around the two centres overlap (the first,
+    cheapest candidate test of every broad-phase loop; symmetric in i and j)."""
+    r = xj - xi
+    reach = hi[0] + hj[0]
+    return wp.dot(r, r) < reach * reach
+
+
+@wp.func
 def stored_contact(
     history_partner: wp.array2d[wp.int32], history_radius: wp.array2d[float], history_normal: wp.array2d[wp.vec3], i: int, j: int
 ):
@@ -174,9 +183,7 @@ def eval_contact_ellipsoid(
             continue
         xj = particle_pos[j]
         hj = particle_axes[j]
-        r = xj - xi
-        reach = hi[0] + hj[0]
-        if wp.dot(r, r) >= reach * reach:
+        if not bounding_spheres_overlap(xi, hi, xj, hj):
             continue
         # cold Perram-Wertheim start (a stored lambda per contact did not pay: docs/design/contacts.md)
         lam0 = float(-1.0)
@@ -244,9 +251,7 @@ def count_contact_candidates(
             continue
         xj = particle_pos[j]
         hj = particle_axes[j]
-        r = xj - xi
-        reach = hi[0] + hj[0]
-        if wp.dot(r, r) >= reach * reach:
+        if not bounding_spheres_overlap(xi, hi, xj, hj):
             continue
         n_sphere += 1
         qj = particle_quat[j]
@@ -307,9 +312,7 @@ def find_contact_candidates(
             continue
         xj = particle_pos[j]
         hj = particle_axes[j]
-        r = xj - xi
-        reach = hi[0] + hj[0]
-        if wp.dot(r, r) >= reach * reach:
+        if not bounding_spheres_overlap(xi, hi, xj, hj):
             continue
         a = wp.min(i, j)
         b = wp.max(i, j)
