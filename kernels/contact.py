@@ -364,11 +364,11 @@ _PAIR_LIST_KERNELS = {}
 def pair_list_kernel(method: int, deep_pass: bool = False):
     """Pass 3 with the overlap measure ``method`` fixed at compile time (one kernel per measure).
 
-    The narrow phase is inlined with ``method`` a literal, so the compiler drops the measures
+    The narrow phase is inlined with ``method`` a literal, so the compiler can drop the measures
     not asked for. For "depth" the pass runs in two kernels: the first (``deep_pass=False``)
     solves every pair from one seed and hands the pairs deeper than DEEP_OVERLAP to a list, the
     second (``deep_pass=True``) solves those again with the multi-start. A lane that needs the
-    multi-start thus no longer holds up the 31 others of its warp; the result of each pair is the
+    multi-start then need not hold up the 31 others of its warp (not yet measured on a GPU); the result of each pair is the
     one-kernel reference's, bit for bit (same function, same inputs, same branch).
     """
     key = (int(method), bool(deep_pass))
