@@ -799,19 +799,19 @@ def test_far_every_reuses_the_last_far_part(device, mode, order):
     assert pattern == [True, False, False, True, False, False, True]
 
 
-@pytest.mark.parametrize("mode, order", [("cells", 1), ("cells", 2), ("fft", 1), ("cells", 3)])
+@pytest.mark.parametrize("mode, order", [("cells", 1), ("cells", 2), ("fft", 1), ("cells", 3), ("fft", 3)])
 def test_far_every_keeps_capturable_honest(device, mode, order, monkeypatch):
-    """Check ``capturable``: with a fixed domain, "cells" at far_every = 3 reads nothing back.
+    """Check ``capturable``: with a fixed domain, far_every = 3 reads nothing back.
 
     Every host read in this code goes through ``wp.array.numpy``; with it disabled, the
-    capturable configurations must still bind and evaluate (recomputing and reusing calls),
-    and the FFT, which reads the cells back, must say it is not capturable and need the read.
+    capturable configurations must still bind and evaluate (recomputing and reusing calls);
+    the FFT runs on the device (``warpmag.lattice_fft``) and is capturable too.
     """
     x, m, px, pm = _layer(200, 42, device)
     dom = (x.min(0) - 1e-3, x.max(0) + 1e-3)
     dip = DipoleInteractions(2.0e-3, far_field=mode, far_order=order, far_every=3, domain=dom, device=device)
     dip.reserve(len(x))
-    assert dip.capturable == (mode == "cells")
+    assert dip.capturable
 
     def no_read(self):
         raise AssertionError("host read")
@@ -885,7 +885,7 @@ def test_scene_accepts_far_order_3():
     assert scene.magnetics.far_order == 3
 
 
-@pytest.mark.parametrize("far, capturable", [("cells", True), ("fft", False)])
+@pytest.mark.parametrize("far, capturable", [("cells", True), ("fft", True)])
 def test_stage_passes_far_order_and_far_every(device, far, capturable):
     """Build the stage's dipoles with the scene's far_order / far_every; recompute every k-th step.
 

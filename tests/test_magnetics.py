@@ -461,9 +461,11 @@ def test_switches_build_no_dipoles_or_no_stage(device):
     assert all(s.name != "magnetics" for s in sim.solver.stages)
 
 
-@pytest.mark.parametrize("far_field, capturable", [("none", True), ("cells", True), ("fft", False)])
-def test_stage_is_capturable_without_fft_and_matches_direct_sum(device, far_field, capturable):
-    """Check the capture flag per far-field mode and the stage field against the float64 direct sum."""
+@pytest.mark.parametrize("far_field, capturable", [("none", True), ("cells", True), ("fft", True)])
+def test_stage_is_capturable_and_matches_direct_sum(device, far_field, capturable):
+    """Check the capture flag per far-field mode and the stage field against the float64 direct sum.
+
+    Every mode is capturable on the fixed plate domain (the "fft" far field runs on the device)."""
     from warpmag.dipole import dipole_fields_direct
 
     rng = np.random.default_rng(42)

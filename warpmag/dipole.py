@@ -7,7 +7,8 @@ The field at particle i from all other particles is split into
 * a **far field** from one virtual dipole per occupied cell (sum of the cell's moments), summed
   over the occupied cells outside i's block, either directly (``"cells"``, O(M^2) in the number
   M of occupied cells) or by an FFT convolution on the cell lattice (``"fft"``, O(P log P) in
-  the padded lattice size P, numpy/scipy FFT on the host). ``far_order=2`` adds each cell's
+  the padded lattice size P, Warp tile FFTs on the device: ``warpmag.lattice_fft``; the float64
+  host convolution ``far_field_fft_lattice`` is its reference). ``far_order=2`` adds each cell's
   first moment and a second-order Taylor step to the particles, ``far_order=3`` also the
   second moment and a third-order step; ``far_every=k`` recomputes the
   far part on every k-th ``bind`` only and reuses it in between.
@@ -36,6 +37,7 @@ import scipy.fft
 import warp as wp
 
 from warpmag.kernels import dipole as kd
+from warpmag.lattice_fft import LatticeFFT
 
 MU0_OVER_4PI = 1.0e-7  # mu0 / (4 pi) [T·m/A], same constant as warpmag.kernels.dipole
 
@@ -152,7 +154,7 @@ class DipoleInteractions:
         self._grid = None
         self._grid_dims = None
         self._capacity = -1
-        self._fft_cache: dict = {}
+        self._lattice_fft: LatticeFFT | None = None
         self._positions = None
         self._origin = None
         self._dims = None
@@ -170,17 +172,17 @@ class DipoleInteractions:
         self.neighbor_count: wp.array | None = None
         """Near-set size |Omega_i| of the last call, shape (particle_count,), dtype int32."""
         self.cell_count: int | None = None
-        """Occupied cells M of the last far-field call (read back only for ``"fft"`` or on demand)."""
+        """Occupied cells M of the last far-field call (set by ``cells()``, which reads them back)."""
 
     @property
     def capturable(self) -> bool:
-        """True when ``bind``/``evaluate`` do no host synchronisation (fixed domain, no FFT).
+        """True when ``bind``/``evaluate`` do no host synchronisation (a fixed domain).
 
         ``far_every`` does not change it: whether a call recomputes the far part is decided on
         the device (``kernels.dipole.advance_far_clock``), and the skipped work is gated inside
         the kernels, so a captured graph of several steps replays the right pattern.
         """
-        return self.domain is not None and self.far_field != "fft"
+        return self.domain is not None
 
     @staticmethod
     def _check_lattice(dims):
@@ -249,6 +251,8 @@ class DipoleInteractions:
         if self.domain is not None and n > 0:
             # build once on placeholder points so the grid's buffers exist before any capture
             self._build_grid(wp.zeros(n, dtype=wp.vec3, device=d), self._dims)
+            if self.far_field == "fft" and self._lattice_fft is None:
+                self._lattice_fft = LatticeFFT(self._dims, self.cell_size, self.far_order, d)
 
     def _smear(self) -> wp.array:
         if self.charge_smear is None:
@@ -430,32 +434,27 @@ class DipoleInteractions:
         )
 
     def _far_fft(self):
-        if self.far_every > 1 and int(self._far_due.numpy()[0]) == 0:
-            return  # reuse: the cache of the last recomputation serves this call
-        m_count = int(self._run_count.numpy()[0])
-        keys = self._run_key.numpy()[:m_count]
-        inside = keys < int(np.prod(self._dims))  # drop the run of particles outside the lattice
-        self.cell_count = int(inside.sum())
-        moment = self._cell_moment.numpy()[:m_count].astype(np.float64)
-        quad = self._cell_quad.numpy()[:m_count][inside].astype(np.float64) if self.far_order >= 2 else None
-        octs = _sym3_full(self._cell_oct.numpy()[:m_count][inside].astype(np.float64)) if self.far_order == 3 else None
-        out = far_field_fft_lattice(
-            keys[inside], moment[inside], self._dims, self.cell_size, cache=self._fft_cache, quads=quad, octs=octs
+        """Far field of the occupied cells by the device FFT convolution (``warpmag.lattice_fft``):
+        device launches only; the kernels skip their work when ``far_every`` reuses the cache."""
+        dims = tuple(int(v) for v in self._dims)
+        lf = self._lattice_fft
+        if lf is None or lf.dims != dims:
+            # a new lattice (without a fixed domain, when the particles' bounding box changes):
+            # its kernel spectra, once, on the host
+            lf = self._lattice_fft = LatticeFFT(dims, self.cell_size, self.far_order, self.device)
+        lf.run(
+            self._run_key,
+            self._run_count,
+            self._far_due,
+            self._capacity,
+            self._cell_moment,
+            self._cell_quad,
+            self._cell_oct,
+            self._cell_field,
+            self._cell_grad,
+            self._cell_hess,
+            self._cell_d3,
         )
-        f = np.zeros((self._capacity, 3), dtype=np.float32)
-        g = np.zeros((self._capacity, 3, 3), dtype=np.float32)
-        f[:m_count][inside] = out[0]
-        g[:m_count][inside] = out[1]
-        self._cell_field.assign(f)
-        self._cell_grad.assign(g)
-        if self.far_order >= 2:
-            hs = np.zeros((self._capacity, 3, 3, 3), dtype=np.float32)
-            hs[:m_count][inside] = out[2]
-            self._cell_hess.assign(hs)
-        if self.far_order == 3:
-            k3 = np.zeros((self._capacity, 15), dtype=np.float32)
-            k3[:m_count][inside] = out[3][:, _SYM4_A, _SYM4_B, _SYM4_C, _SYM4_D]
-            self._cell_d3.assign(k3)
 
     # ------------------------------------------------------------------ public
     def bind(self, positions: wp.array):

@@ -36,10 +36,10 @@ class MagneticStage:
 
     Attributes:
         capturable: True when ``eval`` launches kernels only (no host read or copy), so the
-            solver may capture it in a CUDA graph: with dipoles off, or with the near field /
-            ``"cells"`` far field on the fixed plate domain and ``update_every = 1`` (a graph
-            would freeze the update pattern of its captured steps). ``far_field = "fft"`` runs
-            its FFT on the host and is not capturable. ``far_every`` keeps it: the far field's
+            solver may capture it in a CUDA graph: with dipoles off, or with the near field and
+            any far field on the fixed plate domain and ``update_every = 1`` (a graph would
+            freeze the update pattern of its captured steps); the ``"fft"`` far field runs on the
+            device (``warpmag.lattice_fft``). ``far_every`` keeps it: the far field's
             every-k-steps pattern is counted on the device (one ``bind`` per step).
         dipoles: The :class:`~warpmag.dipole.DipoleInteractions` (``None`` without dipoles).
         domain: ``(lo, hi)`` [m] of the fixed far-field lattice (see :func:`magnetic_domain`).
