@@ -4,7 +4,8 @@
 #   part "scenes": bar_magnet and two_solenoids at full size, pictures and figures (about 5 minutes)
 #   part "scenes2": four_wires at full size, the settings table and the tapped bar magnet (about 9 minutes)
 #   part "short":  tests, step, renderer and contact benchmarks, one full bar_magnet run (one call)
-#   part "probe":  the test suite, step times, contacts (with kernel registers/spills), renderer (about 8 minutes)
+#   part "probe":  the test suite, step times, contacts (with kernel registers/spills), renderer,
+#                  magnetics at 1e6 with the device FFT far field (about 9 minutes)
 #   part "tiny":   step, contact and renderer benchmarks and one bar_magnet run (a few minutes)
 # usage: OUT=/tmp/out benchmarks/gpu_session.sh tiny|short|bench|scenes|scenes2
 #
@@ -62,8 +63,9 @@ elif [ "$part" = probe ]; then
   t 110 python3 -m pytest tests -q -x --device $dev -p no:cacheprovider --deselect tests/test_scenes.py 2>&1 | grep -E "^(FAILED|ERROR|E )|passed|failed" | head -40
   t 70 python3 -m warpmag bench --device $dev -f "bar_magnet$|two_solenoids|four_wires" --steps 300 --output "$OUT/json/step.json"
   t 50 python3 -m warpmag bench --device $dev -f "bar_magnet_1e6" --steps 100 --output "$OUT/json/step_1e6.json"
-  t 120 python3 benchmarks/bench_contacts.py --device $dev --n 1000000 --spread 1 --jitter 2 10 --repeat 3 --json "$OUT/json/contacts.json"
+  t 100 python3 benchmarks/bench_contacts.py --device $dev --n 1000000 --spread 1 --jitter 2 10 --repeat 3 --json "$OUT/json/contacts.json"
   t 60 python3 benchmarks/bench_render.py --device $dev --particles 1000000 --width 1920 --height 1080 --frames 3 --output "$OUT/json/render.json"
+  t 80 python3 benchmarks/bench_magnetics.py --device $dev --n 1000000 --far none fft --order 3 --cell 5 --sample 200 --json "$OUT/json/magnetics_1e6.json"
 elif [ "$part" = bench ]; then
   nvidia-smi -L
   t 120 python3 -m pytest tests -q -x --device $dev -p no:cacheprovider --deselect tests/test_scenes.py 2>&1 | grep -E "^(FAILED|ERROR|E )|passed|failed" | head -40
