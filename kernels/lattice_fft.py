@@ -8,7 +8,8 @@ set of lattice convolutions. They run here on the device, with no host round tri
 1. ``scatter_lattice_sources``: the cells' source components (M; Q at order >= 2; S at order 3)
    into complex grids, two real components per grid (real and imaginary part);
 2. a forward 3-D FFT of each grid (``fft_rows`` along the last axis, ``cycle_axes`` to bring the
-   next axis last, three times);
+   next axis last, three times; axes of at most ``DFT_MAX`` points by ``dft_cycle_axes``, a direct
+   DFT fused with the cycle);
 3. ``multiply_lattice_spectra``: per frequency, unpack the two real sources of each grid
    (Hermitian symmetry), sum kernel spectrum x source over a table of terms, and pack two real
    outputs per grid again;
@@ -30,6 +31,10 @@ import warp as wp
 from .dipole import vec10f, vec15f
 
 wp.set_module_options({"enable_backward": False})
+
+DFT_MAX = 16
+"""Axes this short are transformed by a direct DFT: a tile FFT of a few points in many small
+batches takes cuFFTDx a minute to compile (measured: 55 s for 2 points, 256 rows per block)."""
 
 
 @functools.cache
@@ -62,6 +67,24 @@ def cycle_axes(src: wp.array4d[wp.vec2f], due: wp.array[wp.int32], dst: wp.array
     if due[0] == 0:
         return
     dst[b, k, i, j] = src[b, i, j, k]
+
+
+@wp.kernel
+def dft_cycle_axes(src: wp.array4d[wp.vec2f], sign: float, due: wp.array[wp.int32], dst: wp.array4d[wp.vec2f]):
+    """dst[b, k, i, j] = sum_l src[b, i, j, l] exp(sign 2 pi i l k / L): a direct DFT along the last
+    axis (for the short axes, where it costs L multiply-adds per value) fused with ``cycle_axes``."""
+    b, k, i, j = wp.tid()
+    if due[0] == 0:
+        return
+    n = src.shape[3]
+    acc = wp.vec2f(0.0, 0.0)
+    for l in range(n):
+        ang = sign * 2.0 * wp.pi * float((l * k) % n) / float(n)
+        c = wp.cos(ang)
+        s = wp.sin(ang)
+        z = src[b, i, j, l]
+        acc += wp.vec2f(z[0] * c - z[1] * s, z[0] * s + z[1] * c)
+    dst[b, k, i, j] = acc
 
 
 @wp.kernel

@@ -179,6 +179,18 @@ class LatticeFFT:
         shape = (count, pz, py, px)  # the last axis is transformed next
         for _ in range(3):
             n = shape[3]
+            new_shape = (count, n, shape[1], shape[2])
+            if 1 < n <= kl.DFT_MAX:
+                wp.launch(
+                    kl.dft_cycle_axes,
+                    dim=new_shape,
+                    inputs=[bufs[cur].reshape(shape), 1.0 if inverse else -1.0, due],
+                    outputs=[bufs[1 - cur].reshape(new_shape)],
+                    device=self.device,
+                )
+                cur = 1 - cur
+                shape = new_shape
+                continue
             if n > 1:
                 rows = total // n
                 per_block = max(1, min(512 // n, shape[1] * shape[2]))
@@ -190,8 +202,7 @@ class LatticeFFT:
                     block_dim=_fft_block_dim(n, self.device),
                     device=self.device,
                 )
-            new_shape = (count, shape[3], shape[1], shape[2])
-            if shape[3] > 1 and shape[1] * shape[2] > 1:
+            if n > 1 and shape[1] * shape[2] > 1:
                 wp.launch(
                     kl.cycle_axes,
                     dim=shape,
