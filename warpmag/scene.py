@@ -383,7 +383,8 @@ class MagneticsSection(_Strict):
     """Particle-particle dipole fields (the filings magnetize each other and chain up)."""
     far_field: Literal["none", "cells", "fft"] = "none"
     """Field of the particles beyond the 27 cells around each particle: none, the paper's
-    per-cell virtual dipoles summed directly ("cells"), or the same by FFT convolution."""
+    per-cell virtual dipoles summed directly ("cells"), or the same by FFT convolution on the
+    device ("fft"; the choice for large plates: O(P log P) in the lattice size P)."""
     far_order: Literal[1, 2, 3] = 1
     """Order of the cell far field: 1, the paper's one dipole per cell with a first-order Taylor
     step to the particles; 2 adds each cell's first moment sum m (x - x_cell) [A m^3] and a
@@ -393,7 +394,8 @@ class MagneticsSection(_Strict):
     plate layer, N = 5000, cell 2 pitches, relative RMS error of B / F 0.0122 / 0.0107 (1),
     0.0066 / 0.0027 (2), 0.0015 / 0.0023 (3): B 4.5x better than at 2, F only 1.2x; far-field
     time per evaluation on one CPU thread 34 / 62 / 150 ms ("cells") and 1.5 / 3.1 / 6.3 ms
-    ("fft"), total with the near field 6.6 / 8.0 / 11.1 ms ("fft") (docs/design/dipole.md).
+    ("fft", timed with the host FFT that preceded the device one, which on one CPU thread costs
+    1.25-3x that), total with the near field 6.6 / 8.0 / 11.1 ms (docs/design/dipole.md).
     No effect with far_field = "none"."""
     far_every: Annotated[int, Field(gt=0)] = 1
     """Recompute the far field every this many steps and reuse it in between: each particle takes
