@@ -7,8 +7,8 @@ set of lattice convolutions. They run here on the device, with no host round tri
 
 1. ``scatter_lattice_sources``: the cells' source components (M; Q at order >= 2; S at order 3)
    into complex grids, two real components per grid (real and imaginary part);
-2. a forward 3-D FFT of each grid (``fft_rows`` along the last axis, ``cycle_axes`` to bring the
-   next axis last, three times; axes of at most ``DFT_MAX`` points by ``dft_cycle_axes``, a direct
+2. a forward 3-D FFT of each grid (``fft_rows`` along the last axis, ``transpose_batched`` to
+   bring the next axis last, three times; axes of at most ``DFT_MAX`` points by ``dft_cycle_axes``, a direct
    DFT fused with the cycle);
 3. ``multiply_lattice_spectra``: per frequency, unpack the two real sources of each grid
    (Hermitian symmetry), sum kernel spectrum x source over a table of terms, and pack two real
@@ -60,19 +60,28 @@ def fft_rows_kernel(n: int, rows: int, inverse: bool):
     return fft_rows
 
 
-@wp.kernel
-def cycle_axes(src: wp.array4d[wp.vec2f], due: wp.array[wp.int32], dst: wp.array4d[wp.vec2f]):
-    """dst[b, k, i, j] = src[b, i, j, k]: the last axis moves to the front of the three."""
-    b, i, j, k = wp.tid()
+TRANSPOSE_TILE = 32
+
+
+@wp.kernel(module="unique")
+def transpose_batched(src: wp.array2d[wp.vec2f], rows: int, due: wp.array[wp.int32], dst: wp.array2d[wp.vec2f]):
+    """Per batch b, dst[b C + c, r] = src[b R + r, c] (src (B R, C), dst (B C, R)): with R = A1 A2
+    and C = L, the cycle (B, A1, A2, L) -> (B, L, A1, A2) that brings the next axis last, through 32 x 32 tiles so that reads and writes are both coalesced.
+    Launch tiled over (B, ceil(R / 32), ceil(C / 32)); a tile past a batch's R rows reads the
+    next batch's rows, whose transposed columns fall outside dst and are not stored."""
+    b, ti, tj = wp.tid()
     if due[0] == 0:
         return
-    dst[b, k, i, j] = src[b, i, j, k]
+    cols = src.shape[1]
+    t = wp.tile_load(src, shape=(TRANSPOSE_TILE, TRANSPOSE_TILE), offset=(b * rows + ti * TRANSPOSE_TILE, tj * TRANSPOSE_TILE))
+    wp.tile_store(dst, wp.tile_transpose(t), offset=(b * cols + tj * TRANSPOSE_TILE, ti * TRANSPOSE_TILE))
 
 
 @wp.kernel
 def dft_cycle_axes(src: wp.array4d[wp.vec2f], sign: float, due: wp.array[wp.int32], dst: wp.array4d[wp.vec2f]):
     """dst[b, k, i, j] = sum_l src[b, i, j, l] exp(sign 2 pi i l k / L): a direct DFT along the last
-    axis (for the short axes, where it costs L multiply-adds per value) fused with ``cycle_axes``."""
+    axis (for the short axes, where it costs L multiply-adds per value) fused with the cycle
+    (B, A1, A2, L) -> (B, L, A1, A2)."""
     b, k, i, j = wp.tid()
     if due[0] == 0:
         return

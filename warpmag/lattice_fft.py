@@ -9,7 +9,8 @@ graph-capturable with a fixed domain. The float64 host convolution
 
 Work per call: (sources + 1) / 2 forward and (outputs + 1) / 2 inverse complex 3-D FFTs on the
 padded lattice (two real components per complex grid): order 1: 2 + 5, order 2: 5 + 10,
-order 3: 10 + 17, each three passes of ``tile_fft`` and three axis cycles.
+order 3: 10 + 17, each three passes of ``tile_fft`` (or a direct DFT on axes of up to 16
+points) and three axis cycles (tiled transposes).
 """
 
 from __future__ import annotations
@@ -203,11 +204,15 @@ class LatticeFFT:
                     device=self.device,
                 )
             if n > 1 and shape[1] * shape[2] > 1:
-                wp.launch(
-                    kl.cycle_axes,
-                    dim=shape,
-                    inputs=[bufs[cur].reshape(shape), due],
-                    outputs=[bufs[1 - cur].reshape(new_shape)],
+                # (count, A1, A2, n) -> (count, n, A1, A2): per grid a transpose of (A1 A2, n)
+                r = shape[1] * shape[2]
+                tile = kl.TRANSPOSE_TILE
+                wp.launch_tiled(
+                    kl.transpose_batched,
+                    dim=[count, (r + tile - 1) // tile, (n + tile - 1) // tile],
+                    inputs=[bufs[cur].reshape((count * r, n)), r, due],
+                    outputs=[bufs[1 - cur].reshape((count * n, r))],
+                    block_dim=1 if self.device.is_cpu else 256,
                     device=self.device,
                 )
                 cur = 1 - cur
