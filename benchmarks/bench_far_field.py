@@ -70,7 +70,7 @@ def _git_commit():
 # ------------------------------------------------------------------ speed against error
 
 
-def bench_speed(n, spacing, cell, repeat, sample, device, rng, methods=None):
+def bench_speed(n, spacing, cell, repeat, sample, device, rng, methods=None, block=1):
     x, m = sample_plate_layer(n, spacing, rng)
     x = x.astype(np.float32).astype(np.float64)
     m = m.astype(np.float32).astype(np.float64)
@@ -83,7 +83,7 @@ def bench_speed(n, spacing, cell, repeat, sample, device, rng, methods=None):
     for name, kw in METHODS:
         if methods and name not in methods:
             continue
-        dip = DipoleInteractions(cell * spacing, device=device, profile=True, **kw)
+        dip = DipoleInteractions(cell * spacing, device=device, profile=True, near_block=block, **kw)
         dip.forces(px, pm)  # JIT + allocation
         dip.stage_times.clear()
         wp.synchronize_device(device)
@@ -98,6 +98,9 @@ def bench_speed(n, spacing, cell, repeat, sample, device, rng, methods=None):
             dict(
                 n=n,
                 method=name,
+                near_block=block,
+                cell=cell,
+                neighbors_mean=float(dip.neighbor_count.numpy().mean()),
                 total_ms=1e3 * total,
                 near_ms=st.get("near", 0.0),
                 far_ms=st.get("cells", 0.0) + st.get("far", 0.0) + st.get("assign", 0.0),
@@ -110,13 +113,13 @@ def bench_speed(n, spacing, cell, repeat, sample, device, rng, methods=None):
 
 
 def print_speed(rows, args):
-    print(f"device {wp.get_device(args.device).name}, plate layer, pitch {args.spacing} m, h = {args.cell} pitches")
-    print(f"{'N':>6} {'method':16} {'ms/eval':>8} {'near':>7} {'far':>8} {'M':>6} {'err B':>8} {'err F':>8}")
+    print(f"device {wp.get_device(args.device).name}, plate layer, pitch {args.spacing} m")
+    print(f"{'N':>6} {'block':>5} {'h':>5} {'method':16} {'ms/eval':>8} {'near':>7} {'far':>8} {'M':>6} {'|Omega|':>7} {'err B':>8} {'err F':>8}")
     for r in rows:
         m_count = r["cell_count"]
         print(
-            f"{r['n']:>6} {r['method']:16} {r['total_ms']:8.1f} {r['near_ms']:7.1f} {r['far_ms']:8.1f} "
-            f"{'' if m_count is None else m_count:>6} {r['err_B']:8.2e} {r['err_F']:8.2e}"
+            f"{r['n']:>6} {r['near_block']:>5} {r['cell']:>5.2g} {r['method']:16} {r['total_ms']:8.1f} {r['near_ms']:7.1f} {r['far_ms']:8.1f} "
+            f"{'' if m_count is None else m_count:>6} {r['neighbors_mean']:7.1f} {r['err_B']:8.2e} {r['err_F']:8.2e}"
         )
 
 
@@ -383,7 +386,8 @@ def main(argv=None):
     sp = sub.add_parser("speed", help="speed against error of the far-field methods in a plate layer")
     sp.add_argument("--n", type=int, nargs="+", default=[5000, 20000])
     sp.add_argument("--spacing", type=float, default=1.0e-3, help="lattice pitch of the layer [m]")
-    sp.add_argument("--cell", type=float, default=2.0, help="cell size h in units of the pitch")
+    sp.add_argument("--cell", type=float, nargs="+", default=[2.0], help="cell sizes h in units of the pitch")
+    sp.add_argument("--block", type=int, nargs="+", default=[1], help="near_block values (each with each --cell)")
     sp.add_argument("--repeat", type=int, default=3)
     sp.add_argument("--sample", type=int, default=2000, help="particles checked against the float64 sum")
     sp.add_argument("--methods", nargs="+", default=None, choices=[m[0] for m in METHODS], help="only these rows (default all); the direct \"cells\" rows are O(M^2) in the cells")
@@ -407,8 +411,14 @@ def main(argv=None):
     wp.config.quiet = True
     wp.init()
     if args.part == "speed":
-        rng = np.random.default_rng(args.seed)
-        rows = [r for n in args.n for r in bench_speed(n, args.spacing, args.cell, args.repeat, args.sample, args.device, rng, args.methods)]
+        # the same layer and sample for every block and cell size at one N
+        rows = [
+            r
+            for n in args.n
+            for block in args.block
+            for cell in args.cell
+            for r in bench_speed(n, args.spacing, cell, args.repeat, args.sample, args.device, np.random.default_rng(args.seed), args.methods, block)
+        ]
         print_speed(rows, args)
     elif args.part == "diagnose":
         rows, ncell = diagnose(args.n, args.spacing, args.cell, args.sample, args.seed)
@@ -429,7 +439,7 @@ def main(argv=None):
             warp=wp.config.version,
             device=wp.get_device(args.device).name,
             commit=_git_commit(),
-            precision="float32 pairs, float64 sums; FFT float64 on host",
+            precision="float32 pairs, float64 sums; FFT float32 on the device",
             args=vars(args),
         )
         with open(args.json, "w") as fh:

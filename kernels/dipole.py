@@ -264,10 +264,11 @@ def dipole_cell_coord(x: wp.vec3, inv_h: float):
 
 
 @wp.func
-def dipole_cells_adjacent(a: wp.vec3i, b: wp.vec3i):
-    """True when cells ``a`` and ``b`` differ by at most 1 on every axis (same 3x3x3 block)."""
+def dipole_cells_adjacent(a: wp.vec3i, b: wp.vec3i, block: int):
+    """True when cells ``a`` and ``b`` differ by at most ``block`` on every axis (the same
+    (2 block + 1)^3 block; ``block = 1`` is the paper's 27 cells)."""
     d = a - b
-    return wp.abs(d[0]) <= 1 and wp.abs(d[1]) <= 1 and wp.abs(d[2]) <= 1
+    return wp.abs(d[0]) <= block and wp.abs(d[1]) <= block and wp.abs(d[2]) <= block
 
 
 # ---------------------------------------------------------------------------------------------
@@ -302,6 +303,7 @@ def eval_dipole_near(
     grid: wp.uint64,
     query_radius: float,
     inv_h: float,
+    block: int,
     near_rule: int,
     cutoff: float,
     softening: int,
@@ -337,7 +339,7 @@ def eval_dipole_near(
         x_j = particle_pos[j]
         r = x_i - x_j
         if near_rule == NEAR_RULE_BLOCK:
-            if not dipole_cells_adjacent(c_i, dipole_cell_coord(x_j, inv_h)):
+            if not dipole_cells_adjacent(c_i, dipole_cell_coord(x_j, inv_h), block):
                 continue
         else:
             if wp.length(r) >= cutoff:
@@ -682,6 +684,7 @@ def eval_far_cells_direct(
     run_count: wp.array[wp.int32],
     want_grad: int,
     far_due: wp.array[wp.int32],
+    block: int,
     # out:
     cell_field_out: wp.array[wp.vec3],
     cell_field_grad_out: wp.array[wp.mat33],
@@ -702,7 +705,7 @@ def eval_far_cells_direct(
     b = wp.vec3d(0.0)
     g = wp.mat33d(0.0)
     for s in range(count):
-        if dipole_cells_adjacent(c_t, cell_coord[s]):
+        if dipole_cells_adjacent(c_t, cell_coord[s], block):
             continue
         r = x_t - cell_pos[s]
         m_s = cell_moment[s]
@@ -779,6 +782,7 @@ def eval_far_cells_direct_order2(
     cell_quad: wp.array[wp.mat33],
     run_count: wp.array[wp.int32],
     far_due: wp.array[wp.int32],
+    block: int,
     # out:
     cell_field_out: wp.array[wp.vec3],
     cell_field_grad_out: wp.array[wp.mat33],
@@ -806,7 +810,7 @@ def eval_far_cells_direct_order2(
     g = wp.mat33d(0.0)
     h = vec10d()
     for s in range(count):
-        if dipole_cells_adjacent(c_t, cell_coord[s]):
+        if dipole_cells_adjacent(c_t, cell_coord[s], block):
             continue
         b_s, g_s, h_s = far_pair_order2(cell_moment[s], cell_quad[s], x_t - cell_pos[s])
         b += wp.vec3d(b_s)
@@ -967,6 +971,7 @@ def eval_far_cells_direct_order3(
     cell_oct: wp.array[vec10f],
     run_count: wp.array[wp.int32],
     far_due: wp.array[wp.int32],
+    block: int,
     # out:
     cell_field_out: wp.array[wp.vec3],
     cell_field_grad_out: wp.array[wp.mat33],
@@ -995,7 +1000,7 @@ def eval_far_cells_direct_order3(
     h = vec10d()
     k = vec15d()
     for s in range(count):
-        if dipole_cells_adjacent(c_t, cell_coord[s]):
+        if dipole_cells_adjacent(c_t, cell_coord[s], block):
             continue
         b_s, g_s, h_s, k_s = far_pair_order3(cell_moment[s], cell_quad[s], cell_oct[s], x_t - cell_pos[s])
         b += wp.vec3d(b_s)

@@ -28,6 +28,7 @@ def eval_charge_near(
     grid: wp.uint64,
     query_radius: float,
     inv_h: float,
+    block: int,
     want_grad: int,
     # State in:
     particle_pos: wp.array[wp.vec3],
@@ -52,7 +53,7 @@ def eval_charge_near(
         if j == i:
             continue
         x_j = particle_pos[j]
-        if not dipole_cells_adjacent(c_i, dipole_cell_coord(x_j, inv_h)):
+        if not dipole_cells_adjacent(c_i, dipole_cell_coord(x_j, inv_h), block):
             continue
         count += 1
         m_j = particle_moment[j]
@@ -74,6 +75,7 @@ def eval_charge_wrench(
     grid: wp.uint64,
     query_radius: float,
     inv_h: float,
+    block: int,
     # State in:
     particle_pos: wp.array[wp.vec3],
     particle_moment: wp.array[wp.vec3],
@@ -114,7 +116,7 @@ def eval_charge_wrench(
             if j == i:
                 continue
             x_j = particle_pos[j]
-            if not dipole_cells_adjacent(c_i, dipole_cell_coord(x_j, inv_h)):
+            if not dipole_cells_adjacent(c_i, dipole_cell_coord(x_j, inv_h), block):
                 continue
             m_j = particle_moment[j]
             if wp.length(m_j) == 0.0:

@@ -872,9 +872,12 @@ B = [0.0, 0.0, 0.02]
     ("far_every = -2", "far_every"),
     ("far_every = 1.5", "far_every"),
     ('far_every = "every"', "far_every"),
+    ("near_block = 0", "near_block"),
+    ("near_block = 4", "near_block"),
+    ("near_block = 1.5", "near_block"),
 ])
 def test_scene_keys_reject_bad_values(text, key):
-    """Reject a bad far_order / far_every with a message naming the key."""
+    """Reject a bad far_order / far_every / near_block with a message naming the key."""
     with pytest.raises(SceneError, match=f"magnetics.{key}"):
         parse_scene(STAGE_SCENE.format(far="cells", extra=text), path="<test>")
 
@@ -902,6 +905,7 @@ def test_stage_passes_far_order_and_far_every(device, far, capturable):
     sim = warpmag.Simulation.from_arrays(scene, pos, quat, axes, device=device)
     stage = next(s for s in sim.solver.stages if s.name == "magnetics")
     assert stage.dipoles.far_order == 2 and stage.dipoles.far_every == 3
+    assert stage.dipoles.near_block == 1
     assert stage.capturable == capturable
     seen = []
     for _ in range(7):
@@ -910,3 +914,21 @@ def test_stage_passes_far_order_and_far_every(device, far, capturable):
     assert seen == [True, False, False, True, False, False, True]
     default = parse_scene(STAGE_SCENE.format(far=far, extra=""), path="<test>")
     assert default.magnetics.far_order == 1 and default.magnetics.far_every == 1
+
+
+def test_stage_passes_near_block(device):
+    """The scene's near_block reaches the stage's dipoles (and with it the 5x5x5 near set)."""
+    rng = np.random.default_rng(3)
+    n = 80
+    pos = np.column_stack([rng.uniform(-4e-3, 4e-3, (n, 2)), rng.uniform(0.1e-3, 0.3e-3, n)])
+    quat = np.tile([0, 0, 0, 1.0], (n, 1))
+    axes = np.tile([0.3e-3, 0.1e-3, 0.1e-3], (n, 1))
+    counts = {}
+    for block in (1, 2):
+        scene = parse_scene(STAGE_SCENE.format(far="fft", extra=f"near_block = {block}\ncell_size = 1.0e-3"), path="<test>")
+        sim = warpmag.Simulation.from_arrays(scene, pos, quat, axes, device=device)
+        stage = next(s for s in sim.solver.stages if s.name == "magnetics")
+        assert stage.dipoles.near_block == block
+        sim.step(1)
+        counts[block] = stage.dipoles.neighbor_count.numpy().sum()
+    assert counts[2] > counts[1]

@@ -127,3 +127,60 @@ def test_device_fft_particles_outside_domain_get_no_far_field(device):
     # the same cells without the outsiders: the same far field for the insiders
     ref = _run(pos[:-3], mom[:-3], 1e-3, 2, device, domain=dom)
     np.testing.assert_allclose(b_far[:-3], ref.far_part()[0].numpy(), rtol=0, atol=RTOL * np.abs(b_far).max())
+
+
+# ------------------------------------------------------------------ the near block's width
+
+
+def _layer(n, seed, spacing=1e-3):
+    from warpmag.dipole import sample_plate_layer
+
+    rng = np.random.default_rng(seed)
+    x, m = sample_plate_layer(n, spacing, rng)
+    return x.astype(np.float32).astype(np.float64), m.astype(np.float32).astype(np.float64)
+
+
+def test_near_block_2_near_set_and_far_field(device):
+    """near_block = 2: the near set is exactly the 5x5x5 cell block (brute-force count with the
+    same float32 cells), the device FFT equals the float64 host convolution with that block
+    excluded, and the direct "cells" sum with the lattice source gives the same cell fields."""
+    x, m = _layer(1200, 21)
+    h = 2e-3
+    dip = _run(x, m, h, 2, device, near_block=2)
+    inv_h = np.float32(1.0) / np.float32(h)
+    cells = np.floor(x.astype(np.float32) * inv_h).astype(np.int64)
+    adjacent = np.abs(cells[:, None, :] - cells[None, :, :]).max(-1) <= 2
+    np.fill_diagonal(adjacent, False)
+    np.testing.assert_array_equal(dip.neighbor_count.numpy(), adjacent.sum(1))
+    c = dip.cells()
+    dims = dip._dims
+    co = c["coord"]
+    keys = co[:, 0] + dims[0] * (co[:, 1] + dims[1] * co[:, 2])
+    ref = far_field_fft_lattice(keys, c["moment"].astype(np.float64), dims, h, quads=c["quad"].astype(np.float64), block=2)
+    for name, r in zip(("field", "field_grad", "field_hess"), ref):
+        assert np.abs(c[name] - r).max() < RTOL * np.abs(r).max(), name
+    # the block-1 reference differs: the cells at distance 2 are in it
+    ref1 = far_field_fft_lattice(keys, c["moment"].astype(np.float64), dims, h, quads=c["quad"].astype(np.float64), block=1)
+    assert np.abs(c["field"] - ref1[0]).max() > 100 * RTOL * np.abs(ref1[0]).max()
+    direct = DipoleInteractions(cell_size=h, far_field="cells", far_order=2, cell_source="lattice", near_block=2, device=device)
+    direct.compute(wp.array(x, dtype=wp.vec3, device=device), wp.array(m, dtype=wp.vec3, device=device))
+    cd = direct.cells()
+    np.testing.assert_allclose(cd["field"], c["field"], rtol=0, atol=RTOL * np.abs(c["field"]).max())
+
+
+def test_near_block_2_beats_block_1_at_like_near_work(device):
+    """The point of a wider block: with cells of 2 pitches (5x5x5 block, ~100 neighbours) the
+    order-2 far field is several times more accurate than with cells of 4 pitches (3x3x3 block,
+    ~150 neighbours), against the float64 O(N^2) sum."""
+    from warpmag.dipole import dipole_fields_direct
+
+    x, m = _layer(3000, 5)
+    ref, _ = dipole_fields_direct(x, m)
+    errs, near = {}, {}
+    for block, cell in ((1, 4e-3), (2, 2e-3)):
+        dip = _run(x, m, cell, 2, device, near_block=block)
+        b = dip._field.numpy().astype(np.float64)
+        errs[block] = np.sqrt(((b - ref) ** 2).sum() / (ref**2).sum())
+        near[block] = dip.neighbor_count.numpy().mean()
+    assert near[2] < near[1]
+    assert errs[2] < 0.5 * errs[1], errs

@@ -46,7 +46,7 @@ FAR_ORDERS = (1, 2, 3)
 _CELL_SOURCES = {"moment": 0, "centroid": 1, "lattice": 2}
 _FAR_ASSIGN = {"constant": 0, "taylor": 1}
 _GRID_CELLS_MAX = 1 << 23  # hash-grid cells (8 bytes each) of the near-field grid
-_QUERY_PAD = 1.0e-3  # query radius = h (1 + pad): covers the 3x3x3 block despite float32 rounding
+_QUERY_PAD = 1.0e-3  # query radius = h (near_block + pad): covers the block despite float32 rounding
 
 
 class DipoleInteractions:
@@ -65,9 +65,9 @@ class DipoleInteractions:
 
     Args:
         cell_size: Cell edge h [m] of the hash grid and of the far-field cells. Omega_i is the
-            3x3x3 block of cells around particle i's cell, c = floor(x / h).
+            block of (2 ``near_block`` + 1)^3 cells around particle i's cell, c = floor(x / h).
         far_field: ``"none"`` (near field only), ``"cells"`` (virtual dipoles, direct O(M^2)
-            sum), or ``"fft"`` (virtual dipoles at cell centres, FFT convolution on the host).
+            sum), or ``"fft"`` (virtual dipoles at cell centres, FFT convolution on the device).
         cutoff: Only with ``far_field="none"``: replace the cell block by the sphere
             |x_i - x_j| < cutoff [m], cutoff <= cell_size. ``None`` keeps the block.
         cell_source: Where a cell's virtual dipole sits for ``"cells"``: ``"moment"`` (moment-
@@ -91,6 +91,10 @@ class DipoleInteractions:
             device (a captured graph replays it). ``1`` (default): every call, as before. With
             ``far_every > 1`` the cell gradient is always computed, also for ``want_grad=False``,
             because a later call may reuse it.
+        near_block: Half-width of the near block in cells: ``1`` (default, the paper's 3x3x3
+            block) or ``2`` (5x5x5) or ``3``. A wider block with smaller cells keeps the far cells
+            better separated (the nearest far cell is block + 1 cells away) for about the same
+            near-field work: the far field's error falls faster than the near set grows.
         device: Warp device.
         grid_dim_max: Upper bound on the hash grid's cells per axis (cells beyond alias,
             which only adds candidates that the near rule then rejects).
@@ -112,6 +116,7 @@ class DipoleInteractions:
         far_assign: str = "taylor",
         far_order: int = 1,
         far_every: int = 1,
+        near_block: int = 1,
         device=None,
         grid_dim_max: int = 1024,
         profile: bool = False,
@@ -136,6 +141,11 @@ class DipoleInteractions:
         self.far_assign = far_assign
         self.far_order = int(far_order)
         self.far_every = int(far_every)
+        if isinstance(near_block, bool) or near_block not in (1, 2, 3):
+            raise ValueError(f"near_block must be 1, 2 or 3, got {near_block!r}")
+        self.near_block = int(near_block)
+        self.query_radius = self.cell_size * (self.near_block + _QUERY_PAD)
+        """Hash-grid query radius [m]: reaches every cell of the near block despite float32 rounding."""
         self.device = wp.get_device(device)
         self.grid_dim_max = int(grid_dim_max)
         self.profile = profile
@@ -252,7 +262,7 @@ class DipoleInteractions:
             # build once on placeholder points so the grid's buffers exist before any capture
             self._build_grid(wp.zeros(n, dtype=wp.vec3, device=d), self._dims)
             if self.far_field == "fft" and self._lattice_fft is None:
-                self._lattice_fft = LatticeFFT(self._dims, self.cell_size, self.far_order, d)
+                self._lattice_fft = LatticeFFT(self._dims, self.cell_size, self.far_order, d, block=self.near_block)
 
     def _smear(self) -> wp.array:
         if self.charge_smear is None:
@@ -291,13 +301,14 @@ class DipoleInteractions:
             self._dims = (b[3:] - b[:3] + 1).astype(np.int64)
 
     def _build_grid(self, positions: wp.array, dims: np.ndarray):
-        # >= 4 cells per axis: a padded query spans up to 4 cells, which must not alias; the
+        # >= 2 block + 2 cells per axis: a padded query spans up to that many, which must not alias; the
         # lattice itself where it fits (a grid smaller than the plate aliases distant cells,
         # and every query then walks their particles too), at most _GRID_CELLS_MAX cells
-        gd = np.clip(np.asarray(dims, dtype=np.int64) + 2, 4, self.grid_dim_max)
+        span = 2 * self.near_block + 2
+        gd = np.clip(np.asarray(dims, dtype=np.int64) + 2, span, self.grid_dim_max)
         total = float(np.prod(gd))
         if total > _GRID_CELLS_MAX:
-            gd = np.maximum(4, (gd / (total / _GRID_CELLS_MAX) ** (1.0 / 3.0)).astype(np.int64))
+            gd = np.maximum(span, (gd / (total / _GRID_CELLS_MAX) ** (1.0 / 3.0)).astype(np.int64))
         gd = tuple(int(v) for v in gd)
         if self._grid is None or gd != self._grid_dims:
             self._grid = wp.HashGrid(*gd, device=self.device)
@@ -312,7 +323,7 @@ class DipoleInteractions:
             wp.launch(
                 knc.eval_charge_near,
                 dim=positions.shape[0],
-                inputs=[self._grid.id, self.cell_size * (1.0 + _QUERY_PAD), self._inv_h, int(want_grad), positions, moments, self.charge_offsets, self._smear()],
+                inputs=[self._grid.id, self.query_radius, self._inv_h, self.near_block, int(want_grad), positions, moments, self.charge_offsets, self._smear()],
                 outputs=[self._near_field, self._near_grad, self.neighbor_count],
                 device=self.device,
             )
@@ -323,8 +334,9 @@ class DipoleInteractions:
             dim=positions.shape[0],
             inputs=[
                 self._grid.id,
-                self.cell_size * (1.0 + _QUERY_PAD),
+                self.query_radius,
                 self._inv_h,
+                self.near_block,
                 rule,
                 float(self.cutoff or 0.0),
                 int(self.softening_radius is not None),
@@ -411,7 +423,7 @@ class DipoleInteractions:
             wp.launch(
                 kd.eval_far_cells_direct_order3,
                 dim=n,
-                inputs=[self._cell_coord, self._cell_pos, self._cell_moment, self._cell_quad, self._cell_oct, self._run_count, self._far_due],
+                inputs=[self._cell_coord, self._cell_pos, self._cell_moment, self._cell_quad, self._cell_oct, self._run_count, self._far_due, self.near_block],
                 outputs=[self._cell_field, self._cell_grad, self._cell_hess, self._cell_d3],
                 device=self.device,
             )
@@ -420,7 +432,7 @@ class DipoleInteractions:
             wp.launch(
                 kd.eval_far_cells_direct_order2,
                 dim=n,
-                inputs=[self._cell_coord, self._cell_pos, self._cell_moment, self._cell_quad, self._run_count, self._far_due],
+                inputs=[self._cell_coord, self._cell_pos, self._cell_moment, self._cell_quad, self._run_count, self._far_due, self.near_block],
                 outputs=[self._cell_field, self._cell_grad, self._cell_hess],
                 device=self.device,
             )
@@ -428,7 +440,7 @@ class DipoleInteractions:
         wp.launch(
             kd.eval_far_cells_direct,
             dim=n,
-            inputs=[self._cell_coord, self._cell_pos, self._cell_moment, self._run_count, int(want_grad), self._far_due],
+            inputs=[self._cell_coord, self._cell_pos, self._cell_moment, self._run_count, int(want_grad), self._far_due, self.near_block],
             outputs=[self._cell_field, self._cell_grad],
             device=self.device,
         )
@@ -441,7 +453,7 @@ class DipoleInteractions:
         if lf is None or lf.dims != dims:
             # a new lattice (without a fixed domain, when the particles' bounding box changes):
             # its kernel spectra, once, on the host
-            lf = self._lattice_fft = LatticeFFT(dims, self.cell_size, self.far_order, self.device)
+            lf = self._lattice_fft = LatticeFFT(dims, self.cell_size, self.far_order, self.device, block=self.near_block)
         lf.run(
             self._run_key,
             self._run_count,
@@ -662,7 +674,7 @@ class DipoleInteractions:
 # ---------------------------------------------------------------------------------------------
 
 
-def _lattice_offsets(dims):
+def _lattice_offsets(dims, block: int = 1):
     """Cell offsets of the zero-padded (z, y, x) lattice: (padded shape, unit directions
     (3, Pz, Py, Px) in world order x, y, z, distances in cells (1 inside the block), mask of the
     offsets outside the 3x3x3 block |d|_inf <= 1)."""
@@ -675,19 +687,19 @@ def _lattice_offsets(dims):
     dz, dy, dx = np.meshgrid(*axes_d, indexing="ij")
     d = np.stack([dx, dy, dz])
     dist = np.sqrt((d * d).sum(0))
-    keep = np.abs(d).max(0) > 1.0
+    keep = np.abs(d).max(0) > float(block)
     safe = np.where(keep, dist, 1.0)
     return shape, d / safe, safe, keep
 
 
-def _lattice_kernels(dims: tuple[int, int, int], h: float) -> tuple[tuple[int, ...], np.ndarray, np.ndarray]:
+def _lattice_kernels(dims: tuple[int, int, int], h: float, block: int = 1) -> tuple[tuple[int, ...], np.ndarray, np.ndarray]:
     """Spectra of the far-field dipole kernels on the zero-padded (z, y, x) lattice.
 
     Returns (padded shape, T_hat (3, 3, ...), T3_hat (3, 3, 3, ...)) with
     T_ab = k/r^3 (3 n_a n_b - delta_ab) and T3_abc = 3k/r^4 (n_a d_bc + n_b d_ac + n_c d_ab - 5 n_a n_b n_c),
     so B_a = T_ab m_b and G_ab = T3_abc m_c; both are zero on the 3x3x3 block |d|_inf <= 1.
     """
-    shape, nvec, safe, keep = _lattice_offsets(dims)
+    shape, nvec, safe, keep = _lattice_offsets(dims, block)
     r = safe * h
     eye = np.eye(3)[:, :, None, None, None]
     t2 = MU0_OVER_4PI / r**3 * (3.0 * nvec[:, None] * nvec[None, :] - eye) * keep
@@ -766,14 +778,14 @@ def _inverse_power_derivative(nvec: np.ndarray, idx: tuple[int, ...]) -> np.ndar
     return 105.0 * n[0] * n[1] * n[2] * n[3] - 15.0 * nnd + 3.0 * dd
 
 
-def _lattice_derivative_spectra(dims: tuple[int, int, int], h: float, orders=(2, 3, 4)) -> tuple[tuple[int, ...], dict]:
+def _lattice_derivative_spectra(dims: tuple[int, int, int], h: float, orders=(2, 3, 4), block: int = 1) -> tuple[tuple[int, ...], dict]:
     """Spectra of the far-field kernels k d^n(1/r), n in ``orders``, on the padded lattice.
 
     Returns (padded shape, {sorted index tuple: spectrum}), one spectrum per distinct component
     (6 + 10 + 15 for n = 2, 3, 4 at order 2, + 21 for n = 5 at order 3; every derivative tensor
     of 1/r is fully symmetric), zero on the 3x3x3 block.
     """
-    shape, nvec, safe, keep = _lattice_offsets(dims)
+    shape, nvec, safe, keep = _lattice_offsets(dims, block)
     inv_r = keep / (safe * h)
     ax = (-3, -2, -1)
     spectra = {}
@@ -784,7 +796,7 @@ def _lattice_derivative_spectra(dims: tuple[int, int, int], h: float, orders=(2,
     return shape, spectra
 
 
-def _far_field_fft_moments(keys, moments, quads, octs, dims, h, cache):
+def _far_field_fft_moments(keys, moments, quads, octs, dims, h, cache, block=1):
     """``far_field_fft_lattice`` with first moments (order 2) and, given ``octs``, second moments (order 3).
 
     With T^(n) = k d^n(1/r) (fully symmetric), Q = ``quads`` (symmetric) and S = ``octs`` (fully
@@ -801,11 +813,11 @@ def _far_field_fft_moments(keys, moments, quads, octs, dims, h, cache):
     """
     order = 2 if octs is None else 3
     nx, ny, nz = (int(v) for v in dims)
-    ck = ((nx, ny, nz), float(h), order)
+    ck = ((nx, ny, nz), float(h), order, int(block))
     if cache is not None and ck in cache:
         shape, spec = cache[ck]
     else:
-        shape, spec = _lattice_derivative_spectra((nx, ny, nz), h, orders=tuple(range(2, order + 3)))
+        shape, spec = _lattice_derivative_spectra((nx, ny, nz), h, orders=tuple(range(2, order + 3)), block=block)
         if cache is not None:
             cache.clear()
             cache[ck] = (shape, spec)
@@ -864,6 +876,7 @@ def far_field_fft_lattice(
     cache: dict | None = None,
     quads: np.ndarray | None = None,
     octs: np.ndarray | None = None,
+    block: int = 1,
 ) -> tuple[np.ndarray, ...]:
     """Far field of lattice virtual dipoles at occupied cells, by zero-padded FFT convolution.
 
@@ -877,6 +890,7 @@ def far_field_fft_lattice(
             symmetric and traceless (``far_order=2``; see ``kernels.dipole``).
         octs: Optional second moments [A·m⁴] about the lattice points, shape (M, 3, 3, 3),
             fully symmetric and traceless (``far_order=3``; needs ``quads``).
+        block: Half-width of the excluded near block in cells (``near_block``).
 
     Returns:
         ``(field, field_grad)`` at the occupied cells' centres: (M, 3) [T] and (M, 3, 3) [T/m],
@@ -889,13 +903,13 @@ def far_field_fft_lattice(
         if quads is None:
             raise ValueError("octs needs quads")
     if quads is not None:
-        return _far_field_fft_moments(keys, moments, quads, octs, dims, h, cache)
+        return _far_field_fft_moments(keys, moments, quads, octs, dims, h, cache, block)
     nx, ny, nz = (int(v) for v in dims)
-    ck = ((nx, ny, nz), float(h))
+    ck = ((nx, ny, nz), float(h), int(block))
     if cache is not None and ck in cache:
         shape, t2h, t3h = cache[ck]
     else:
-        shape, t2h, t3h = _lattice_kernels((nx, ny, nz), h)
+        shape, t2h, t3h = _lattice_kernels((nx, ny, nz), h, block)
         if cache is not None:
             cache.clear()  # one lattice at a time: spectra are large and dims change rarely
             cache[ck] = (shape, t2h, t3h)

@@ -85,8 +85,8 @@ def _inverse_power_derivative(nvec, idx):
     return f(nvec, idx)
 
 
-def lattice_spectra(dims, h: float, order: int) -> tuple[np.ndarray, float]:
-    """Kernel spectra k d^n(1/r) on the padded lattice, float64, one row per spectrum key of
+def lattice_spectra(dims, h: float, order: int, block: int = 1) -> tuple[np.ndarray, float]:
+    """Kernel spectra k d^n(1/r) on the padded lattice outside the near block |d|_inf <= ``block``, float64, one row per spectrum key of
     ``term_table`` (real part for even n, imaginary part for odd n), shape (S, Pz*Py*Px), and the
     largest relative size of the discarded part (round-off: the lattice offsets are symmetric).
 
@@ -103,7 +103,7 @@ def lattice_spectra(dims, h: float, order: int) -> tuple[np.ndarray, float]:
     dz, dy, dx = np.meshgrid(*[a[0] for a in axes], indexing="ij")
     vz, vy, vx = np.meshgrid(*[a[1] for a in axes], indexing="ij")
     d = np.stack([dx, dy, dz])
-    keep = (np.abs(d).max(0) > 1.0) & vz & vy & vx
+    keep = (np.abs(d).max(0) > float(block)) & vz & vy & vx
     dist = np.sqrt((d * d).sum(0))
     safe = np.where(keep, dist, 1.0)
     nvec = d / safe
@@ -131,17 +131,18 @@ def _fft_block_dim(n: int, device) -> int:
 class LatticeFFT:
     """Device far-field convolution for one lattice, cell size and order (see the module doc)."""
 
-    def __init__(self, dims, h: float, order: int, device):
+    def __init__(self, dims, h: float, order: int, device, block: int = 1):
         self.dims = tuple(int(v) for v in dims)
         self.h = float(h)
         self.order = int(order)
+        self.block = int(block)
         self.device = wp.get_device(device)
         self.padded = padded_shape(self.dims)
         px, py, pz = self.padded
         self.size = px * py * pz
         # in cell units (h = 1): a rank-r output is h^-(r + 2) times its value in them, once the
         # sources of rank p are given as (source) / h^(p - 1)
-        spectra, self.spectrum_asymmetry = lattice_spectra(self.dims, 1.0, self.order)
+        spectra, self.spectrum_asymmetry = lattice_spectra(self.dims, 1.0, self.order, self.block)
         keys, starts, srcs, specs, coefs = term_table(self.order)
         d = self.device
         self._spectra = wp.array(spectra.astype(np.float32), dtype=wp.float32, device=d)

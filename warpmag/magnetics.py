@@ -73,6 +73,7 @@ class MagneticStage:
                 far_field=config.far_field,
                 far_order=config.far_order,
                 far_every=config.far_every,
+                near_block=config.near_block,
                 device=dev,
                 domain=self.domain,
             )
@@ -185,8 +186,9 @@ class MagneticStage:
             dim=model.particle_count,
             inputs=[
                 d._grid.id,
-                d.cell_size * (1.0 + 1.0e-3),
+                d.query_radius,
                 d._inv_h,
+                d.near_block,
                 state.particle_pos,
                 state.particle_moment,
                 self.offsets,

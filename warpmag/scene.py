@@ -403,6 +403,11 @@ class MagneticsSection(_Strict):
     field is exact every step. 1 recomputes it on every evaluation. In bar_magnet, once the
     moments had built up, 10 changed the dipole field by 4e-4 to 6e-4 (relative RMS) against a
     fresh far field, the first steps after strewing by up to 2e-2 (docs/design/dipole.md)."""
+    near_block: Literal[1, 2, 3] = 1
+    """Half-width of the near block in cells: the near field is the exact sum over the
+    (2 near_block + 1)^3 cells around a particle's cell, the far field covers the cells beyond.
+    1 is the paper's 3 x 3 x 3 block; 2 with cells of 2/5 the size does about the same near-field
+    work and keeps the far cells better separated (docs/design/dipole.md has the measured errors)."""
     cell_size: NonNegFloat = 0.0
     """Cell edge of the near-field grid [m]; 0 picks 4 x the largest semi-axis."""
     close_range: Literal["charges", "point"] = "charges"
