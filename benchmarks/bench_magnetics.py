@@ -55,6 +55,7 @@ plate = false
 far_field = "{far}"
 far_order = {order}
 far_every = {every}
+near_block = {block}
 sweeps = {sweeps}
 cell_size = {cell}
 close_range = "point"
@@ -87,7 +88,7 @@ def _timed(device, fn, repeat):
     return 1e3 * (time.perf_counter() - t0) / repeat
 
 
-def bench_one(n, far, sweeps, spacing, cell, repeat, sample, device, rng, order=1, every=1):
+def bench_one(n, far, sweeps, spacing, cell, repeat, sample, device, rng, order=1, every=1, block=1):
     x, _ = sample_plate_layer(n, spacing, rng)
     size = np.ceil(np.sqrt(n)) * spacing
     x[:, :2] -= 0.5 * size
@@ -95,7 +96,7 @@ def bench_one(n, far, sweeps, spacing, cell, repeat, sample, device, rng, order=
     ang = rng.uniform(0.0, 2.0 * np.pi, n)
     quat = np.column_stack([np.zeros(n), np.zeros(n), np.sin(ang / 2), np.cos(ang / 2)])
     axes = np.tile([0.5e-3, 0.1e-3, 0.1e-3], (n, 1))
-    scene = parse_scene(SCENE.format(size=1.02 * size, far=far, order=order, every=every, sweeps=sweeps, cell=cell * spacing), path="<bench>")
+    scene = parse_scene(SCENE.format(size=1.02 * size, far=far, order=order, every=every, block=block, sweeps=sweeps, cell=cell * spacing), path="<bench>")
     sim = warpmag.Simulation.from_arrays(scene, x, quat, axes, device=device)
     stage = next(s for s in sim.solver.stages if s.name == "magnetics")
     model, st = sim.model, sim.wp_state
@@ -128,7 +129,7 @@ def bench_one(n, far, sweeps, spacing, cell, repeat, sample, device, rng, order=
             device=model.device,
         )
 
-    row = dict(n=n, far_field=far, far_order=order, far_every=every, sweeps=sweeps, capturable=stage.capturable)
+    row = dict(n=n, far_field=far, far_order=order, far_every=every, near_block=block, sweeps=sweeps, capturable=stage.capturable)
     row["ext_ms"] = _timed(device, ext, repeat)
     row["bind_ms"] = _timed(device, lambda: dip.bind(st.particle_pos), repeat)
     row["sweeps_ms"] = _timed(device, sweep_all, repeat)
@@ -162,6 +163,7 @@ def main(argv=None):
     p.add_argument("--sweeps", type=int, default=2)
     p.add_argument("--order", type=int, default=1, help="magnetics.far_order")
     p.add_argument("--every", type=int, default=1, help="magnetics.far_every")
+    p.add_argument("--block", type=int, default=1, help="magnetics.near_block")
     p.add_argument("--spacing", type=float, default=1.2e-3, help="lattice pitch of the layer [m]")
     p.add_argument("--cell", type=float, default=2.0, help="cell size in units of the pitch")
     p.add_argument("--repeat", type=int, default=3)
@@ -173,13 +175,13 @@ def main(argv=None):
     wp.init()
     rng = np.random.default_rng(args.seed)
     rows = [
-        bench_one(n, far, args.sweeps, args.spacing, args.cell, args.repeat, args.sample, args.device, rng, order=args.order, every=args.every)
+        bench_one(n, far, args.sweeps, args.spacing, args.cell, args.repeat, args.sample, args.device, rng, order=args.order, every=args.every, block=args.block)
         for n in args.n
         for far in args.far
     ]
     print(
         f"device {wp.get_device(args.device).name}, pitch {args.spacing} m, cell {args.cell} pitches, sweeps {args.sweeps}, "
-        f"far_order {args.order}, far_every {args.every}"
+        f"far_order {args.order}, far_every {args.every}, near_block {args.block}"
     )
     keys = ("ext_ms", "bind_ms", "sweeps_ms", "final_ms", "forces_ms", "stage_ms")
     print(f"{'N':>6} {'far':>6} {'graph':>5} " + " ".join(f"{k[:-3]:>8}" for k in keys) + f" {'|Omega|':>7} {'err B':>8} {'err F':>8}")

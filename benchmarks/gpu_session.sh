@@ -77,6 +77,7 @@ elif [ "$part" = core ]; then
   t 80 python3 benchmarks/bench_contacts.py --device $dev --n 1000000 --spread 1 --jitter 2 10 --repeat 3 --json "$OUT/json/contacts.json"
   t 50 python3 benchmarks/bench_render.py --device $dev --particles 1000000 --width 1920 --height 1080 --frames 3 --output "$OUT/json/render.json"
   t 70 python3 benchmarks/bench_magnetics.py --device $dev --n 1000000 --far none fft --order 3 --cell 5 --sample 200 --json "$OUT/json/magnetics_1e6.json"
+  t 60 python3 benchmarks/bench_magnetics.py --device $dev --n 1000000 --far fft --order 3 --cell 2 --block 2 --sample 200 --json "$OUT/json/magnetics_1e6_block2.json"
 elif [ "$part" = bench ]; then
   nvidia-smi -L
   t 120 python3 -m pytest tests -q -x --device $dev -p no:cacheprovider --deselect tests/test_scenes.py 2>&1 | grep -E "^(FAILED|ERROR|E )|passed|failed" | head -40
