@@ -6,7 +6,7 @@
 #   part "short":  tests, step, renderer and contact benchmarks, one full bar_magnet run (one call)
 #   part "probe":  the test suite, step times, contacts (with kernel registers/spills), renderer,
 #                  magnetics at 1e6 with the device FFT far field (about 9 minutes)
-#   part "core":   contact and device-FFT tests on cuda, step times, contacts/renderer/magnetics at 1e6 (6 min)
+#   part "core":   device-FFT tests on cuda, step times, contacts/renderer/magnetics at 1e6 (5 min)
 #   part "tiny":   step, contact and renderer benchmarks and one bar_magnet run (a few minutes)
 # usage: OUT=/tmp/out benchmarks/gpu_session.sh tiny|short|bench|scenes|scenes2
 #
@@ -68,16 +68,15 @@ elif [ "$part" = probe ]; then
   t 60 python3 benchmarks/bench_render.py --device $dev --particles 1000000 --width 1920 --height 1080 --frames 3 --output "$OUT/json/render.json"
   t 80 python3 benchmarks/bench_magnetics.py --device $dev --n 1000000 --far none fft --order 3 --cell 5 --sample 200 --json "$OUT/json/magnetics_1e6.json"
 elif [ "$part" = core ]; then
-  # the goals' numbers in about 6 minutes: device-FFT tests on cuda, step times, and contacts,
+  # the goals' numbers in about 5 minutes: device-FFT tests on cuda, step times, and contacts,
   # renderer and magnetics (device FFT far field, both near blocks) at 1e6
   nvidia-smi -L
-  t 45 python3 -m pytest tests/test_lattice_fft.py -q -x --device $dev -p no:cacheprovider 2>&1 | grep -E "^(FAILED|ERROR|E )|passed|failed" | head -20
-  t 50 python3 -m warpmag bench --device $dev -f "bar_magnet$|two_solenoids|four_wires" --steps 100 --output "$OUT/json/step.json"
-  t 35 python3 -m warpmag bench --device $dev -f "bar_magnet_1e6" --steps 30 --output "$OUT/json/step_1e6.json"
-  t 60 python3 benchmarks/bench_contacts.py --device $dev --n 1000000 --spread 1 --jitter 2 --repeat 2 --json "$OUT/json/contacts.json"
-  t 45 python3 benchmarks/bench_render.py --device $dev --particles 1000000 --width 1920 --height 1080 --frames 2 --output "$OUT/json/render.json"
-  t 60 python3 benchmarks/bench_magnetics.py --device $dev --n 1000000 --far none fft --order 3 --cell 5 --sample 100 --repeat 2 --json "$OUT/json/magnetics_1e6.json"
-  t 50 python3 benchmarks/bench_magnetics.py --device $dev --n 1000000 --far fft --order 3 --cell 2 --block 2 --sample 100 --repeat 2 --json "$OUT/json/magnetics_1e6_block2.json"
+  t 40 python3 -m pytest tests/test_lattice_fft.py -q -x --device $dev -p no:cacheprovider 2>&1 | grep -E "^(FAILED|ERROR|E )|passed|failed" | head -20
+  t 45 python3 -m warpmag bench --device $dev -f "bar_magnet$|two_solenoids|four_wires" --steps 100 --output "$OUT/json/step.json"
+  t 50 python3 benchmarks/bench_contacts.py --device $dev --n 1000000 --spread 1 --jitter 2 --repeat 2 --json "$OUT/json/contacts.json"
+  t 40 python3 benchmarks/bench_render.py --device $dev --particles 1000000 --width 1920 --height 1080 --frames 2 --output "$OUT/json/render.json"
+  t 50 python3 benchmarks/bench_magnetics.py --device $dev --n 1000000 --far none fft --order 3 --cell 5 --sample 100 --repeat 2 --json "$OUT/json/magnetics_1e6.json"
+  t 45 python3 benchmarks/bench_magnetics.py --device $dev --n 1000000 --far fft --order 3 --cell 2 --block 2 --sample 100 --repeat 2 --json "$OUT/json/magnetics_1e6_block2.json"
 elif [ "$part" = bench ]; then
   nvidia-smi -L
   t 120 python3 -m pytest tests -q -x --device $dev -p no:cacheprovider --deselect tests/test_scenes.py 2>&1 | grep -E "^(FAILED|ERROR|E )|passed|failed" | head -40
