@@ -7,6 +7,7 @@
 #   part "probe":  the test suite, step times, contacts (with kernel registers/spills), renderer,
 #                  magnetics at 1e6 with the device FFT far field (about 9 minutes)
 #   part "core":   device-FFT tests on cuda, step times, contacts/renderer/magnetics at 1e6 (5 min)
+#   part "micro":  one row each of contacts, renderer, magnetics at 1e6 (under 3 minutes)
 #   part "tiny":   step, contact and renderer benchmarks and one bar_magnet run (a few minutes)
 # usage: OUT=/tmp/out benchmarks/gpu_session.sh tiny|short|bench|scenes|scenes2
 #
@@ -77,6 +78,12 @@ elif [ "$part" = core ]; then
   t 40 python3 benchmarks/bench_render.py --device $dev --particles 1000000 --width 1920 --height 1080 --frames 2 --output "$OUT/json/render.json"
   t 50 python3 benchmarks/bench_magnetics.py --device $dev --n 1000000 --far none fft --order 3 --cell 5 --sample 100 --repeat 2 --json "$OUT/json/magnetics_1e6.json"
   t 45 python3 benchmarks/bench_magnetics.py --device $dev --n 1000000 --far fft --order 3 --cell 2 --block 2 --sample 100 --repeat 2 --json "$OUT/json/magnetics_1e6_block2.json"
+elif [ "$part" = micro ]; then
+  # under 3 minutes: one row each of contacts, renderer and magnetics (device FFT) at 1e6
+  nvidia-smi -L
+  t 45 python3 benchmarks/bench_contacts.py --device $dev --n 1000000 --spread 1 --jitter 2 --repeat 1 --json "$OUT/json/contacts.json"
+  t 35 python3 benchmarks/bench_render.py --device $dev --particles 1000000 --width 1920 --height 1080 --frames 1 --output "$OUT/json/render.json"
+  t 50 python3 benchmarks/bench_magnetics.py --device $dev --n 1000000 --far fft --order 3 --cell 2 --block 2 --sample 50 --repeat 1 --json "$OUT/json/magnetics_1e6_block2.json"
 elif [ "$part" = bench ]; then
   nvidia-smi -L
   t 120 python3 -m pytest tests -q -x --device $dev -p no:cacheprovider --deselect tests/test_scenes.py 2>&1 | grep -E "^(FAILED|ERROR|E )|passed|failed" | head -40
