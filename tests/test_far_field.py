@@ -929,6 +929,19 @@ def test_stage_passes_near_block(device):
         sim = warpmag.Simulation.from_arrays(scene, pos, quat, axes, device=device)
         stage = next(s for s in sim.solver.stages if s.name == "magnetics")
         assert stage.dipoles.near_block == block
+        assert stage.dipoles.cell_size == pytest.approx(1.0e-3)
         sim.step(1)
         counts[block] = stage.dipoles.neighbor_count.numpy().sum()
     assert counts[2] > counts[1]
+
+
+def test_default_cell_keeps_the_near_block_extent():
+    """cell_size = 0: 4 largest semi-axes for the 3x3x3 block, 12 / 5 for the 5x5x5 block."""
+    pos = np.array([[0.0, 0.0, 0.2e-3], [1e-3, 0.0, 0.2e-3]])
+    quat = np.tile([0, 0, 0, 1.0], (2, 1))
+    axes = np.tile([0.3e-3, 0.1e-3, 0.1e-3], (2, 1))
+    for block, cell in ((1, 1.2e-3), (2, 0.72e-3)):
+        scene = parse_scene(STAGE_SCENE.format(far="none", extra=f"near_block = {block}"), path="<test>")
+        sim = warpmag.Simulation.from_arrays(scene, pos, quat, axes, device="cpu")
+        stage = next(s for s in sim.solver.stages if s.name == "magnetics")
+        assert stage.dipoles.cell_size == pytest.approx(cell, rel=1e-6)

@@ -66,7 +66,9 @@ class MagneticStage:
         self.model_kind = kmag.MODEL_SATURATED if model.scene.particles.magnetization == "saturated" else kmag.MODEL_SOFT
         self.domain = None
         if self.use_dip:
-            cell = config.cell_size or 4.0 * float(axes[:, 0].max())
+            # default: 4 largest semi-axes for the 3x3x3 block, and cells that keep the block's
+            # extent (2 k + 1) h the same for a wider one
+            cell = config.cell_size or 4.0 * float(axes[:, 0].max()) * 3.0 / (2 * config.near_block + 1)
             self.domain = magnetic_domain(model, cell)
             self.dipoles = DipoleInteractions(
                 cell_size=cell,

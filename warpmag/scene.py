@@ -409,7 +409,8 @@ class MagneticsSection(_Strict):
     1 is the paper's 3 x 3 x 3 block; 2 with cells of 2/5 the size does about the same near-field
     work and keeps the far cells better separated (docs/design/dipole.md has the measured errors)."""
     cell_size: NonNegFloat = 0.0
-    """Cell edge of the near-field grid [m]; 0 picks 4 x the largest semi-axis."""
+    """Cell edge of the near-field grid [m]; 0 picks 4 x the largest semi-axis x 3 / (2 near_block + 1)
+    (the near block spans the same 12 semi-axes whatever its width)."""
     close_range: Literal["charges", "point"] = "charges"
     """Near-field model: each filing as a pair of magnetic charges along its moment (finite, and
     close to the true force between touching magnetized ellipsoids), or the paper's point dipole."""
