@@ -139,3 +139,30 @@ def test_inplane_angle_ignores_the_field_tilt_out_of_the_plate():
     np.testing.assert_allclose(alignment_angles(flat_x, b), np.degrees(tilt), atol=1e-6)
     q30 = np.array([[0, 0, np.sin(np.pi / 12), np.cos(np.pi / 12)]])  # flat, 30 deg about z
     np.testing.assert_allclose(inplane_angles(q30, b[1:2]), [30.0], atol=1e-6)
+
+
+def test_resume_with_the_device_fft_far_field_every_3_steps(device, tmp_path):
+    """Magnetism on, second-order FFT far field recomputed every 3 steps, stopped at step 40 (not a
+    multiple of 3): the resumed frames equal the uninterrupted run's bit for bit (the far-field
+    clock and its cache travel in the checkpoint; without them orientations differed by 1e-7)."""
+    ov = {"magnetics.far_field": "fft", "magnetics.far_order": 2, "magnetics.far_every": 3}
+
+    def sim():
+        return warpmag.Simulation(warpmag.load_scene("bar_magnet", overrides=ov), particles=N, device=device, seed=3)
+
+    full = sim()
+    full.run(steps=60, progress=False, out_dir=tmp_path / "full", frames=6)
+    part = sim()
+    part.run(steps=60, progress=False, out_dir=tmp_path / "part", frames=6, stop_at=40)
+    res = warpmag.Simulation.resume(tmp_path / "part", device=device)
+    res.run(progress=False, out_dir=tmp_path / "part")
+    a = read_trajectory(tmp_path / "full" / "trajectory.h5")
+    b = read_trajectory(tmp_path / "part" / "trajectory.h5")
+    np.testing.assert_array_equal(a["step"], b["step"])
+    for k in ("position", "orientation", "moment"):
+        np.testing.assert_array_equal(a[k], b[k])
+    # the far field is in play: the moments differ from a run without it
+    ov_none = dict(ov, **{"magnetics.far_field": "none"})
+    other = warpmag.Simulation(warpmag.load_scene("bar_magnet", overrides=ov_none), particles=N, device=device, seed=3)
+    other.step(60)
+    assert not np.array_equal(other.state.moments, res.state.moments)
