@@ -6,7 +6,7 @@
 #   part "short":  tests, step, renderer and contact benchmarks, one full bar_magnet run (one call)
 #   part "probe":  the test suite, step times, contacts (with kernel registers/spills), renderer,
 #                  magnetics at 1e6 with the device FFT far field (about 9 minutes)
-#   part "core":   device-FFT tests on cuda, step times, contacts/renderer/magnetics at 1e6 (5 min)
+#   part "core":   device-FFT tests on cuda, step times, contacts/renderer/magnetics at 1e6 (timeouts 4.5 min)
 #   part "micro":  one row each of contacts, renderer, magnetics at 1e6 (under 3 minutes)
 #   part "tiny":   step, contact and renderer benchmarks and one bar_magnet run (a few minutes)
 # usage: OUT=/tmp/out benchmarks/gpu_session.sh tiny|short|bench|scenes|scenes2
@@ -69,7 +69,7 @@ elif [ "$part" = probe ]; then
   t 60 python3 benchmarks/bench_render.py --device $dev --particles 1000000 --width 1920 --height 1080 --frames 3 --output "$OUT/json/render.json"
   t 80 python3 benchmarks/bench_magnetics.py --device $dev --n 1000000 --far none fft --order 3 --cell 5 --sample 200 --json "$OUT/json/magnetics_1e6.json"
 elif [ "$part" = core ]; then
-  # the goals' numbers in about 5 minutes: device-FFT tests on cuda, step times, and contacts,
+  # the goals' numbers within 4.5 minutes of timeouts (plus the install): device-FFT tests on cuda, step times, and contacts,
   # renderer and magnetics (device FFT far field, both near blocks) at 1e6
   nvidia-smi -L
   t 40 python3 -m pytest tests/test_lattice_fft.py -q -x --device $dev -p no:cacheprovider 2>&1 | grep -E "^(FAILED|ERROR|E )|passed|failed" | head -20

@@ -34,7 +34,9 @@ wp.set_module_options({"enable_backward": False})
 
 DFT_MAX = 16
 """Axes this short are transformed by a direct DFT: a tile FFT of a few points in many small
-batches takes cuFFTDx a minute to compile (measured: 55 s for 2 points, 256 rows per block)."""
+batches takes cuFFTDx a minute to compile (``wp.compile_aot_module`` for sm_90 on the
+development CPU, 2026-12-14: 55 s for 2 points and 256 rows per block, 20 s for 4 points and
+128 rows, against 10 s for 512 points)."""
 
 
 @functools.cache
@@ -113,8 +115,21 @@ def _put(grids: wp.array2d[wp.vec2f], comp: int, idx: int, value: float):
     grids[g, idx] = v
 
 
+SKIP = wp.constant(-1)  # no work for this thread (not due, or past the occupied cells)
+OUTSIDE = wp.constant(-2)  # the run of particles outside the lattice
+
+
 @wp.func
-def padded_index(key: int, dims: wp.vec3i, padded: wp.vec3i) -> int:
+def occupied_cell_index(
+    t: int, run_key: wp.array[wp.int32], run_count: wp.array[wp.int32], due: wp.array[wp.int32], dims: wp.vec3i, padded: wp.vec3i
+) -> int:
+    """Index in the padded grid of occupied cell ``t`` (dense key ix + nx (iy + ny iz)), or SKIP
+    or OUTSIDE."""
+    if due[0] == 0 or t >= run_count[0]:
+        return SKIP
+    key = run_key[t]
+    if key >= dims[0] * dims[1] * dims[2]:
+        return OUTSIDE
     ix = key % dims[0]
     rest = key // dims[0]
     iy = rest % dims[1]
@@ -141,12 +156,9 @@ def scatter_lattice_sources(
     S / h^2: the two components of a grid then have like magnitudes, and float32 round-off of
     the larger does not swamp the smaller)."""
     t = wp.tid()
-    if due[0] == 0 or t >= run_count[0]:
+    idx = occupied_cell_index(t, run_key, run_count, due, dims, padded)
+    if idx < 0:
         return
-    key = run_key[t]
-    if key >= dims[0] * dims[1] * dims[2]:
-        return  # the run of particles outside the lattice
-    idx = padded_index(key, dims, padded)
     m = cell_moment[t]
     for a in range(3):
         _put(grids, a, idx, m[a])
@@ -241,15 +253,14 @@ def gather_lattice_outputs(
     among the distinct ones. ``scale[r - 1]`` turns a rank-r output from cell units to SI and
     includes 1 / (lattice size), the inverse FFT's normalization."""
     t = wp.tid()
-    if due[0] == 0 or t >= run_count[0]:
+    idx = occupied_cell_index(t, run_key, run_count, due, dims, padded)
+    if idx == SKIP:
         return
-    key = run_key[t]
-    if key >= dims[0] * dims[1] * dims[2]:
+    if idx == OUTSIDE:
         # the run of particles outside the lattice: no far field
         cell_field[t] = wp.vec3()
         cell_grad[t] = wp.mat33()
         return
-    idx = padded_index(key, dims, padded)
     cell_field[t] = scale[0] * wp.vec3(_get(out, 0, idx), _get(out, 1, idx), _get(out, 2, idx))
     g = wp.mat33()
     for a in range(3):

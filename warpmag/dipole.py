@@ -37,7 +37,6 @@ import scipy.fft
 import warp as wp
 
 from warpmag.kernels import dipole as kd
-from warpmag.lattice_fft import LatticeFFT
 
 MU0_OVER_4PI = 1.0e-7  # mu0 / (4 pi) [T·m/A], same constant as warpmag.kernels.dipole
 
@@ -93,8 +92,8 @@ class DipoleInteractions:
             because a later call may reuse it.
         near_block: Half-width of the near block in cells: ``1`` (default, the paper's 3x3x3
             block) or ``2`` (5x5x5) or ``3``. A wider block with smaller cells keeps the far cells
-            better separated (the nearest far cell is block + 1 cells away) for about the same
-            near-field work: the far field's error falls faster than the near set grows.
+            better separated (the nearest far cell is block + 1 cells away); measured speed and
+            error against the 3x3x3 block in docs/design/dipole.md ("A wider near block").
         device: Warp device.
         grid_dim_max: Upper bound on the hash grid's cells per axis (cells beyond alias,
             which only adds candidates that the near rule then rejects).
@@ -164,7 +163,7 @@ class DipoleInteractions:
         self._grid = None
         self._grid_dims = None
         self._capacity = -1
-        self._lattice_fft: LatticeFFT | None = None
+        self._lattice_fft = None  # warpmag.lattice_fft.LatticeFFT of the current lattice ("fft")
         self._positions = None
         self._origin = None
         self._dims = None
@@ -262,7 +261,7 @@ class DipoleInteractions:
             # build once on placeholder points so the grid's buffers exist before any capture
             self._build_grid(wp.zeros(n, dtype=wp.vec3, device=d), self._dims)
             if self.far_field == "fft" and self._lattice_fft is None:
-                self._lattice_fft = LatticeFFT(self._dims, self.cell_size, self.far_order, d, block=self.near_block)
+                self._lattice_fft = self._new_lattice_fft()
 
     def _smear(self) -> wp.array:
         if self.charge_smear is None:
@@ -445,6 +444,20 @@ class DipoleInteractions:
             device=self.device,
         )
 
+    def _new_lattice_fft(self):
+        # imported here: warpmag.lattice_fft builds on this module's tensor helpers
+        from warpmag.lattice_fft import LatticeFFT
+
+        return LatticeFFT(self._dims, self.cell_size, self.far_order, self.device, block=self.near_block)
+
+    def persistent_arrays(self) -> dict[str, wp.array]:
+        """State a resumed run needs to repeat bit for bit (by name): with ``far_every > 1`` the
+        far field's device clock and the cache of its last recomputation; otherwise nothing."""
+        if self.far_field == "none" or self.far_every == 1 or self._capacity < 0:
+            return {}
+        names = ("far_clock", "far_due", "cache_lattice", "cache_key", "cache_count", "cache_pos", "cache_field", "cache_grad", "cache_hess", "cache_d3", "cache_particle_cell")
+        return {name: getattr(self, "_" + name) for name in names}
+
     def _far_fft(self):
         """Far field of the occupied cells by the device FFT convolution (``warpmag.lattice_fft``):
         device launches only; the kernels skip their work when ``far_every`` reuses the cache."""
@@ -453,7 +466,7 @@ class DipoleInteractions:
         if lf is None or lf.dims != dims:
             # a new lattice (without a fixed domain, when the particles' bounding box changes):
             # its kernel spectra, once, on the host
-            lf = self._lattice_fft = LatticeFFT(dims, self.cell_size, self.far_order, self.device, block=self.near_block)
+            lf = self._lattice_fft = self._new_lattice_fft()
         lf.run(
             self._run_key,
             self._run_count,
@@ -722,7 +735,11 @@ def _lattice_kernels(dims: tuple[int, int, int], h: float, block: int = 1) -> tu
 _SYM2 = tuple(itertools.combinations_with_replacement(range(3), 2))  # 6 index pairs a <= b
 _SYM3 = tuple(itertools.combinations_with_replacement(range(3), 3))  # 10 index triples
 _SYM4 = tuple(itertools.combinations_with_replacement(range(3), 4))  # 15 index quadruples
-_SYM4_A, _SYM4_B, _SYM4_C, _SYM4_D = (np.array(v) for v in zip(*_SYM4))
+
+
+def _multiplicity(idx) -> float:
+    """Number of distinct permutations of the index tuple ``idx`` (its weight in a symmetric sum)."""
+    return float(len(set(itertools.permutations(idx))))
 
 
 def _sym_full(distinct: np.ndarray, table) -> np.ndarray:
@@ -833,10 +850,10 @@ def _far_field_fft_moments(keys, moments, quads, octs, dims, h, cache, block=1):
         return scipy.fft.irfftn(spectrum, s=shape, axes=ax)[:nz, :ny, :nx].reshape(-1)[keys]
 
     mh = [forward(moments[:, b]) for b in range(3)]
-    qh = {bc: (1.0 if bc[0] == bc[1] else 2.0) * forward(quads[:, bc[0], bc[1]]) for bc in _SYM2}
+    qh = {bc: _multiplicity(bc) * forward(quads[:, bc[0], bc[1]]) for bc in _SYM2}
     sh = {}
     if order == 3:
-        sh = {bcd: float(len(set(itertools.permutations(bcd)))) * forward(octs[:, bcd[0], bcd[1], bcd[2]]) for bcd in _SYM3}
+        sh = {bcd: _multiplicity(bcd) * forward(octs[:, bcd[0], bcd[1], bcd[2]]) for bcd in _SYM3}
     count = len(keys)
     field = np.zeros((count, 3))
     grad = np.zeros((count, 3, 3))

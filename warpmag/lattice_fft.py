@@ -20,22 +20,17 @@ import itertools
 import numpy as np
 import warp as wp
 
+from warpmag.dipole import _SYM2, _SYM3, _SYM4, MU0_OVER_4PI, _inverse_power_derivative, _multiplicity
 from warpmag.kernels import lattice_fft as kl
 
-MU0_OVER_4PI = 1e-7
-
-_SYM2 = tuple(itertools.combinations_with_replacement(range(3), 2))
-_SYM3 = tuple(itertools.combinations_with_replacement(range(3), 3))
-_SYM4 = tuple(itertools.combinations_with_replacement(range(3), 4))
+SPECTRUM_ASYMMETRY_MAX = 1e-9
+"""Largest discarded (imaginary or real) part of a kernel spectrum, relative to its kept part:
+round-off is ~1e-16 (the offsets are symmetric); anything larger means a wrong lattice layout."""
 
 
 def padded_shape(dims) -> tuple[int, int, int]:
     """(Px, Py, Pz): per axis the smallest power of two >= 2 n - 1 (a linear convolution)."""
     return tuple(1 << max(0, int(2 * int(n) - 2).bit_length()) if int(n) > 1 else 1 for n in dims)
-
-
-def _multiplicity(idx) -> float:
-    return float(len(set(itertools.permutations(idx))))
 
 
 def _sources(order: int) -> list[tuple[tuple[int, ...], float]]:
@@ -77,12 +72,6 @@ def term_table(order: int):
             coefs.append((w, 0.0) if len(key) % 2 == 0 else (0.0, w))
         starts.append(len(srcs))
     return spec_keys, np.array(starts, np.int32), np.array(srcs, np.int32), np.array(specs, np.int32), np.array(coefs, np.float32)
-
-
-def _inverse_power_derivative(nvec, idx):
-    from warpmag.dipole import _inverse_power_derivative as f
-
-    return f(nvec, idx)
 
 
 def lattice_spectra(dims, h: float, order: int, block: int = 1) -> tuple[np.ndarray, float]:
@@ -142,7 +131,9 @@ class LatticeFFT:
         self.size = px * py * pz
         # in cell units (h = 1): a rank-r output is h^-(r + 2) times its value in them, once the
         # sources of rank p are given as (source) / h^(p - 1)
-        spectra, self.spectrum_asymmetry = lattice_spectra(self.dims, 1.0, self.order, self.block)
+        spectra, asymmetry = lattice_spectra(self.dims, 1.0, self.order, self.block)
+        if asymmetry > SPECTRUM_ASYMMETRY_MAX:
+            raise RuntimeError(f"lattice {self.dims}: kernel spectra not real/imaginary ({asymmetry:.1e}); only one part is stored")
         keys, starts, srcs, specs, coefs = term_table(self.order)
         d = self.device
         self._spectra = wp.array(spectra.astype(np.float32), dtype=wp.float32, device=d)
@@ -166,10 +157,6 @@ class LatticeFFT:
         self._out_scale = wp.vec4(*[float(self.h ** -(r + 2) / self.size) for r in range(1, 5)])
         self._sym2 = wp.array(sym2, dtype=wp.int32, device=d)
         self._sym3 = wp.array(sym3, dtype=wp.int32, device=d)
-
-    def nbytes(self) -> int:
-        """Device memory held [bytes]."""
-        return sum(a.capacity for a in (self._spectra, self._src, self._out, self._scratch))
 
     def _fft3(self, grids: wp.array, count: int, due: wp.array, inverse: bool) -> wp.array:
         """3-D FFT of ``count`` grids of shape (Pz, Py, Px) held in ``grids`` (count, P), in place

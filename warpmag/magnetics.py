@@ -125,11 +125,7 @@ class MagneticStage:
     def persistent_arrays(self) -> dict:
         """State a resumed run needs to repeat bit for bit: with ``far_every > 1`` the far field's
         device clock and the cache of its last recomputation (``DipoleInteractions``)."""
-        d = self.dipoles
-        if d is None or d.far_field == "none" or d.far_every == 1:
-            return {}
-        names = ("far_clock", "far_due", "cache_lattice", "cache_key", "cache_count", "cache_pos", "cache_field", "cache_grad", "cache_hess", "cache_d3", "cache_particle_cell")
-        return {name: getattr(d, "_" + name) for name in names}
+        return {} if self.dipoles is None else self.dipoles.persistent_arrays()
 
     def eval(self, model, state):
         """Add the magnetic forces and torques to ``state.particle_f`` / ``particle_tau``.

@@ -406,8 +406,10 @@ class MagneticsSection(_Strict):
     near_block: Literal[1, 2, 3] = 1
     """Half-width of the near block in cells: the near field is the exact sum over the
     (2 near_block + 1)^3 cells around a particle's cell, the far field covers the cells beyond.
-    1 is the paper's 3 x 3 x 3 block; 2 with cells of 2/5 the size does about the same near-field
-    work and keeps the far cells better separated (docs/design/dipole.md has the measured errors)."""
+    1 is the paper's 3 x 3 x 3 block. 2 keeps the far cells better separated: plate layer of
+    20,000, third-order fft far field, 2-pitch cells in the 5 x 5 x 5 block against 5-pitch cells in
+    the 3 x 3 x 3 block, 0.45x the near pairs and field / force errors 1.45e-4 / 2.1e-4 against
+    9.5e-4 / 5.4e-4 (development CPU; docs/design/dipole.md)."""
     cell_size: NonNegFloat = 0.0
     """Cell edge of the near-field grid [m]; 0 picks 4 x the largest semi-axis x 3 / (2 near_block + 1)
     (the near block spans the same 12 semi-axes whatever its width)."""
