@@ -89,12 +89,12 @@ class Row:
     spill_loads: int = 0
     stack_frame: int = 0
     smem: int = 0
-    cmem: int = 0
     barriers: int = 0
     bounds: str = ""
     warps_per_sm: int = 0
     block: int = BLOCK
     entry: str = ""
+    callees: dict = field(default_factory=dict)  # non-inlined device functions: name -> frame, spills
 
 
 def _module_kernels(pymod) -> list:
@@ -102,7 +102,7 @@ def _module_kernels(pymod) -> list:
     return [k for k in vars(pymod).values() if isinstance(k, wp.Kernel) and k.func.__module__ == pymod.__name__]
 
 
-def _factory_targets(name: str, pymod) -> list[Target]:
+def _factory_targets(name: str, pymod, fft_sizes) -> list[Target]:
     """Kernels the simulation builds through factories (module="unique"), instantiated as it does."""
     targets = []
     if name == "contact":
@@ -113,13 +113,13 @@ def _factory_targets(name: str, pymod) -> list[Target]:
             variants = [False, True] if code == CONTACT_METHOD_DEPTH else [False]
             for deep in variants:
                 k = pymod.pair_list_kernel(code, deep)
-                label = f"{k.key}[{measure}{', deep pass' if deep else ''}]"
+                label = f"{k.func.__name__}[{measure}{', deep pass' if deep else ''}]"
                 targets.append(Target(k.module, {k.key: label}))
     elif name == "lattice_fft":
         from warpmag.lattice_fft import _fft_block_dim
 
         cuda = types.SimpleNamespace(is_cpu=False)
-        for n in _ARGS.fft_sizes:
+        for n in fft_sizes:
             rows = max(1, 512 // n)  # per_block of warpmag.lattice_fft for a lattice of >= rows rows
             bd = _fft_block_dim(n, cuda)
             for inverse in (False, True):
@@ -129,7 +129,8 @@ def _factory_targets(name: str, pymod) -> list[Target]:
     return targets
 
 
-def collect_targets(name: str) -> list[Target]:
+def collect_targets(name: str, fft_sizes=(32, 64, 128)) -> list[Target]:
+    """Every Warp module that holds kernels of ``MODULES[name]``, factory-built ones included."""
     pymod = importlib.import_module(MODULES[name])
     by_module: dict[int, Target] = {}
     for k in _module_kernels(pymod):
@@ -137,38 +138,47 @@ def collect_targets(name: str) -> list[Target]:
         t.labels[k.key] = k.func.__name__  # a module="unique" kernel's key carries a hash
         if k.func.__name__ in TILED_BLOCK_DIM:
             t.block_dim = TILED_BLOCK_DIM[k.func.__name__]
-    return list(by_module.values()) + _factory_targets(name, pymod)
+    return list(by_module.values()) + _factory_targets(name, pymod, fft_sizes)
 
 
 _LINE_ENTRY = re.compile(r"Compiling entry function '([^']+)'")
 _LINE_PROPS = re.compile(r"Function properties for (\S+)")
 _LINE_FRAME = re.compile(r"(\d+) bytes stack frame, (\d+) bytes spill stores, (\d+) bytes spill loads")
 _LINE_USED = re.compile(r"Used (\d+) registers")
-_NUM = {"barriers": re.compile(r"used (\d+) barriers"), "smem": re.compile(r"(\d+) bytes smem"), "cmem": re.compile(r"(\d+) bytes cmem\[0\]")}
+_NUM = {"barriers": re.compile(r"used (\d+) barriers"), "smem": re.compile(r"(\d+) bytes smem")}
 
 
-def parse_ptxas(text: str) -> tuple[dict, dict]:
-    """ptxas -v output -> ({entry: numbers}, {non-entry function: frame numbers})."""
-    entries, funcs = {}, {}
+def parse_ptxas(text: str) -> dict:
+    """ptxas -v output -> {entry: numbers}; a non-inlined device function that ptxas lists under an
+    entry (a real call, its frame and spills its own) goes to that entry's ``callees``."""
+    entries = {}
     entry = props = None
     for line in text.splitlines():
         if m := _LINE_ENTRY.search(line):
             entry = m.group(1)
-            entries[entry] = {}
+            entries[entry] = {"callees": {}}
         elif m := _LINE_PROPS.search(line):
             props = m.group(1)
         elif m := _LINE_FRAME.search(line):
             d = {"stack_frame": int(m.group(1)), "spill_stores": int(m.group(2)), "spill_loads": int(m.group(3))}
             if props in entries:
                 entries[props].update(d)
-            elif props:
-                funcs[props] = d
+            elif entry is not None and props:
+                entries[entry]["callees"][props] = d
         elif (m := _LINE_USED.search(line)) and entry is not None:
             entries[entry]["registers"] = int(m.group(1))
             for key, rx in _NUM.items():
                 if mm := rx.search(line):
                     entries[entry][key] = int(mm.group(1))
-    return entries, funcs
+    return entries
+
+
+def _demangle(name: str) -> str:
+    """The Warp function name inside a mangled device-function symbol (``..._<len>name_0E...``)."""
+    m = re.search(r"cu_[0-9a-f]{8}(\d+)([A-Za-z_]\w*)", name)
+    if m and len(m.group(2)) >= int(m.group(1)):
+        return m.group(2)[: int(m.group(1))]
+    return name
 
 
 def _entry_bounds(ptx: str) -> dict:
@@ -196,7 +206,7 @@ def run_ptxas(ptxas: str, ptx_path: Path, arch: int, notes: list) -> str:
     cmd = [ptxas, f"-arch=sm_{arch}", "-O3", "-v", str(clean), "-o", str(clean.with_suffix(".cubin"))]
     res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode != 0 and (m := re.search(r"Unsupported \.version (\S+); current version is '([^']+)'", res.stderr)):
-        notes.append(f"{ptx_path.name}: PTX ISA {m.group(1)} lowered to {m.group(2)} for this ptxas")
+        notes.append(f"PTX ISA {m.group(1)} lowered to {m.group(2)} for this ptxas (older than Warp's NVRTC)")
         clean.write_bytes(re.sub(rb"^\.version \S+", b".version " + m.group(2).encode(), ptx, count=1, flags=re.M))
         res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode != 0:
@@ -204,9 +214,10 @@ def run_ptxas(ptxas: str, ptx_path: Path, arch: int, notes: list) -> str:
     return res.stdout + res.stderr
 
 
-def measure(name: str, ptxas: str, arch: int, work: Path, backward: bool, notes: list) -> list[Row]:
+def measure(name: str, ptxas: str, arch: int, work: Path, backward: bool, fft_sizes, notes: list) -> list[Row]:
+    """Compile, assemble and parse every kernel of one module (``MODULES[name]``)."""
     rows = []
-    for i, t in enumerate(collect_targets(name)):
+    for i, t in enumerate(collect_targets(name, fft_sizes)):
         if t.block_dim is not None:
             t.module.options["block_dim"] = t.block_dim
         out_dir = work / name / f"{i:02d}_{t.module.name[:40]}"
@@ -216,7 +227,7 @@ def measure(name: str, ptxas: str, arch: int, work: Path, backward: bool, notes:
         ptx_path = Path(paths[0])
         ptx_text = ptx_path.read_text(errors="replace")
         t0 = time.perf_counter()
-        entries, funcs = parse_ptxas(run_ptxas(ptxas, ptx_path, arch, notes))
+        entries = parse_ptxas(run_ptxas(ptxas, ptx_path, arch, notes))
         t_ptxas = time.perf_counter() - t0
         print(f"  {name}: {t.module.name} (NVRTC {t_nvrtc:.1f} s, ptxas {t_ptxas:.1f} s)", file=sys.stderr)
         bounds = _entry_bounds(ptx_text)
@@ -229,59 +240,74 @@ def measure(name: str, ptxas: str, arch: int, work: Path, backward: bool, notes:
             if entry.endswith("_cuda_kernel_backward") and not backward:
                 continue
             label = names.get(entry, re.sub(r"_[0-9a-f]{8}_cuda_kernel_(forward|backward)$", "", entry))
-            r = Row(module=name, kernel=label, entry=entry, bounds=bounds.get(entry, ""), block=t.block_dim or BLOCK, **d)
+            callees = {_demangle(f): c for f, c in d.pop("callees").items()}
+            r = Row(module=name, kernel=label, entry=entry, bounds=bounds.get(entry, ""), block=t.block_dim or BLOCK, callees=callees, **d)
             r.warps_per_sm = warps_per_sm(r.registers, t.block_dim or BLOCK)
             rows.append(r)
-        for f, d in funcs.items():
-            if any(d.values()):
-                notes.append(f"{name}: non-inlined device function {f}: {d}")
+            for f, c in callees.items():
+                if c["spill_stores"] or c["spill_loads"] or c["stack_frame"]:
+                    notes.append(f"{label}: calls {f} (not inlined): {c['spill_stores']} B spill stores, {c['spill_loads']} B spill loads, {c['stack_frame']} B frame")
     return rows
 
 
 def format_table(rows: list[Row]) -> str:
-    head = ["module", "kernel", "regs", "spill st", "spill ld", "stack", "smem", "warps/SM", "bounds"]
+    """The rows as an aligned text table."""
+    head = ["module", "kernel", "regs", "spill st", "spill ld", "stack", "smem", "warps/SM", "calls", "bounds"]
     body = [
-        [r.module, r.kernel, str(r.registers), str(r.spill_stores), str(r.spill_loads), str(r.stack_frame), str(r.smem), str(r.warps_per_sm), r.bounds or "-"]
+        [r.module, r.kernel, str(r.registers), str(r.spill_stores), str(r.spill_loads), str(r.stack_frame), str(r.smem), str(r.warps_per_sm), str(len(r.callees)), r.bounds or "-"]
         for r in rows
     ]
     widths = [max(len(x[c]) for x in [head, *body]) for c in range(len(head))]
-    fmt = lambda cells: "  ".join(c.ljust(w) if j < 2 or j == 8 else c.rjust(w) for j, (c, w) in enumerate(zip(cells, widths)))  # noqa: E731
+
+    def fmt(cells):
+        return "  ".join(c.ljust(w) if j in (0, 1, 9) else c.rjust(w) for j, (c, w) in enumerate(zip(cells, widths)))
+
     return "\n".join([fmt(head), fmt(["-" * w for w in widths]), *map(fmt, body)])
 
 
-_ARGS = argparse.Namespace(fft_sizes=[32, 64, 128])
+def _git_state() -> str:
+    """HEAD of the repository, with "+dirty" when kernel sources differ from it."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "kernels", "render"], cwd=root, capture_output=True, text=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+dirty" if dirty else "")
 
 
 def main(argv=None) -> int:
-    global _ARGS
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--ptxas", required=True, help="path to ptxas (nvidia-cuda-nvcc wheel: nvidia/cu13/bin/ptxas)")
     p.add_argument("--arch", type=int, default=90, help="SM architecture (default 90, H100)")
-    p.add_argument("--modules", nargs="+", choices=sorted(MODULES), default=list(MODULES), help="modules to measure (default: all)")
+    p.add_argument("--modules", nargs="+", choices=sorted(MODULES), default=list(MODULES), metavar="NAME", help=f"modules to measure (default: all of {', '.join(MODULES)})")
     p.add_argument("--fft-sizes", type=int, nargs="+", default=[32, 64, 128], help="tile FFT row lengths (powers of two > 16)")
     p.add_argument("--backward", action="store_true", help="also list backward (adjoint) kernels (never launched by warpmag)")
     p.add_argument("--json", type=Path, help="write the rows and notes to this JSON file")
     p.add_argument("--work-dir", type=Path, help="keep the .cu / .ptx / .cubin here (default: a temporary directory)")
-    _ARGS = args = p.parse_args(argv)
+    args = p.parse_args(argv)
 
     wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     wp.init()
     ver = subprocess.run([args.ptxas, "--version"], capture_output=True, text=True).stdout.strip().splitlines()
     ptxas_version = next((line for line in ver if "release" in line), " ".join(ver))
     toolkit = ".".join(map(str, wp._src.context.runtime.toolkit_version or ()))
-    print(f"warp {wp.config.version} (NVRTC CUDA {toolkit}), ptxas: {ptxas_version}, sm_{args.arch}, -O3", file=sys.stderr)
+    git = _git_state()
+    print(f"warpmag {git}, warp {wp.config.version} (NVRTC CUDA {toolkit}), ptxas: {ptxas_version}, sm_{args.arch}, -O3", file=sys.stderr)
 
     notes: list[str] = []
     with tempfile.TemporaryDirectory(prefix="ptxas_resources_") as tmp:
         work = args.work_dir or Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
-        rows = [r for name in args.modules for r in measure(name, args.ptxas, args.arch, work, args.backward, notes)]
+        rows = [r for name in args.modules for r in measure(name, args.ptxas, args.arch, work, args.backward, args.fft_sizes, notes)]
 
     print(format_table(rows))
+    notes = list(dict.fromkeys(notes))  # once each
     for n in notes:
         print("note:", n)
     if args.json:
-        meta = {"warp": wp.config.version, "nvrtc_cuda": toolkit, "ptxas": ptxas_version, "arch": args.arch, "block": BLOCK}
+        meta = {"warpmag": git, "warp": wp.config.version, "nvrtc_cuda": toolkit, "ptxas": ptxas_version, "arch": args.arch, "block": BLOCK}
         args.json.write_text(json.dumps({"meta": meta, "rows": [asdict(r) for r in rows], "notes": notes}, indent=1) + "\n")
     return 0
 
