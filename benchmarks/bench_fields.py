@@ -2,6 +2,9 @@
 
 Command: python benchmarks/bench_fields.py --device cpu --n 10000 [--json out.json]
 
+Each source is timed with its own specialised field kernel (``DeviceField.kernel``) and with the
+kernel of every source kind (``eval_field_points``) on the same points.
+
 For each source kind, B + grad B at N random points 0.2 to 20 source sizes away (one kernel
 launch, timed after a warm-up, bracketed by wp.synchronize_device); for each magnetisation model,
 N particles in random fields and orientations. Errors: max and median of |B - B_ref|/|B_ref|
@@ -58,9 +61,11 @@ def bench_sources(n, repeats, device, rng):
     for name, src in _sources().items():
         dev = Superposition([src]).to_device(device)
 
-        def run(dev=dev):
-            wp.launch(eval_field_points, dim=n, inputs=[dev.source_kind, dev.source_data, dev.source_count, pts], outputs=[b, g], device=device)
+        def run(dev=dev, kernel=None):
+            wp.launch(kernel or dev.kernel, dim=n, inputs=[dev.source_kind, dev.source_data, dev.source_count, pts], outputs=[b, g], device=device)
 
+        # the kernel of every source kind on the same points, for the cost of the specialisation
+        t_all = _time_launch(lambda dev=dev: run(dev, eval_field_points), repeats, device)
         t = _time_launch(run, repeats, device)
         b_ref, g_ref = src.field_and_gradient(p.astype(np.float32).astype(np.float64))
         eb = np.linalg.norm(b.numpy() - b_ref, axis=1) / np.linalg.norm(b_ref, axis=1)
@@ -68,7 +73,8 @@ def bench_sources(n, repeats, device, rng):
         eg = np.linalg.norm(g.numpy() - g_ref, axis=(1, 2)) / gs
         rows.append({"case": f"field/{name}", "n": n, "time_ms": 1e3 * t, "ns_per_item": 1e9 * t / n,
                      "err_med": float(np.median(eb)), "err_max": float(np.max(eb)),
-                     "grad_err_med": float(np.median(eg)), "grad_err_max": float(np.max(eg))})  # fmt: skip
+                     "grad_err_med": float(np.median(eg)), "grad_err_max": float(np.max(eg)),
+                     "ns_per_item_all_kinds": 1e9 * t_all / n})  # fmt: skip
     return rows
 
 
@@ -111,10 +117,12 @@ def main(argv=None):
     rng = np.random.default_rng(42)
     rows = bench_sources(args.n, args.repeats, device, rng) + bench_models(args.n, args.repeats, device, rng)
     print(f"device {device.name} ({device.alias}), N = {args.n}, warp {wp.__version__}")
-    print(f"{'case':18s} {'ms':>9s} {'ns/item':>9s} {'err med':>9s} {'err max':>9s} {'gerr med':>9s} {'gerr max':>9s}")
+    print(f"{'case':18s} {'ms':>9s} {'ns/item':>9s} {'all kinds':>9s} {'err med':>9s} {'err max':>9s} {'gerr med':>9s} {'gerr max':>9s}")
     for r in rows:
-        print(f"{r['case']:18s} {r['time_ms']:9.3f} {r['ns_per_item']:9.1f} {r['err_med']:9.1e} {r['err_max']:9.1e} "
+        all_k = f"{r['ns_per_item_all_kinds']:9.1f}" if "ns_per_item_all_kinds" in r else f"{'':9s}"
+        print(f"{r['case']:18s} {r['time_ms']:9.3f} {r['ns_per_item']:9.1f} {all_k} {r['err_med']:9.1e} {r['err_max']:9.1e} "
               f"{r['grad_err_med']:9.1e} {r['grad_err_max']:9.1e}")  # fmt: skip
+    print("ns/item: the field kernel of the source's own kind (what a scene launches); all kinds: the kernel of every kind")
     print("errors: fields |dB|/|B| and |dG|/max(|G|, |B|/size); moments: angle [rad] vs float64 reference")
     if args.json:
         meta = {"device": device.name, "alias": device.alias, "warp": wp.__version__, "python": platform.python_version(),

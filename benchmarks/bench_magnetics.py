@@ -105,7 +105,7 @@ def bench_one(n, far, sweeps, spacing, cell, repeat, sample, device, rng, order=
 
     def ext():
         wp.launch(
-            kmag_fields.eval_field_points,
+            stage.field.kernel,
             dim=n,
             inputs=[stage.field.source_kind, stage.field.source_data, stage.field.source_count, st.particle_pos],
             outputs=[stage.b_ext, stage.g_ext],
@@ -150,9 +150,6 @@ def bench_one(n, far, sweeps, spacing, cell, repeat, sample, device, rng, order=
     row["err_B"] = _rel_rms(b, b_ref)
     row["err_F"] = _rel_rms(f, f_ref)
     return row
-
-
-from warpmag.kernels import fields as kmag_fields  # noqa: E402
 
 
 def main(argv=None):

@@ -126,6 +126,13 @@ def _factory_targets(name: str, pymod, fft_sizes) -> list[Target]:
                 k = pymod.fft_rows_kernel(n, rows, inverse)
                 label = f"fft_rows[n={n}, rows={rows}, {'inv' if inverse else 'fwd'}, block={bd}]"
                 targets.append(Target(k.module, {k.key: label}, block_dim=bd))
+    elif name == "fields":
+        # the built-in scenes' field kernels hold only their own source kinds
+        names = {v: k for k, v in vars(pymod).items() if k.startswith("KIND_") and isinstance(v, int)}
+        for kinds in ((pymod.KIND_CUBOID,), (pymod.KIND_SHEET,), (pymod.KIND_WIRE,)):
+            k = pymod.field_points_kernel(kinds)
+            label = f"eval_field_points[{', '.join(names[c][5:].lower() for c in kinds)}]"
+            targets.append(Target(k.module, {k.key: label}))
     return targets
 
 

@@ -796,18 +796,18 @@ def ellipsoid_contact(
         d, n, pa, pb, k = descent_contact(ca, qa, ha, cb, qb, hb, n0, descent_iter_max)
         depth = d
         iters[1] = k
-    elif method == CONTACT_METHOD_DEPTH and wp.dot(n_warm, n_warm) > 0.25:
-        depth, n, pa, pb, k2, deep = penetration_depth(ca, qa, ha, cb, qb, hb, n_warm, newton_iter_max, multistart)
-        iters[2] = k2
-        depth = wp.max(depth, 0.0)
     else:
-        f, lam, npw, k = perram_wertheim(ca, qa, ha, cb, qb, hb, lam0, pw_iter_max)
-        iters[0] = k
+        # the normal that seeds "depth": the contact's stored one, else Perram-Wertheim's (one call
+        # site of the Newton refinement, so that a kernel inlines it once)
+        seed = n_warm
+        if method != CONTACT_METHOD_DEPTH or wp.dot(n_warm, n_warm) <= 0.25:
+            f, lam, seed, k = perram_wertheim(ca, qa, ha, cb, qb, hb, lam0, pw_iter_max)
+            iters[0] = k
         if method == CONTACT_METHOD_PW:
-            n = npw
-            depth, pa, pb = support_gap_f64(ca, qa, ha, cb, qb, hb, npw)
+            n = seed
+            depth, pa, pb = support_gap_f64(ca, qa, ha, cb, qb, hb, seed)
         else:
-            depth, n, pa, pb, k2, deep = penetration_depth(ca, qa, ha, cb, qb, hb, npw, newton_iter_max, multistart)
+            depth, n, pa, pb, k2, deep = penetration_depth(ca, qa, ha, cb, qb, hb, seed, newton_iter_max, multistart)
             iters[2] = k2
         # the algebraic test has the last word at touching: no negative depth for a touching pair
         depth = wp.max(depth, 0.0)

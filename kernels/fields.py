@@ -16,6 +16,7 @@ cancellation-free ones of ``warpmag/fields.py`` (derivations in docs/design/magn
 their float32 error is measured by tests/test_fields.py and benchmarks/bench_fields.py.
 """
 
+import functools
 import math
 
 import warp as wp
@@ -44,6 +45,7 @@ CEL_MAX_ITER = wp.constant(20)
 # (2 r / size)^-8, i.e. < 1e-7 relative from r = FAR_RATIO * radius on.
 FAR_RATIO = wp.constant(4.0)
 GL4_X = wp.constant(wp.vec4(-0.8611363115940526, -0.3399810435848563, 0.3399810435848563, 0.8611363115940526))
+GL4_NODES = wp.constant(64)  # 4 x 4 x 4 Gauss-Legendre nodes of the far cuboid
 GL4_W = wp.constant(wp.vec4(0.3478548451374538, 0.6521451548625461, 0.6521451548625461, 0.3478548451374538))
 
 
@@ -380,13 +382,16 @@ def cuboid_field_gradient_far(half: wp.vec3, pol: wp.vec3, loc: wp.vec3):
     b = wp.vec3(0.0)
     g = wp.mat33(0.0)
     m0 = pol * (half[0] * half[1] * half[2] / MU_0)  # M * (volume / 8) [A·m²]
-    for i in range(4):
-        for j in range(4):
-            for k in range(4):
-                node = wp.vec3(half[0] * GL4_X[i], half[1] * GL4_X[j], half[2] * GL4_X[k])
-                bi, gi = dipole_field_gradient(node, m0 * (GL4_W[i] * GL4_W[j] * GL4_W[k]), loc)
-                b += bi
-                g += gi
+    # one loop of 64 nodes: Warp unrolls constant ranges of up to 16 iterations, and three nested
+    # loops of 4 put 64 inlined copies of the dipole into every kernel that holds a cuboid
+    for n in range(GL4_NODES):
+        i = n // 16
+        j = (n // 4) % 4
+        k = n % 4
+        node = wp.vec3(half[0] * GL4_X[i], half[1] * GL4_X[j], half[2] * GL4_X[k])
+        bi, gi = dipole_field_gradient(node, m0 * (GL4_W[i] * GL4_W[j] * GL4_W[k]), loc)
+        b += bi
+        g += gi
     return b, g
 
 
@@ -400,7 +405,10 @@ def cuboid_field_gradient(center: wp.vec3, q: wp.quat, half: wp.vec3, pol: wp.ve
         b, g = cuboid_field_gradient_far(half, pol, loc)
         rot = wp.quat_to_matrix(q)
         return wp.quat_rotate(q, b), rot * g * wp.transpose(rot)
-    for k in range(3):
+    # a runtime trip count: unrolled, the three polarization components put three inlined copies
+    # of the eight-corner core into the kernel (255 registers and spills on sm_90)
+    components = int(3)
+    for k in range(components):
         j = pol[k]
         if j != 0.0:
             # perm matrix P: world-local index perm[i] <- core index i (perm = (k+1, k+2, k) mod 3)
@@ -418,33 +426,53 @@ def cuboid_field_gradient(center: wp.vec3, q: wp.quat, half: wp.vec3, pol: wp.ve
     return wp.quat_rotate(q, b), rot * g * wp.transpose(rot)
 
 
-@wp.func
-def source_field_gradient(kind: int, data: wp.array[wp.float32], i: int, x: wp.vec3, want_grad: bool):
-    """B [T] and G [T/m] of source ``i`` at ``x`` [m]; G is zero when not ``want_grad`` (except cheap kinds)."""
-    base = i * SOURCE_STRIDE
-    if kind == KIND_UNIFORM:
-        return _rec3(data, base, 0), wp.mat33(0.0)
-    if kind == KIND_DIPOLE:
-        return dipole_field_gradient(_rec3(data, base, 0), _rec3(data, base, 3), x)
-    if kind == KIND_WIRE:
-        return wire_field_gradient(_rec3(data, base, 0), _rec3(data, base, 3), data[base + 6], x)
-    if kind == KIND_LOOP:
-        a = data[base + 6]
-        axis = _rec3(data, base, 3)
-        z, rho, e = axisymmetric_split(x - _rec3(data, base, 0), axis)
-        br, bz, dzz, dzr, hp = loop_field_cyl(a, MU_0 * data[base + 7] / (PI * a), rho, z)
-        return axisymmetric_to_world(axis, e, br, bz, dzz, dzr, hp)
-    if kind == KIND_SHEET:
-        axis = _rec3(data, base, 3)
-        z, rho, e = axisymmetric_split(x - _rec3(data, base, 0), axis)
-        br, bz, dzz, dzr, hp = sheet_field_cyl(data[base + 6], data[base + 7], data[base + 8], rho, z, want_grad)
-        return axisymmetric_to_world(axis, e, br, bz, dzz, dzr, hp)
-    if kind == KIND_CUBOID:
-        q = wp.quat(data[base + 3], data[base + 4], data[base + 5], data[base + 6])
-        return cuboid_field_gradient(
-            _rec3(data, base, 0), q, _rec3(data, base, 7), _rec3(data, base, 10), x, want_grad
-        )
-    return wp.vec3(0.0), wp.mat33(0.0)
+ALL_KINDS = (KIND_UNIFORM, KIND_DIPOLE, KIND_WIRE, KIND_LOOP, KIND_SHEET, KIND_CUBOID)
+"""Every ``KIND_*`` code."""
+
+
+@functools.cache
+def source_dispatch(kinds: tuple):
+    """``source_field_gradient(kind, data, i, x, want_grad)`` compiled for the source kinds in
+    ``kinds`` only (a sorted tuple of ``KIND_*`` codes): the branches of the others are not
+    generated, so a scene's field kernel carries no code, registers or spills of kinds it lacks."""
+    has = frozenset(kinds)
+
+    @wp.func
+    def source_field_gradient(kind: int, data: wp.array[wp.float32], i: int, x: wp.vec3, want_grad: bool):
+        """B [T] and G [T/m] of source ``i`` at ``x`` [m]; G is zero when not ``want_grad`` (except cheap kinds)."""
+        base = i * SOURCE_STRIDE
+        if wp.static(KIND_UNIFORM in has):
+            if kind == KIND_UNIFORM:
+                return _rec3(data, base, 0), wp.mat33(0.0)
+        if wp.static(KIND_DIPOLE in has):
+            if kind == KIND_DIPOLE:
+                return dipole_field_gradient(_rec3(data, base, 0), _rec3(data, base, 3), x)
+        if wp.static(KIND_WIRE in has):
+            if kind == KIND_WIRE:
+                return wire_field_gradient(_rec3(data, base, 0), _rec3(data, base, 3), data[base + 6], x)
+        if wp.static(KIND_LOOP in has):
+            if kind == KIND_LOOP:
+                a = data[base + 6]
+                axis = _rec3(data, base, 3)
+                z, rho, e = axisymmetric_split(x - _rec3(data, base, 0), axis)
+                br, bz, dzz, dzr, hp = loop_field_cyl(a, MU_0 * data[base + 7] / (PI * a), rho, z)
+                return axisymmetric_to_world(axis, e, br, bz, dzz, dzr, hp)
+        if wp.static(KIND_SHEET in has):
+            if kind == KIND_SHEET:
+                axis = _rec3(data, base, 3)
+                z, rho, e = axisymmetric_split(x - _rec3(data, base, 0), axis)
+                br, bz, dzz, dzr, hp = sheet_field_cyl(data[base + 6], data[base + 7], data[base + 8], rho, z, want_grad)
+                return axisymmetric_to_world(axis, e, br, bz, dzz, dzr, hp)
+        if wp.static(KIND_CUBOID in has):
+            if kind == KIND_CUBOID:
+                q = wp.quat(data[base + 3], data[base + 4], data[base + 5], data[base + 6])
+                return cuboid_field_gradient(_rec3(data, base, 0), q, _rec3(data, base, 7), _rec3(data, base, 10), x, want_grad)
+        return wp.vec3(0.0), wp.mat33(0.0)
+
+    return source_field_gradient
+
+
+source_field_gradient = source_dispatch(ALL_KINDS)
 
 
 @wp.func
@@ -480,20 +508,38 @@ def eval_field_gradient(
     return g
 
 
-@wp.kernel
-def eval_field_points(
-    # Control:
-    source_kind: wp.array[wp.int32],
-    source_data: wp.array[wp.float32],
-    source_count: int,
-    # Input:
-    points: wp.array[wp.vec3],
-    # Output:
-    field_out: wp.array[wp.vec3],
-    gradient_out: wp.array[wp.mat33],
-):
-    """B [T] and G [T/m] at each point [m]."""
-    tid = wp.tid()
-    b, g = eval_field_and_gradient(source_kind, source_data, source_count, points[tid])
-    field_out[tid] = b
-    gradient_out[tid] = g
+@functools.cache
+def field_points_kernel(kinds: tuple = ALL_KINDS):
+    """``eval_field_points`` for the source kinds in ``kinds`` only (see ``source_dispatch``);
+    ``warpmag.fields.DeviceField.kernel`` is the one for its superposition."""
+    dispatch = source_dispatch(tuple(sorted(set(kinds))))
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def eval_field_points(
+        # Control:
+        source_kind: wp.array[wp.int32],
+        source_data: wp.array[wp.float32],
+        source_count: int,
+        # Input:
+        points: wp.array[wp.vec3],
+        # Output:
+        field_out: wp.array[wp.vec3],
+        gradient_out: wp.array[wp.mat33],
+    ):
+        """B [T] and G [T/m] at each point [m]."""
+        tid = wp.tid()
+        x = points[tid]
+        b = wp.vec3(0.0)
+        g = wp.mat33(0.0)
+        for i in range(source_count):
+            bi, gi = dispatch(source_kind[i], source_data, i, x, True)
+            b += bi
+            g += gi
+        field_out[tid] = b
+        gradient_out[tid] = g
+
+    return eval_field_points
+
+
+eval_field_points = field_points_kernel(ALL_KINDS)
+"""The field kernel for any mix of sources (what ``field_points_kernel`` specialises)."""

@@ -405,6 +405,37 @@ def test_device_superposition_and_empty(device):
     assert np.all(b0 == 0.0) and np.all(g0 == 0.0)
 
 
+def test_field_kernel_specialised_to_the_scene_kinds(device):
+    """The field kernel of a superposition holds its own source kinds only: it agrees with the
+    kernel of every kind, and a kernel built without a kind gives that kind no field."""
+    import warp as wp
+
+    from warpmag.kernels.fields import ALL_KINDS, KIND_CUBOID, KIND_WIRE, eval_field_points, field_points_kernel
+
+    rng = np.random.default_rng(7)
+    cases = _device_cases()
+    p = _random_points(rng, 200, 0.03)
+    pts = wp.array(p.astype(np.float32), dtype=wp.vec3, device=device)
+
+    def run(kernel, dev):
+        b = wp.zeros(len(p), dtype=wp.vec3, device=device)
+        g = wp.zeros(len(p), dtype=wp.mat33, device=device)
+        wp.launch(kernel, dim=len(p), inputs=[dev.source_kind, dev.source_data, dev.source_count, pts], outputs=[b, g], device=device)
+        return b.numpy(), g.numpy()
+
+    mix = Superposition([cases["cuboid"], cases["wire"]]).to_device(device)
+    assert mix.kernel is field_points_kernel((KIND_WIRE, KIND_CUBOID))
+    assert field_points_kernel(ALL_KINDS) is eval_field_points
+    b_s, g_s = run(mix.kernel, mix)
+    b_a, g_a = run(eval_field_points, mix)
+    # the same float32 formulas: equal to rounding (the compiler may contract differently)
+    np.testing.assert_allclose(b_s, b_a, rtol=1e-6, atol=1e-6 * np.abs(b_a).max())
+    np.testing.assert_allclose(g_s, g_a, rtol=1e-6, atol=1e-6 * np.abs(g_a).max())
+    assert np.abs(b_a).max() > 0
+    b_w, g_w = run(field_points_kernel((KIND_WIRE,)), Superposition([cases["cuboid"]]).to_device(device))
+    assert np.all(b_w == 0.0) and np.all(g_w == 0.0)
+
+
 def test_source_from_config_builds_each_kind():
     """Build every kind from a dict and reject unknown or missing keys."""
     rng = np.random.default_rng(42)

@@ -730,19 +730,22 @@ class DeviceField:
         self.source_count = int(kinds.size)
         self.source_kind = wp.array(kinds, dtype=wp.int32, device=self.device)
         self.source_data = wp.array(data, dtype=wp.float32, device=self.device)
+        from warpmag.kernels.fields import field_points_kernel
+
+        self.kernel = field_points_kernel(tuple(sorted({int(k) for k in kinds})))
+        """B and G at points for this superposition's source kinds only (launch it with
+        ``source_kind, source_data, source_count, points`` -> ``field, gradient``)."""
 
     def evaluate(self, points) -> tuple[np.ndarray, np.ndarray]:
         """Evaluate B (N, 3) [T] and G (N, 3, 3) [T/m] at ``points`` (N, 3) [m] on the device (float32)."""
         import warp as wp
-
-        from warpmag.kernels.fields import eval_field_points
 
         p = _as_points(points)
         pts = wp.array(p.astype(np.float32), dtype=wp.vec3, device=self.device)
         b = wp.zeros(p.shape[0], dtype=wp.vec3, device=self.device)
         g = wp.zeros(p.shape[0], dtype=wp.mat33, device=self.device)
         wp.launch(
-            eval_field_points,
+            self.kernel,
             dim=p.shape[0],
             inputs=[self.source_kind, self.source_data, self.source_count, pts],
             outputs=[b, g],

@@ -19,7 +19,6 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .kernels import fields as kfields
 from .kernels import magnetic_forces as kmag
 from .particles import demag_factors
 
@@ -138,7 +137,7 @@ class MagneticStage:
         dev = model.device
         cfg = self.config
         wp.launch(
-            kfields.eval_field_points,
+            self.field.kernel,
             dim=n,
             inputs=[self.field.source_kind, self.field.source_data, self.field.source_count, state.particle_pos],
             outputs=[self.b_ext, self.g_ext],
