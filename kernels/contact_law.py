@@ -33,18 +33,6 @@ monotone, still a potential), and the damping uses S_n = k_max; the damping rate
 DAMPING_LIMIT / dt. A contact resolved by the step (omega dt < 1/2, i.e. more than ~12 steps per
 oscillation period) is unchanged.
 
-**Separation-speed cap** (optional, ``v_separation`` > 0). The overlap that carries a force F
-stores the energy ~ F delta, and at the reduced Young's modulus of a practical time step (and the
-stiffness limit above) delta and that energy are orders of magnitude larger than in iron
-(Hertz: delta ~ E^-2/3). When the force that pressed the contact goes away (a neighbour's moment
-turns), the spring releases that energy and can launch a light filing at metres per second. With
-the cap, while the bodies overlap and separate faster than ``v_separation``, a damper on the
-excess speed is added (rate DAMPING_LIMIT / dt: it halves the excess per step); it may pull, as
-the Hertz damper does while separating, but only while the bodies overlap. The spring's energy
-beyond the cap's speed is dissipated, as the stiff contact would not have stored it; the bodies
-part at about the cap's speed. A contact that holds a load (separation speed ~ 0), an approaching
-contact, one separating slower than the cap and a scene without the key are unchanged.
-
 Friction opposes the tangential slip velocity v_t with magnitude mu(|v_t|) F_n tanh(|v_t| / v_eps),
 where mu(s) = mu_d + (mu_s - mu_d) exp(-s / (10 v_eps)) (a Stribeck-like static peak).
 """
@@ -73,9 +61,6 @@ class ContactMaterial:
     v_eps: float
     """Friction regularisation speed [m/s]."""
     mu_rolling: float
-    v_separation: float
-    """Cap on the speed at which a contact's spring pushes the two bodies apart [m/s]; 0: no cap
-    (see ``contact_normal_force``)."""
     dt: float
     """Time step [s]: friction and rolling resistance are capped so that neither can reverse the
     slip within one explicit step (a regularised Coulomb law is a stiff damper at low slip), and
@@ -114,13 +99,7 @@ def contact_normal_force(mat: ContactMaterial, depth: float, r_eff: float, inv_m
         s_n = k_max
     c = -HERTZ_DAMPING * mat.beta * wp.sqrt(s_n / inv_mass_n)
     c = wp.min(c, DAMPING_LIMIT / (inv_mass_n * dt))
-    f = spring + c * v_approach
-    excess = -v_approach - mat.v_separation
-    if mat.v_separation > 0.0 and excess > 0.0:
-        # separating faster than the cap: a damper on the excess speed at the explicit step's
-        # rate limit (half the excess per step, as DAMPING_LIMIT)
-        f = f - DAMPING_LIMIT * excess / (inv_mass_n * dt)
-    return f
+    return spring + c * v_approach
 
 
 @wp.func

@@ -44,8 +44,8 @@ drag = {use_drag}
 SHAPE = "[[particles.shapes]]\na = {a}\nb = {b}\nc = {c}\n"
 
 
-def make_scene(dt=5e-6, gravity=(0.0, 0.0, 0.0), drag=0.0, e=0.3, mu=0.0, mu_r=0.0, plate=False, count=0, shapes=None, half=2e-3, h=(1e-4, 1e-3), extra="", overrides=None):
-    """A scene text with the contact-relevant switches as keywords (``overrides``: dotted keys)."""
+def make_scene(dt=5e-6, gravity=(0.0, 0.0, 0.0), drag=0.0, e=0.3, mu=0.0, mu_r=0.0, plate=False, count=0, shapes=None, half=2e-3, h=(1e-4, 1e-3), extra=""):
+    """A scene text with the contact-relevant switches as keywords."""
     shapes = shapes or [(0.5e-3, 0.1e-3, 0.1e-3)]
     text = SCENE.format(
         dt=dt,
@@ -63,7 +63,7 @@ def make_scene(dt=5e-6, gravity=(0.0, 0.0, 0.0), drag=0.0, e=0.3, mu=0.0, mu_r=0
         h1=h[1],
         extra=extra,
     )
-    return parse_scene(text, path="<test_contacts>", overrides=overrides)
+    return parse_scene(text, path="<test_contacts>")
 
 
 def kinetic_energy(sim) -> float:
@@ -177,48 +177,6 @@ def test_deep_overlap_pushes_apart_without_explosion(device, kind):
     assert kinetic_energy(sim) <= ENERGY_BOUND_SLACK * u0, (kinetic_energy(sim), u0)
     assert vmax <= np.sqrt(2 * ENERGY_BOUND_SLACK * u0 / m[0]), (vmax, np.sqrt(2 * u0 / m[0]))
     assert sim.state.positions[1, 2] - sim.state.positions[0, 2] > pos[1][2]  # pushed apart along z
-
-
-@pytest.mark.parametrize("obstacle", ["sphere", "plate"])
-def test_separation_speed_cap_bounds_the_release_of_a_pressed_contact(device, obstacle):
-    """A pressed, elastic (e = 1) contact released from rest: with contact.max_separation_speed the
-    bodies part no faster than the cap (plus the damper's lag), without it at the stored energy's speed."""
-    r, dt = 0.2e-3, 1.0e-7
-    delta = 0.05 * r
-    if obstacle == "sphere":
-        pos = [[-r + 0.5 * delta, 0, 0], [r - 0.5 * delta, 0, 0]]
-    else:
-        pos = [[0, 0, r - delta]]
-    _, m, _ = ellipsoid_mass_properties(np.array([[r, r, r]]), 7870.0)
-    inv_m_n = 2.0 / m[0] if obstacle == "sphere" else 1.0 / m[0]
-    r_star = 0.5 * r if obstacle == "sphere" else r
-
-    def release(overrides):
-        scene = make_scene(dt=dt, e=1.0, plate=obstacle == "plate", shapes=[(r, r, r)], overrides=overrides)
-        n = len(pos)
-        sim = warpmag.Simulation.from_arrays(scene, pos, [[0, 0, 0, 1]] * n, [[r, r, r]] * n, device=device)
-        for _ in range(40):
-            sim.step(100)
-            if not stage_wrench(sim, "contacts" if obstacle == "sphere" else "plate")[0].any():
-                break
-        v = sim.state.velocities.astype(np.float64)
-        speed = v[1, 0] - v[0, 0] if obstacle == "sphere" else v[0, 2]
-        return scene, speed, stage_wrench(sim, "contacts" if obstacle == "sphere" else "plate")[0].any()
-
-    scene, v_free, touching = release(None)
-    assert not touching
-    v_cap = 0.1 * v_free
-    scene, v_capped, touching = release({"contact.max_separation_speed": v_cap})
-    assert not touching, "the capped contact must still come apart"
-    # once the speed passes the cap the damper halves the excess each step while the spring adds
-    # F dt / m_n: the excess follows 2 F dt / m_n and ends near zero with the overlap, never below
-    # the cap (0.5 e + F dt / m_n >= 0). The bodies part within the last steps' push of the cap:
-    # at the cap's speed the overlap left for the last 20 steps is 20 v_cap dt.
-    e_star = scene.contact.youngs_modulus / (2 * (1 - scene.contact.poisson_ratio**2))
-    f_tail = 4.0 / 3.0 * e_star * np.sqrt(r_star) * (20 * v_cap * dt) ** 1.5
-    F32_SLACK = 1e-4  # relative rounding of float32 velocities summed over ~1,000 steps
-    assert v_cap * (1 - F32_SLACK) <= v_capped <= v_cap * (1 + F32_SLACK) + 2.0 * f_tail * dt * inv_m_n, (v_capped, v_cap)
-    assert v_capped < 0.2 * v_free
 
 
 def test_concentric_centres_give_finite_force(device):

@@ -41,7 +41,6 @@ def contact_material(scene: Scene) -> ContactMaterial:
     m.mu_dynamic = c.friction_dynamic
     m.v_eps = c.friction_velocity
     m.mu_rolling = c.rolling_friction
-    m.v_separation = c.max_separation_speed if c.max_separation_speed is not None else 0.0
     m.dt = scene.simulation.dt
     return m
 

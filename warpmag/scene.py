@@ -346,11 +346,6 @@ class ContactSection(_Strict):
     """Regularisation speed of Coulomb friction [m/s]."""
     rolling_friction: NonNegFloat = 0.0
     """Rolling resistance coefficient [-] (torque mu_r R F_n against rolling)."""
-    max_separation_speed: PositiveFloat | None = None
-    """Cap on the speed [m/s] at which touching bodies part: beyond it a damper takes the excess
-    (none: no cap). The soft contacts of a practical time step store far more energy than iron's,
-    and where strong magnetic forces press filings together its release can throw them off the
-    plate (kernels/contact_law.py)."""
     method: Literal["depth", "perram_wertheim", "descent"] = "depth"
     """Overlap measure of particle-particle contacts: the true penetration depth along the common
     normal, the Perram-Wertheim contact function, or the paper's steepest-descent walk."""
