@@ -305,11 +305,9 @@ def test_dense_pile_settles_without_energy_gain(device):
     assert sim.solver.stages[0].contact_count.numpy().sum() > 60
 
 
-@pytest.mark.slow
-def test_dense_pile_2000_settles_without_energy_gain(device, request):
-    """Drop 2000 mixed shapes onto the plate: none falls through, energy never rises."""
-    if "slow" not in (request.config.getoption("markexpr") or ""):
-        pytest.skip("18 s on one CPU thread: opt in with -m slow")
+def test_dense_pile_2000_settles_without_energy_gain(device):
+    """Drop 2000 mixed shapes onto the plate: none falls through, energy never rises (about 20 s
+    on one CPU thread: in the suite, the issue's named hard case)."""
     sim, trace = _pile(device, 2000, 4000)
     _check_pile(sim, trace)
 
