@@ -475,18 +475,28 @@ def source_dispatch(kinds: tuple):
 source_field_gradient = source_dispatch(ALL_KINDS)
 
 
-@wp.func
-def eval_field_and_gradient(
-    source_kind: wp.array[wp.int32], source_data: wp.array[wp.float32], source_count: int, x: wp.vec3
-):
-    """Total B [T] and G = dB/dx [T/m] of all sources at ``x`` [m]."""
-    b = wp.vec3(0.0)
-    g = wp.mat33(0.0)
-    for i in range(source_count):
-        bi, gi = source_field_gradient(source_kind[i], source_data, i, x, True)
-        b += bi
-        g += gi
-    return b, g
+@functools.cache
+def field_and_gradient_sum(kinds: tuple):
+    """``eval_field_and_gradient`` over the source kinds in ``kinds`` only (``source_dispatch``)."""
+    dispatch = source_dispatch(kinds)
+
+    @wp.func
+    def eval_field_and_gradient(
+        source_kind: wp.array[wp.int32], source_data: wp.array[wp.float32], source_count: int, x: wp.vec3
+    ):
+        """Total B [T] and G = dB/dx [T/m] of all sources at ``x`` [m]."""
+        b = wp.vec3(0.0)
+        g = wp.mat33(0.0)
+        for i in range(source_count):
+            bi, gi = dispatch(source_kind[i], source_data, i, x, True)
+            b += bi
+            g += gi
+        return b, g
+
+    return eval_field_and_gradient
+
+
+eval_field_and_gradient = field_and_gradient_sum(ALL_KINDS)
 
 
 @wp.func
@@ -512,7 +522,7 @@ def eval_field_gradient(
 def field_points_kernel(kinds: tuple = ALL_KINDS):
     """``eval_field_points`` for the source kinds in ``kinds`` only (see ``source_dispatch``);
     ``warpmag.fields.DeviceField.kernel`` is the one for its superposition."""
-    dispatch = source_dispatch(tuple(sorted(set(kinds))))
+    field_and_gradient = field_and_gradient_sum(tuple(sorted(set(kinds))))
 
     @wp.kernel(module="unique", enable_backward=False)
     def eval_field_points(
@@ -528,13 +538,7 @@ def field_points_kernel(kinds: tuple = ALL_KINDS):
     ):
         """B [T] and G [T/m] at each point [m]."""
         tid = wp.tid()
-        x = points[tid]
-        b = wp.vec3(0.0)
-        g = wp.mat33(0.0)
-        for i in range(source_count):
-            bi, gi = dispatch(source_kind[i], source_data, i, x, True)
-            b += bi
-            g += gi
+        b, g = field_and_gradient(source_kind, source_data, source_count, points[tid])
         field_out[tid] = b
         gradient_out[tid] = g
 
