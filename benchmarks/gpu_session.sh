@@ -79,15 +79,16 @@ elif [ "$part" = core ]; then
   t 50 python3 benchmarks/bench_magnetics.py --device $dev --n 1000000 --far none fft --order 3 --cell 5 --sample 100 --repeat 2 --json "$OUT/json/magnetics_1e6.json"
   t 45 python3 benchmarks/bench_magnetics.py --device $dev --n 1000000 --far fft --order 3 --cell 2 --block 2 --sample 100 --repeat 2 --json "$OUT/json/magnetics_1e6_block2.json"
 elif [ "$part" = first ]; then
-  # one call of under ten minutes: the device tests of contacts, lattice FFT, far field and renderer
-  # on cuda, step times, and contacts, renderer and magnetics (device FFT, both near blocks) at 1e6
+  # one call of under ten minutes, the goals' figures first: step times, contacts, renderer and
+  # magnetics (device FFT, both near blocks; their errors against the float64 sum check the FFT on
+  # cuda) at 1e6, then the device tests of lattice FFT, contacts, far field and renderer on cuda
   nvidia-smi -L
-  t 170 python3 -m pytest tests/test_lattice_fft.py tests/test_contacts.py tests/test_far_field.py tests/test_render.py -q -k cuda --device $dev -p no:cacheprovider 2>&1 | grep -E "^(FAILED|ERROR|E )|passed|failed" | head -30
   t 60 python3 -m warpmag bench --device $dev -f "bar_magnet$|two_solenoids|four_wires" --steps 100 --output "$OUT/json/step.json"
   t 60 python3 benchmarks/bench_contacts.py --device $dev --n 1000000 --spread 1 --jitter 2 --repeat 3 --json "$OUT/json/contacts.json"
   t 50 python3 benchmarks/bench_render.py --device $dev --particles 1000000 --width 1920 --height 1080 --frames 3 --output "$OUT/json/render.json"
   t 90 python3 benchmarks/bench_magnetics.py --device $dev --n 1000000 --far none fft --order 3 --cell 5 --sample 100 --repeat 3 --json "$OUT/json/magnetics_1e6.json"
   t 80 python3 benchmarks/bench_magnetics.py --device $dev --n 1000000 --far fft --order 3 --cell 2 --block 2 --sample 100 --repeat 3 --json "$OUT/json/magnetics_1e6_block2.json"
+  t 170 python3 -m pytest tests/test_lattice_fft.py tests/test_contacts.py tests/test_far_field.py tests/test_render.py tests/test_fields.py -q -k cuda --device $dev -p no:cacheprovider 2>&1 | grep -E "^(FAILED|ERROR|E )|passed|failed" | head -30
 elif [ "$part" = full ]; then
   # the three scenes at full size as shipped (rendered final frame, alignment on the last line)
   nvidia-smi -L
