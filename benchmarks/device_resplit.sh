@@ -5,7 +5,7 @@
 # manifest. Make the calls back to back:
 #   call k < M:  mkdir -p /tmp/wheelparts && cp .device/qk/part* /tmp/wheelparts/      carry [".device/qk"]
 #   call M:      .device/qM/install && export PYTHONPATH=/tmp/site && python3 -m pip install -q \
-#                --no-deps --no-build-isolation --no-index -e . && OUT=$OUT bash benchmarks/gpu_session.sh probe
+#                --no-deps --no-build-isolation --no-index -e . && OUT=$OUT bash benchmarks/gpu_session.sh first
 set -euo pipefail
 cd "$(dirname "$0")/.."
 last=$(ls -d .device/p* | sort -V | tail -1)

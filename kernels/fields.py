@@ -518,11 +518,15 @@ def eval_field_gradient(
     return g
 
 
+def field_points_kernel(kinds=ALL_KINDS):
+    """``eval_field_points`` for the source kinds in ``kinds`` only (any order, repeats allowed;
+    see ``source_dispatch``); ``warpmag.fields.DeviceField.kernel`` is the one for its superposition."""
+    return _field_points_kernel(tuple(sorted({int(k) for k in kinds})))
+
+
 @functools.cache
-def field_points_kernel(kinds: tuple = ALL_KINDS):
-    """``eval_field_points`` for the source kinds in ``kinds`` only (see ``source_dispatch``);
-    ``warpmag.fields.DeviceField.kernel`` is the one for its superposition."""
-    field_and_gradient = field_and_gradient_sum(tuple(sorted(set(kinds))))
+def _field_points_kernel(kinds: tuple):
+    field_and_gradient = field_and_gradient_sum(kinds)
 
     @wp.kernel(module="unique", enable_backward=False)
     def eval_field_points(

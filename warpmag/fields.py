@@ -732,7 +732,7 @@ class DeviceField:
         self.source_data = wp.array(data, dtype=wp.float32, device=self.device)
         from warpmag.kernels.fields import field_points_kernel
 
-        self.kernel = field_points_kernel(tuple(sorted({int(k) for k in kinds})))
+        self.kernel = field_points_kernel(kinds)
         """B and G at points for this superposition's source kinds only (launch it with
         ``source_kind, source_data, source_count, points`` -> ``field, gradient``)."""
 
