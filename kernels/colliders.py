@@ -436,17 +436,18 @@ def collider_contact_wrench(
     size: wp.vec3,
     mat: ContactMaterial,
 ):
-    """Force [N] and torque about the centre [N m] of one static collider on one ellipsoid, and the depth [m]."""
+    """Force [N] and torque about the centre [N m] of one static collider on one ellipsoid, the
+    depth [m] and the contact's stiffness ratio (``contact_stiffness_ratio``)."""
     depth, n, r_k = collider_contact(pos, quat, axes, kind, ck, qk, size)
     if depth <= 0.0:
-        return wp.vec3(0.0), wp.vec3(0.0), 0.0
+        return wp.vec3(0.0), wp.vec3(0.0), 0.0, 0.0
     s = ellipsoid_support(quat, axes, n)  # centre -> deepest point of the ellipsoid
     r_e = ellipsoid_gaussian_radius(axes, wp.quat_rotate_inv(quat, s))
     r_eff = r_e
     if r_k < FLAT_RADIUS:
         r_eff = r_e * r_k / (r_e + r_k)
-    f, t = static_contact_wrench(mat, depth, -n, s - 0.5 * depth * n, r_eff, quat, vel, omega, mass, inertia)
-    return f, t, depth
+    f, t, ratio = static_contact_wrench(mat, depth, -n, s - 0.5 * depth * n, r_eff, quat, vel, omega, mass, inertia)
+    return f, t, depth, ratio
 
 
 @wp.kernel
@@ -470,6 +471,10 @@ def eval_collider_contact(
     particle_f: wp.array[wp.vec3],
     particle_tau: wp.array[wp.vec3],
     contact_count: wp.array[wp.int32],
+    # Selective mass scaling (``track_scale``; the arrays are not read without it):
+    track_scale: bool,
+    mass_scale: wp.array[float],
+    scale_demand: wp.array[float],
 ):
     i = wp.tid()
     x = particle_pos[i]
@@ -478,8 +483,9 @@ def eval_collider_contact(
     f = wp.vec3(0.0)
     t = wp.vec3(0.0)
     count = int(0)
+    ratio_max = float(0.0)
     for k in range(collider_count):
-        fk, tk, depth = collider_contact_wrench(
+        fk, tk, depth, ratio = collider_contact_wrench(
             x, qi, h, particle_vel[i], particle_omega[i], particle_mass[i], particle_inertia[i],
             collider_kind[k], collider_center[k], collider_quat[k], collider_size[k], material,
         )  # fmt: skip
@@ -487,9 +493,12 @@ def eval_collider_contact(
             f += fk
             t += tk
             count += 1
+            ratio_max = wp.max(ratio_max, ratio)
     particle_f[i] = particle_f[i] + f
     particle_tau[i] = particle_tau[i] + t
     contact_count[i] = count
+    if track_scale:
+        scale_demand[i] = wp.max(scale_demand[i], ratio_max * mass_scale[i])
 
 
 @wp.kernel

@@ -32,7 +32,14 @@ the ones beyond its list each step (still deterministic; the pair's two R* may t
 
 import warp as wp
 
-from .contact_law import ContactMaterial, contact_friction_force, contact_normal_force, contact_rolling_torque, inv_inertia_along
+from .contact_law import (
+    ContactMaterial,
+    contact_friction_force,
+    contact_normal_force,
+    contact_rolling_torque,
+    contact_stiffness_ratio,
+    inv_inertia_along,
+)
 from .ellipsoid import CONTACT_METHOD_DEPTH, capsule_gap, ellipsoid_contact, ellipsoids_separated
 from .math import ellipsoid_gaussian_radius, safe_normalize
 
@@ -72,10 +79,10 @@ def pair_contact_wrench(
     ``multistart`` and ``n_warm`` (the stored normal): see ``ellipsoid_contact``.
 
     Returns:
-        (touching, f_a, tau_a, tau_b, lam, depth, r_eff, deep, n): the force on A [N] (B gets
-        -f_a), the torques on A and on B about their centres [N m], the Perram-Wertheim lambda,
-        the overlap [m], the R* used [m], whether the overlap is in the multi-start's range,
-        the unit normal A -> B.
+        (touching, f_a, tau_a, tau_b, lam, depth, r_eff, deep, n, ratio): the force on A [N] (B
+        gets -f_a), the torques on A and on B about their centres [N m], the Perram-Wertheim
+        lambda, the overlap [m], the R* used [m], whether the overlap is in the multi-start's
+        range, the unit normal A -> B, the stiffness ratio S_n / k_max (``contact_stiffness_ratio``).
     """
     f_a = wp.vec3(0.0)
     tau_a = wp.vec3(0.0)
@@ -84,7 +91,7 @@ def pair_contact_wrench(
         xa, qa, ha, xb, qb, hb, method, lam0, pw_iter_max, descent_iter_max, newton_iter_max, False, multistart, n_warm
     )
     if separated or depth <= 0.0:
-        return False, f_a, tau_a, tau_b, lam, 0.0, 0.0, deep, n
+        return False, f_a, tau_a, tau_b, lam, 0.0, 0.0, deep, n, 0.0
     p = 0.5 * (pa + pb)
     arm_a = p - xa
     arm_b = p - xb
@@ -107,7 +114,7 @@ def pair_contact_wrench(
     roll = contact_rolling_torque(mat, fn, r_eff, w_rel, n, inv_i_r)
     tau_a = wp.cross(arm_a, f_a) + roll
     tau_b = wp.cross(arm_b, -f_a) - roll
-    return True, f_a, tau_a, tau_b, lam, depth, r_eff, deep, n
+    return True, f_a, tau_a, tau_b, lam, depth, r_eff, deep, n, contact_stiffness_ratio(mat, depth, r_eff, inv_m_n)
 
 
 @wp.func
@@ -162,6 +169,10 @@ def eval_contact_ellipsoid(
     history_partner_out: wp.array2d[wp.int32],
     history_radius_out: wp.array2d[float],
     history_normal_out: wp.array2d[wp.vec3],
+    # Selective mass scaling (``track_scale``; the arrays are not read without it):
+    track_scale: bool,
+    mass_scale: wp.array[float],
+    scale_demand: wp.array[float],
 ):
     tid = wp.tid()
     i = wp.hash_grid_point_id(grid, tid)
@@ -176,6 +187,7 @@ def eval_contact_ellipsoid(
     f = wp.vec3(0.0)
     t = wp.vec3(0.0)
     count = int(0)
+    ratio_max = float(0.0)
     query = wp.hash_grid_query(grid, xi, query_radius)
     j = int(0)
     while wp.hash_grid_query_next(query, j):
@@ -192,7 +204,7 @@ def eval_contact_ellipsoid(
         # on the same (A, B) inputs (two inlined copies may be contracted into FMAs differently)
         a = wp.min(i, j)
         b = wp.max(i, j)
-        touching, fa, ta, tb, lam, depth, r_eff, deep, n = pair_contact_wrench(
+        touching, fa, ta, tb, lam, depth, r_eff, deep, n, ratio = pair_contact_wrench(
             particle_pos[a], particle_quat[a], particle_axes[a], particle_vel[a], particle_omega[a], particle_mass[a], particle_inertia[a],
             particle_pos[b], particle_quat[b], particle_axes[b], particle_vel[b], particle_omega[b], particle_mass[b], particle_inertia[b],
             material, method, lam0, pw_iter_max, newton_iter_max, descent_iter_max, r_fixed, True, n_warm,
@@ -210,11 +222,14 @@ def eval_contact_ellipsoid(
                 history_radius_out[i, count] = r_eff
                 history_normal_out[i, count] = n
             count += 1
+            ratio_max = wp.max(ratio_max, ratio)
     for k in range(count, slots):
         history_partner_out[i, k] = -1
     particle_f[i] = particle_f[i] + f
     particle_tau[i] = particle_tau[i] + t
     contact_count[i] = count
+    if track_scale:
+        scale_demand[i] = wp.max(scale_demand[i], ratio_max * mass_scale[i])
 
 
 @wp.kernel
@@ -403,13 +418,14 @@ def pair_list_kernel(method: int, deep_pass: bool = False):
         pair_torque_b: wp.array2d[wp.vec3],
         pair_radius: wp.array2d[float],
         pair_normal: wp.array2d[wp.vec3],
+        pair_ratio: wp.array2d[float],
         deep_slot: wp.array[wp.int32],
         deep_total: wp.array[wp.int32],
     ):
         """Pass 3: one thread per candidate pair (A, B) = (i, j > i): the narrow phase and the
         contact law, exactly as ``eval_contact_ellipsoid`` evaluates it (same function, same
         inputs, R* from i's history). ``pair_radius`` is the contact's R*, 0 for a pair that
-        does not touch. The deep pass reads its pairs from (``deep_slot``, ``deep_total``)."""
+        does not touch; ``pair_ratio`` its stiffness ratio S_n / k_max. The deep pass reads its pairs from (``deep_slot``, ``deep_total``)."""
         p = wp.tid()
         s = int(0)
         if wp.static(deep_c):
@@ -425,7 +441,7 @@ def pair_list_kernel(method: int, deep_pass: bool = False):
         k = s - i * slots
         j = owned_partner[i, k]
         r_fixed, n_warm = stored_contact(history_partner, history_radius, history_normal, i, j)
-        touching, fa, ta, tb, lam, depth, r_eff, deep, n = pair_contact_wrench(
+        touching, fa, ta, tb, lam, depth, r_eff, deep, n, ratio = pair_contact_wrench(
             particle_pos[i], particle_quat[i], particle_axes[i], particle_vel[i], particle_omega[i], particle_mass[i], particle_inertia[i],
             particle_pos[j], particle_quat[j], particle_axes[j], particle_vel[j], particle_omega[j], particle_mass[j], particle_inertia[j],
             material, wp.static(method_c), float(-1.0), pw_iter_max, newton_iter_max, descent_iter_max, r_fixed, wp.static(deep_c), n_warm,
@@ -440,6 +456,7 @@ def pair_list_kernel(method: int, deep_pass: bool = False):
             pair_torque_b[i, k] = tb
             pair_radius[i, k] = r_eff
             pair_normal[i, k] = n
+            pair_ratio[i, k] = ratio
         else:
             pair_radius[i, k] = 0.0
 
@@ -458,6 +475,7 @@ def gather_contact_pair_list(
     pair_torque_b: wp.array2d[wp.vec3],
     pair_radius: wp.array2d[float],
     pair_normal: wp.array2d[wp.vec3],
+    pair_ratio: wp.array2d[float],
     # State out:
     particle_f: wp.array[wp.vec3],
     particle_tau: wp.array[wp.vec3],
@@ -465,13 +483,18 @@ def gather_contact_pair_list(
     history_partner_out: wp.array2d[wp.int32],
     history_radius_out: wp.array2d[float],
     history_normal_out: wp.array2d[wp.vec3],
+    # Selective mass scaling (``track_scale``; the arrays are not read without it):
+    track_scale: bool,
+    mass_scale: wp.array[float],
+    scale_demand: wp.array[float],
 ):
     """Pass 4: each particle sums its touching pairs in its query order (no atomics).
 
     For a neighbour j > i the pair is in i's own slots, for j < i in j's (found by scanning
     j's few slots for i); the sums run in the same order as in ``eval_contact_ellipsoid``, so the
     forces equal its forces bit for bit, and the touching partners with their R* go to the
-    history lists for the next step.
+    history lists for the next step. With ``track_scale`` the largest stiffness ratio of its
+    contacts times ``mass_scale[i]`` raises ``scale_demand[i]``.
     """
     i = wp.tid()
     hslots = history_partner_out.shape[1]
@@ -479,6 +502,7 @@ def gather_contact_pair_list(
     t = wp.vec3(0.0)
     count = int(0)
     own = int(0)
+    ratio_max = float(0.0)
     for m in range(neighbor_count[i]):
         j = neighbor[i, m]
         owner = i
@@ -503,6 +527,8 @@ def gather_contact_pair_list(
         else:
             f -= pair_force[owner, slot]
             t += pair_torque_b[owner, slot]
+        if track_scale:
+            ratio_max = wp.max(ratio_max, pair_ratio[owner, slot])
         if count < hslots:
             history_partner_out[i, count] = j
             history_radius_out[i, count] = r_eff
@@ -513,3 +539,5 @@ def gather_contact_pair_list(
     particle_f[i] = particle_f[i] + f
     particle_tau[i] = particle_tau[i] + t
     contact_count[i] = count
+    if track_scale:
+        scale_demand[i] = wp.max(scale_demand[i], ratio_max * mass_scale[i])

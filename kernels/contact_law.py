@@ -103,6 +103,19 @@ def contact_normal_force(mat: ContactMaterial, depth: float, r_eff: float, inv_m
 
 
 @wp.func
+def contact_stiffness_ratio(mat: ContactMaterial, depth: float, r_eff: float, inv_mass_n: float):
+    """S_n / k_max: the Hertz tangent stiffness at overlap ``depth`` over the explicit step's limit.
+
+    Above 1 the spring is capped (see the module docstring); scaling the inertia of both bodies
+    by this ratio lifts the cap (the selective mass scaling of ``[contact] mass_scaling``).
+    0 for a contact that does not touch.
+    """
+    if depth <= 0.0:
+        return 0.0
+    return 2.0 * mat.e_star * wp.sqrt(r_eff * depth) * inv_mass_n * mat.dt * mat.dt / STIFFNESS_LIMIT
+
+
+@wp.func
 def contact_friction_force(mat: ContactMaterial, f_normal: float, v_tangent: wp.vec3, inv_mass_t: float):
     """Regularised Coulomb friction [N] opposing the tangential slip velocity ``v_tangent``.
 
@@ -155,7 +168,8 @@ def static_contact_wrench(
     mass: float,
     inertia: wp.vec3,
 ):
-    """Force [N] and torque about the centre [N m] on a body touching a static obstacle.
+    """Force [N], torque about the centre [N m] and stiffness ratio (``contact_stiffness_ratio``)
+    on a body touching a static obstacle.
 
     Args:
         depth: overlap [m] (> 0).
@@ -187,4 +201,4 @@ def static_contact_wrench(
     ft = contact_friction_force(mat, fn, v_t, inv_m_t)
     f = fn * n + ft
     t = wp.cross(arm, f) + contact_rolling_torque(mat, fn, r_eff, omega, n, inv_i_r)
-    return f, t
+    return f, t, contact_stiffness_ratio(mat, depth, r_eff, inv_m_n)

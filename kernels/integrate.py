@@ -12,6 +12,15 @@ bounded at O(dt^2) with no drift. The quaternion is renormalised every step.
 
 The angular velocity in the state is in the world frame [rad/s]; inertia is the body-frame
 principal diagonal (I_x, I_y, I_z) of the ellipsoid [kg m^2].
+
+**Selective mass scaling** (``integrate_rigid_scaled``, a scene's ``[contact] mass_scaling``):
+a particle whose contacts are stiffer than the explicit step resolves (the contact law caps them,
+``kernels.contact_law``) moves with its mass and inertia scaled by s >= 1, the scale its stiffest
+contact asked for at the last step (each contact stage raises ``scale_demand``). Only inertia is
+scaled: gravity and drag stay the forces of the true mass (v += dt (F + m g) / (s m),
+drag rate c / s), so equilibria and the drag-limited drift F / (m c) are unchanged, and the step
+resolves the full Hertz stiffness of the pile's contacts instead of capping it. A free particle
+keeps s = 1. The scale follows a rising demand at once and decays by SCALE_DECAY per step.
 """
 
 import warp as wp
@@ -101,3 +110,66 @@ def clear_wrench(particle_f: wp.array[wp.vec3], particle_tau: wp.array[wp.vec3])
     i = wp.tid()
     particle_f[i] = wp.vec3(0.0)
     particle_tau[i] = wp.vec3(0.0)
+
+
+SCALE_MARGIN = wp.constant(1.25)  # [-] scale kept above a contact's demand (room for it to stiffen)
+SCALE_DECAY = wp.constant(0.995)  # [-] per-step decay of the scale once the demand falls
+
+
+@wp.kernel
+def integrate_rigid_scaled(
+    # Model:
+    particle_mass: wp.array[float],
+    particle_inertia: wp.array[wp.vec3],
+    gravity: wp.vec3,
+    linear_rate_dt: float,
+    angular_rate_dt: float,
+    dt: float,
+    max_scale: float,
+    # State in:
+    particle_f: wp.array[wp.vec3],
+    particle_tau: wp.array[wp.vec3],
+    # State in/out (each thread touches only its own particle):
+    particle_pos: wp.array[wp.vec3],
+    particle_quat: wp.array[wp.quat],
+    particle_vel: wp.array[wp.vec3],
+    particle_omega: wp.array[wp.vec3],
+    mass_scale: wp.array[float],
+    scale_demand: wp.array[float],
+    mass_eff: wp.array[float],
+    inertia_eff: wp.array[wp.vec3],
+):
+    """``integrate_rigid`` with the inertia of particle i scaled by ``mass_scale[i]`` (the scale
+    the contact stages used this step), then the next step's scale from ``scale_demand`` (reset
+    to 0) and the scaled mass and inertia the contact stages read (``mass_eff``, ``inertia_eff``).
+    ``linear_rate_dt`` and ``angular_rate_dt`` are the drag rates times dt (0 without drag)."""
+    i = wp.tid()
+    s = mass_scale[i]
+    m = particle_mass[i]
+    v = particle_vel[i] + dt * (particle_f[i] / (m * s) + gravity / s)
+    v = v * wp.exp(-linear_rate_dt / s)
+    particle_pos[i] = particle_pos[i] + dt * v
+    particle_vel[i] = v
+    inertia = particle_inertia[i]
+    q, w = integrate_rotation(particle_quat[i], particle_omega[i], particle_tau[i], inertia * s, wp.exp(-angular_rate_dt / s), dt)
+    particle_quat[i] = q
+    particle_omega[i] = w
+    s_new = wp.clamp(wp.max(SCALE_MARGIN * scale_demand[i], SCALE_DECAY * s), 1.0, max_scale)
+    mass_scale[i] = s_new
+    scale_demand[i] = 0.0
+    mass_eff[i] = m * s_new
+    inertia_eff[i] = inertia * s_new
+
+
+@wp.kernel
+def apply_mass_scale(
+    particle_mass: wp.array[float],
+    particle_inertia: wp.array[wp.vec3],
+    mass_scale: wp.array[float],
+    mass_eff: wp.array[float],
+    inertia_eff: wp.array[wp.vec3],
+):
+    """Scaled mass and inertia from ``mass_scale`` (a new or resumed run)."""
+    i = wp.tid()
+    mass_eff[i] = particle_mass[i] * mass_scale[i]
+    inertia_eff[i] = particle_inertia[i] * mass_scale[i]

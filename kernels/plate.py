@@ -29,16 +29,17 @@ def plate_contact_wrench(
     plate_half: wp.vec2,
     mat: ContactMaterial,
 ):
-    """Force [N] and torque about the centre [N m] of the plate on one ellipsoid."""
+    """Force [N] and torque about the centre [N m] of the plate on one ellipsoid, and the contact's
+    stiffness ratio (``contact_stiffness_ratio``; 0 without contact)."""
     f = wp.vec3(0.0)
     t = wp.vec3(0.0)
     if wp.abs(pos[0]) > plate_half[0] or wp.abs(pos[1]) > plate_half[1]:
-        return f, t
+        return f, t, 0.0
     n = wp.vec3(0.0, 0.0, 1.0)
     low = ellipsoid_support(quat, axes, -n)  # centre -> lowest point
     depth = plate_z - (pos[2] + low[2])
     if depth <= 0.0:
-        return f, t
+        return f, t, 0.0
     # flat plate: R* is the ellipsoid's Gaussian curvature radius at its lowest point
     r_eff = ellipsoid_gaussian_radius(axes, wp.quat_rotate_inv(quat, low))
     # contact point half-way into the overlap; lever arm from the centre
@@ -89,11 +90,19 @@ def eval_plate_contact(
     # State out:
     particle_f: wp.array[wp.vec3],
     particle_tau: wp.array[wp.vec3],
+    # Selective mass scaling (``track_scale``; the arrays are not read without it):
+    track_scale: bool,
+    mass_scale: wp.array[float],
+    scale_demand: wp.array[float],
 ):
-    """Plate contact; with ``amplitude > 0`` the plate vibrates (the law sees the relative velocity)."""
+    """Plate contact; with ``amplitude > 0`` the plate vibrates (the law sees the relative velocity).
+
+    With ``track_scale`` the inertia scale this contact needs (``mass_scale[i]`` times its
+    stiffness ratio) raises ``scale_demand[i]``.
+    """
     i = wp.tid()
     z, vz = plate_motion(float(clock[0]) * dt, plate_z, amplitude, omega, start, stop)
-    f, t = plate_contact_wrench(
+    f, t, ratio = plate_contact_wrench(
         particle_pos[i],
         particle_quat[i],
         particle_axes[i],
@@ -107,5 +116,7 @@ def eval_plate_contact(
     )
     particle_f[i] = particle_f[i] + f
     particle_tau[i] = particle_tau[i] + t
+    if track_scale:
+        scale_demand[i] = wp.max(scale_demand[i], ratio * mass_scale[i])
 
 

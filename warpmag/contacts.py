@@ -52,6 +52,8 @@ class ContactStage:
 
     name = "contacts"
     capturable = True
+    scaling = None
+    """The solver's ``MassScaling`` (``None``: the model's masses)."""
     history_slots = 16
     """Touching partners remembered per particle (R* kept per contact); a dense pile of
     ellipsoids touches at most about 12 neighbours."""
@@ -101,6 +103,7 @@ class ContactStage:
         self._pair_torque_b = wp.zeros((n, p), dtype=wp.vec3, device=dev)
         self._pair_radius = wp.zeros((n, p), dtype=float, device=dev)
         self._pair_normal = wp.zeros((n, p), dtype=wp.vec3, device=dev)
+        self._pair_ratio = wp.zeros((n, p), dtype=float, device=dev)
         self.overflow = wp.zeros(1, dtype=wp.int32, device=dev)
         """Candidates dropped because a particle had more than ``neighbor_slots`` neighbours or
         owned more than ``pair_slots`` pairs (cumulative over steps; 0 in every scene shipped)."""
@@ -115,14 +118,16 @@ class ContactStage:
 
     def launch(self, model, state, method: int | None = None):
         """The contact kernel on the current grid (the second half of :meth:`eval`)."""
+        from .solver import contact_masses
+
         n = model.particle_count
         cfg = model.scene.contact
+        masses, track = contact_masses(model, self.scaling)
         common = [
             self.grid.id,
             self.cell,
             model.particle_axes,
-            model.particle_mass,
-            model.particle_inertia,
+            *masses,
             model.material,
             self.method if method is None else int(method),
             cfg.pw_iter_max,
@@ -146,7 +151,7 @@ class ContactStage:
                 kcontact.eval_contact_ellipsoid,
                 dim=n,
                 inputs=common,
-                outputs=[state.particle_f, state.particle_tau, self.contact_count, self._partner_out, self._radius_out, self._normal_out],
+                outputs=[state.particle_f, state.particle_tau, self.contact_count, self._partner_out, self._radius_out, self._normal_out, *track],
                 device=model.device,
             )
             wp.copy(self.history_partner, self._partner_out)
@@ -154,7 +159,7 @@ class ContactStage:
             wp.copy(self.history_normal, self._normal_out)
         else:
             dev = model.device
-            pairs = [self._pair_force, self._pair_torque_a, self._pair_torque_b, self._pair_radius, self._pair_normal]
+            pairs = [self._pair_force, self._pair_torque_a, self._pair_torque_b, self._pair_radius, self._pair_normal, self._pair_ratio]
             wp.launch(
                 kcontact.find_contact_candidates,
                 dim=n,
@@ -183,7 +188,7 @@ class ContactStage:
                 kcontact.gather_contact_pair_list,
                 dim=n,
                 inputs=[self._neighbor, self._neighbor_count, self._owned, self._owned_count, *pairs],
-                outputs=[state.particle_f, state.particle_tau, self.contact_count, self.history_partner, self.history_radius, self.history_normal],
+                outputs=[state.particle_f, state.particle_tau, self.contact_count, self.history_partner, self.history_radius, self.history_normal, *track],
                 device=dev,
             )
 
@@ -263,6 +268,8 @@ class ColliderStage:
 
     name = "colliders"
     capturable = True
+    scaling = None
+    """The solver's ``MassScaling`` (``None``: the model's masses)."""
 
     def __init__(self, model, arrays: dict[str, np.ndarray]):
         dev = model.device
@@ -274,6 +281,9 @@ class ColliderStage:
         self.contact_count = wp.zeros(model.particle_count, dtype=wp.int32, device=dev)
 
     def eval(self, model, state):
+        from .solver import contact_masses
+
+        masses, track = contact_masses(model, self.scaling)
         wp.launch(
             kcol.eval_collider_contact,
             dim=model.particle_count,
@@ -284,15 +294,14 @@ class ColliderStage:
                 self.quat,
                 self.size,
                 model.particle_axes,
-                model.particle_mass,
-                model.particle_inertia,
+                *masses,
                 model.material,
                 state.particle_pos,
                 state.particle_quat,
                 state.particle_vel,
                 state.particle_omega,
             ],
-            outputs=[state.particle_f, state.particle_tau, self.contact_count],
+            outputs=[state.particle_f, state.particle_tau, self.contact_count, *track],
             device=model.device,
         )
 

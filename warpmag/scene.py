@@ -355,6 +355,13 @@ class ContactSection(_Strict):
     """Iteration cap of the common-normal Newton refinement of "depth"."""
     descent_iter_max: Annotated[int, Field(gt=0)] = 200
     """Step cap of the paper's steepest-descent walk ("descent")."""
+    mass_scaling: bool = False
+    """Selective mass scaling: a filing whose contacts are stiffer than the time step resolves
+    (dense piles held by strong magnetic forces) moves with its inertia scaled up, just enough for
+    the step to resolve the full Hertz stiffness; gravity and drag keep the true mass, so
+    equilibria and drag-limited drift are unchanged. Off: such contacts are softened instead."""
+    max_mass_scale: Annotated[float, Field(ge=1.0)] = 100.0
+    """Largest inertia scale of ``mass_scaling`` [-]."""
 
     @model_validator(mode="after")
     def _mu(self):

@@ -10,6 +10,9 @@
                               plate       (ellipsoid-plane contact)
     integrate_rigid         v, x, omega, q (quaternion renormalised)
 
+With ``[contact] mass_scaling`` the integrator is ``integrate_rigid_scaled`` and the contact
+stages read the scaled masses (:class:`MassScaling`); without it neither is built.
+
 A stage that a scene switches off is not built, so it costs nothing. Each stage gathers its own
 particle's forces (thread i writes only particle i), so a run repeats bit for bit on one device.
 On CUDA, ``advance`` captures a block of steps into a graph once and replays it.
@@ -27,7 +30,47 @@ from .kernels import plate as kplate
 from .model import Model
 from .state import State
 
-__all__ = ["SolverSoftDEM", "PlateStage"]
+__all__ = ["SolverSoftDEM", "PlateStage", "MassScaling", "contact_masses"]
+
+
+class MassScaling:
+    """Selective mass scaling: per-particle inertia scales for contacts stiffer than the step.
+
+    The contact stages read ``mass_eff`` and ``inertia_eff`` (the model's mass and inertia times
+    ``scale``) instead of the model's, and raise ``demand`` to the scale each particle's stiffest
+    contact needs; ``kernels.integrate.integrate_rigid_scaled`` moves the particles with the
+    scaled inertia and sets the next step's scale (see its module docstring). ``scale`` is saved
+    in checkpoints.
+    """
+
+    def __init__(self, model: Model):
+        n = model.particle_count
+        dev = model.device
+        self.max_scale = float(model.scene.contact.max_mass_scale)
+        self.scale = wp.full(n, 1.0, dtype=float, device=dev)
+        self.demand = wp.zeros(n, dtype=float, device=dev)
+        self.mass_eff = wp.clone(model.particle_mass)
+        self.inertia_eff = wp.clone(model.particle_inertia)
+
+    def apply(self, model: Model):
+        """Recompute the scaled mass and inertia from ``scale`` (after a restore)."""
+        if model.particle_count:
+            wp.launch(
+                kint.apply_mass_scale,
+                dim=model.particle_count,
+                inputs=[model.particle_mass, model.particle_inertia, self.scale],
+                outputs=[self.mass_eff, self.inertia_eff],
+                device=model.device,
+            )
+
+
+def contact_masses(model: Model, scaling: MassScaling | None) -> list:
+    """The contact kernels' (mass, inertia) and trailing (track_scale, mass_scale, scale_demand)
+    arguments: the model's masses and no tracking without scaling (the two arrays are then
+    placeholders the kernels never touch)."""
+    if scaling is None:
+        return [model.particle_mass, model.particle_inertia], [False, model.particle_mass, model.particle_mass]
+    return [scaling.mass_eff, scaling.inertia_eff], [True, scaling.scale, scaling.demand]
 
 
 class PlateStage:
@@ -40,6 +83,8 @@ class PlateStage:
 
     name = "plate"
     capturable = True
+    scaling = None
+    """The solver's :class:`MassScaling` (``None``: the model's masses)."""
 
     def __init__(self, model: Model):
         tap = model.scene.tapping
@@ -48,13 +93,13 @@ class PlateStage:
 
     def eval(self, model: Model, state: State):
         tap = model.scene.tapping
+        masses, track = contact_masses(model, self.scaling)
         wp.launch(
             kplate.eval_plate_contact,
             dim=model.particle_count,
             inputs=[
                 model.particle_axes,
-                model.particle_mass,
-                model.particle_inertia,
+                *masses,
                 model.plate_z,
                 model.plate_half,
                 model.material,
@@ -69,7 +114,7 @@ class PlateStage:
                 state.particle_vel,
                 state.particle_omega,
             ],
-            outputs=[state.particle_f, state.particle_tau],
+            outputs=[state.particle_f, state.particle_tau, *track],
             device=model.device,
         )
         if self.tapping:
@@ -87,6 +132,7 @@ class SolverSoftDEM:
         # per-step velocity factors exp(-rate dt)
         self.linear_damping = math.exp(-sim.linear_drag * self.dt) if drag else 1.0
         self.angular_damping = math.exp(-sim.angular_drag * self.dt) if drag else 1.0
+        self.scaling = MassScaling(model) if model.scene.contact.mass_scaling and model.particle_count else None
         if stages is None:
             from .magnetics import build_magnetic_stage
 
@@ -106,6 +152,9 @@ class SolverSoftDEM:
             if model.scene.physics.plate:
                 stages.append(PlateStage(model))
         self.stages = stages
+        for stage in stages:
+            if hasattr(stage, "scaling"):
+                stage.scaling = self.scaling
         self._graph = None
         self._graph_steps = 0
 
@@ -115,6 +164,8 @@ class SolverSoftDEM:
         for stage in self.stages:
             for key, arr in getattr(stage, "persistent_arrays", dict)().items():
                 out[f"{stage.name}/{key}"] = arr.numpy().copy()
+        if self.scaling is not None:
+            out["solver/mass_scale"] = self.scaling.scale.numpy().copy()
         return out
 
     def restore_persistent(self, arrays: dict[str, np.ndarray]):
@@ -127,6 +178,12 @@ class SolverSoftDEM:
                     if tuple(src.shape) != expected:
                         raise ValueError(f"checkpoint: {stage.name}/{key} has shape {src.shape}, expected {expected}")
                     arr.assign(wp.array(src, dtype=arr.dtype, device=arr.device))
+        src = arrays.get("solver/mass_scale")
+        if self.scaling is not None and src is not None:
+            if tuple(src.shape) != tuple(self.scaling.scale.shape):
+                raise ValueError(f"checkpoint: solver/mass_scale has shape {src.shape}, expected {tuple(self.scaling.scale.shape)}")
+            self.scaling.scale.assign(wp.array(src, dtype=float, device=self.scaling.scale.device))
+            self.scaling.apply(self.model)
 
     def step(self, state: State):
         """Advance ``state`` by one time step (launches only; no host synchronisation)."""
@@ -136,22 +193,44 @@ class SolverSoftDEM:
             wp.launch(kint.clear_wrench, dim=n, inputs=[], outputs=[state.particle_f, state.particle_tau], device=model.device)
             for stage in self.stages:
                 stage.eval(model, state)
-            wp.launch(
-                kint.integrate_rigid,
-                dim=n,
-                inputs=[
-                    model.particle_inv_mass,
-                    model.particle_inertia,
-                    model.gravity,
-                    self.linear_damping,
-                    self.angular_damping,
-                    self.dt,
-                    state.particle_f,
-                    state.particle_tau,
-                ],
-                outputs=[state.particle_pos, state.particle_quat, state.particle_vel, state.particle_omega],
-                device=model.device,
-            )
+            if self.scaling is not None:
+                sim = model.scene.simulation
+                drag = model.scene.physics.drag
+                sc = self.scaling
+                wp.launch(
+                    kint.integrate_rigid_scaled,
+                    dim=n,
+                    inputs=[
+                        model.particle_mass,
+                        model.particle_inertia,
+                        model.gravity,
+                        sim.linear_drag * self.dt if drag else 0.0,
+                        sim.angular_drag * self.dt if drag else 0.0,
+                        self.dt,
+                        sc.max_scale,
+                        state.particle_f,
+                        state.particle_tau,
+                    ],
+                    outputs=[state.particle_pos, state.particle_quat, state.particle_vel, state.particle_omega, sc.scale, sc.demand, sc.mass_eff, sc.inertia_eff],
+                    device=model.device,
+                )
+            else:
+                wp.launch(
+                    kint.integrate_rigid,
+                    dim=n,
+                    inputs=[
+                        model.particle_inv_mass,
+                        model.particle_inertia,
+                        model.gravity,
+                        self.linear_damping,
+                        self.angular_damping,
+                        self.dt,
+                        state.particle_f,
+                        state.particle_tau,
+                    ],
+                    outputs=[state.particle_pos, state.particle_quat, state.particle_vel, state.particle_omega],
+                    device=model.device,
+                )
         state.step += 1
         state.time = state.step * self.dt
 
