@@ -1,5 +1,5 @@
 """Which settings are worth their cost: final alignment and wall time of bar_magnet against the
-time step, magnetization sweeps, far field and contact overlap measure.
+time step, mass scaling, magnetization sweeps, far field and contact overlap measure.
 
 Each row runs the same strewn filings (same seed) for the same simulated time and reports the
 fidelity of the last frame and the wall time. Usage:
@@ -21,6 +21,8 @@ ROWS = [
     ("default", {}),
     ("dt 2.5e-6", {"simulation.dt": 2.5e-6}),
     ("dt 1e-5", {"simulation.dt": 1.0e-5}),
+    ("mass scaling", {"contact.mass_scaling": True}),
+    ("mass scaling, dt 1e-5", {"contact.mass_scaling": True, "simulation.dt": 1.0e-5}),
     ("sweeps 2, w 0.5", {"magnetics.sweeps": 2, "magnetics.relaxation": 0.5}),
     ("sweeps 1, w 1.0", {"magnetics.relaxation": 1.0}),
     ("far field cells", {"magnetics.far_field": "cells"}),
