@@ -22,6 +22,7 @@ ROWS = [
     ("dt 2.5e-6", {"simulation.dt": 2.5e-6}),
     ("dt 1e-5", {"simulation.dt": 1.0e-5}),
     ("mass scaling", {"contact.mass_scaling": True}),
+    ("mass scaling, ratio 0.8", {"contact.mass_scaling": True, "contact.mass_scale_ratio": 0.8}),
     ("mass scaling, dt 1e-5", {"contact.mass_scaling": True, "simulation.dt": 1.0e-5}),
     ("sweeps 2, w 0.5", {"magnetics.sweeps": 2, "magnetics.relaxation": 0.5}),
     ("sweeps 1, w 1.0", {"magnetics.relaxation": 1.0}),

@@ -21,6 +21,9 @@ scaled: gravity and drag stay the forces of the true mass (v += dt (F + m g) / (
 drag rate c / s), so equilibria and the drag-limited drift F / (m c) are unchanged, and the step
 resolves the full Hertz stiffness of the pile's contacts instead of capping it. A free particle
 keeps s = 1. The scale follows a rising demand at once and decays by SCALE_DECAY per step.
+A contact is scaled only once S_n exceeds ``target_ratio`` k_max (``[contact] mass_scale_ratio``):
+below that the cap leaves it as it is, or softens it a little, and its filings keep their
+dynamics.
 """
 
 import warp as wp
@@ -112,7 +115,6 @@ def clear_wrench(particle_f: wp.array[wp.vec3], particle_tau: wp.array[wp.vec3])
     particle_tau[i] = wp.vec3(0.0)
 
 
-SCALE_MARGIN = wp.constant(1.25)  # [-] scale kept above a contact's demand (room for it to stiffen)
 SCALE_DECAY = wp.constant(0.995)  # [-] per-step decay of the scale once the demand falls
 
 
@@ -126,6 +128,7 @@ def integrate_rigid_scaled(
     angular_rate_dt: float,
     dt: float,
     max_scale: float,
+    target_ratio: float,
     # State in:
     particle_f: wp.array[wp.vec3],
     particle_tau: wp.array[wp.vec3],
@@ -141,7 +144,8 @@ def integrate_rigid_scaled(
 ):
     """``integrate_rigid`` with the inertia of particle i scaled by ``mass_scale[i]`` (the scale
     the contact stages used this step), then the next step's scale from ``scale_demand`` (reset
-    to 0) and the scaled mass and inertia the contact stages read (``mass_eff``, ``inertia_eff``).
+    to 0: the scale that brings the stiffest contact's S_n / k_max to ``target_ratio``) and the
+    scaled mass and inertia the contact stages read (``mass_eff``, ``inertia_eff``).
     ``linear_rate_dt`` and ``angular_rate_dt`` are the drag rates times dt (0 without drag)."""
     i = wp.tid()
     s = mass_scale[i]
@@ -154,7 +158,7 @@ def integrate_rigid_scaled(
     q, w = integrate_rotation(particle_quat[i], particle_omega[i], particle_tau[i], inertia * s, wp.exp(-angular_rate_dt / s), dt)
     particle_quat[i] = q
     particle_omega[i] = w
-    s_new = wp.clamp(wp.max(SCALE_MARGIN * scale_demand[i], SCALE_DECAY * s), 1.0, max_scale)
+    s_new = wp.clamp(wp.max(scale_demand[i] / target_ratio, SCALE_DECAY * s), 1.0, max_scale)
     mass_scale[i] = s_new
     scale_demand[i] = 0.0
     mass_eff[i] = m * s_new

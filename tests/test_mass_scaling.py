@@ -18,7 +18,8 @@ G = 4.0e4  # load [m/s^2]: the bottom contacts' Hertz stiffness is ~4-20x the st
 
 
 def _column(device, count, scaling, steps, dt=5e-6):
-    extra = f"\n[contact]\nmass_scaling = {str(scaling).lower()}\n"
+    # ratio 0.8: every contact held under the cap, i.e. at its full Hertz stiffness
+    extra = f"\n[contact]\nmass_scaling = {str(scaling).lower()}\nmass_scale_ratio = 0.8\n"
     scene = make_scene(dt=dt, lin=200.0, ang=200.0, drag=True, extra=extra)
     scene = scene.model_copy(update={"simulation": scene.simulation.model_copy(update={"gravity": (0.0, 0.0, -G)})})
     pos = [[0.0, 0.0, R + 2.0 * R * k] for k in range(count)]

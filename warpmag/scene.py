@@ -362,6 +362,12 @@ class ContactSection(_Strict):
     equilibria and drag-limited drift are unchanged. Off: such contacts are softened instead."""
     max_mass_scale: Annotated[float, Field(ge=1.0)] = 100.0
     """Largest inertia scale of ``mass_scaling`` [-]."""
+    mass_scale_ratio: Annotated[float, Field(gt=0.0)] = 2.0
+    """The ratio S_n / k_max (Hertz stiffness over the step's cap) at which ``mass_scaling`` holds a
+    filing's stiffest contact [-]: contacts below it are not scaled. Under 1 every contact keeps
+    its full Hertz stiffness; above 1 fewer filings are scaled (their dynamics stay the true
+    ones), and contacts up to this ratio are softened by the cap instead (four_wires: 26 % of the
+    filings scaled at 2 against 51 % at 0.8, no filing lost with either)."""
 
     @model_validator(mode="after")
     def _mu(self):

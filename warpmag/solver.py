@@ -47,6 +47,7 @@ class MassScaling:
         n = model.particle_count
         dev = model.device
         self.max_scale = float(model.scene.contact.max_mass_scale)
+        self.target_ratio = float(model.scene.contact.mass_scale_ratio)
         self.scale = wp.full(n, 1.0, dtype=float, device=dev)
         self.demand = wp.zeros(n, dtype=float, device=dev)
         self.mass_eff = wp.clone(model.particle_mass)
@@ -208,6 +209,7 @@ class SolverSoftDEM:
                         sim.angular_drag * self.dt if drag else 0.0,
                         self.dt,
                         sc.max_scale,
+                        sc.target_ratio,
                         state.particle_f,
                         state.particle_tau,
                     ],
