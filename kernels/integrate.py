@@ -19,7 +19,7 @@ a particle whose contacts are stiffer than the explicit step resolves (the conta
 contact asked for at the last step (each contact stage raises ``scale_demand``). Only inertia is
 scaled: gravity and drag stay the forces of the true mass (v += dt (F + m g) / (s m),
 drag rate c / s), so equilibria and the drag-limited drift F / (m c) are unchanged, and the step
-resolves the full Hertz stiffness of the pile's contacts instead of capping it. A free particle
+resolves the piles' contacts instead of capping them far below their Hertz stiffness. A free particle
 keeps s = 1. The scale follows a rising demand at once and decays by SCALE_DECAY per step.
 A contact is scaled only once S_n exceeds ``target_ratio`` k_max (``[contact] mass_scale_ratio``):
 below that the cap leaves it as it is, or softens it a little, and its filings keep their

@@ -357,9 +357,10 @@ class ContactSection(_Strict):
     """Step cap of the paper's steepest-descent walk ("descent")."""
     mass_scaling: bool = False
     """Selective mass scaling: a filing whose contacts are stiffer than the time step resolves
-    (dense piles held by strong magnetic forces) moves with its inertia scaled up, just enough for
-    the step to resolve the full Hertz stiffness; gravity and drag keep the true mass, so
-    equilibria and drag-limited drift are unchanged. Off: such contacts are softened instead."""
+    (dense piles held by strong magnetic forces) moves with its inertia scaled up, just enough to
+    bring its stiffest contact to ``mass_scale_ratio``; gravity and drag keep the true mass, so
+    equilibria and drag-limited drift are unchanged, and the scaled filings' transients are
+    slower. Off: such contacts are softened by the step's stiffness cap instead."""
     max_mass_scale: Annotated[float, Field(ge=1.0)] = 100.0
     """Largest inertia scale of ``mass_scaling`` [-]."""
     mass_scale_ratio: Annotated[float, Field(gt=0.0)] = 2.0
