@@ -5,6 +5,8 @@ Each row runs the same strewn filings (same seed) for the same simulated time an
 fidelity of the last frame and the wall time. Usage:
 
     python benchmarks/bench_settings.py --device cuda:0 --particles 6000 --time 0.05 [--json out.json]
+
+With mass scaling the last column is the share of filings scaled at the end and their median scale.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import argparse
 import json
 import time
 
+import numpy as np
 import warp as wp
 
 import warpmag
@@ -46,7 +49,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     device = warpmag.resolve_device(a.device)
     out = []
-    print(f"{'setting':32s} {'steps':>7s} {'wall s':>8s} {'ms/step':>8s} {'median':>7s} {'p90':>6s} {'chains':>6s} {'off':>4s} {'above':>6s}")
+    print(f"{'setting':32s} {'steps':>7s} {'wall s':>8s} {'ms/step':>8s} {'median':>7s} {'p90':>6s} {'chains':>6s} {'off':>4s} {'above':>6s} {'scaled':>7s}")
     for name, ov in ROWS:
         if a.filter not in name:
             continue
@@ -61,8 +64,15 @@ def main(argv=None) -> int:
         wall = time.perf_counter() - t0
         fid = sim.fidelity()
         row = {"setting": name, "overrides": ov, "steps": steps, "wall_s": wall, "ms_per_step": wall / (steps - 5) * 1e3, **fid.as_dict()}
+        scaled = ""  # with mass scaling: the share of filings scaled at the end, and their median scale
+        if sim.solver.scaling is not None:
+            sc = sim.solver.scaling.scale.numpy()
+            up = sc > 1.01
+            row["scaled_share"] = float(up.mean())
+            row["scaled_median"] = float(np.median(sc[up])) if up.any() else 1.0
+            scaled = f"{row['scaled_share']:.2f}/{row['scaled_median']:.1f}"
         out.append(row)
-        print(f"{name:32s} {steps:7d} {wall:8.2f} {row['ms_per_step']:8.3f} {fid.median_angle_deg:7.2f} {fid.p90_angle_deg:6.2f} {fid.chain_contacts:6.2f} {fid.off_plate:4d} {fid.above_plate:6d}", flush=True)
+        print(f"{name:32s} {steps:7d} {wall:8.2f} {row['ms_per_step']:8.3f} {fid.median_angle_deg:7.2f} {fid.p90_angle_deg:6.2f} {fid.chain_contacts:6.2f} {fid.off_plate:4d} {fid.above_plate:6d} {scaled:>7s}", flush=True)
     if a.json:
         with open(a.json, "w") as f:
             json.dump({"device": wp.get_device(device).name, "scene": a.scene, "particles": a.particles, "time": a.time, "rows": out}, f, indent=1)

@@ -46,7 +46,7 @@ sharp edges count as flat, like the plate.
 
 import warp as wp
 
-from .contact_law import ContactMaterial, static_contact_wrench
+from .contact_law import ContactMaterial, raise_scale_demand, static_contact_wrench
 from .math import ellipsoid_gaussian_radius, ellipsoid_support, sphere_newton_step
 
 wp.set_module_options({"enable_backward": False})
@@ -497,8 +497,7 @@ def eval_collider_contact(
     particle_f[i] = particle_f[i] + f
     particle_tau[i] = particle_tau[i] + t
     contact_count[i] = count
-    if track_scale:
-        scale_demand[i] = wp.max(scale_demand[i], ratio_max * mass_scale[i])
+    raise_scale_demand(track_scale, mass_scale, scale_demand, i, ratio_max)
 
 
 @wp.kernel

@@ -39,6 +39,7 @@ from .contact_law import (
     contact_rolling_torque,
     contact_stiffness_ratio,
     inv_inertia_along,
+    raise_scale_demand,
 )
 from .ellipsoid import CONTACT_METHOD_DEPTH, capsule_gap, ellipsoid_contact, ellipsoids_separated
 from .math import ellipsoid_gaussian_radius, safe_normalize
@@ -228,8 +229,7 @@ def eval_contact_ellipsoid(
     particle_f[i] = particle_f[i] + f
     particle_tau[i] = particle_tau[i] + t
     contact_count[i] = count
-    if track_scale:
-        scale_demand[i] = wp.max(scale_demand[i], ratio_max * mass_scale[i])
+    raise_scale_demand(track_scale, mass_scale, scale_demand, i, ratio_max)
 
 
 @wp.kernel
@@ -539,5 +539,4 @@ def gather_contact_pair_list(
     particle_f[i] = particle_f[i] + f
     particle_tau[i] = particle_tau[i] + t
     contact_count[i] = count
-    if track_scale:
-        scale_demand[i] = wp.max(scale_demand[i], ratio_max * mass_scale[i])
+    raise_scale_demand(track_scale, mass_scale, scale_demand, i, ratio_max)

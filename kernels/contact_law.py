@@ -116,6 +116,15 @@ def contact_stiffness_ratio(mat: ContactMaterial, depth: float, r_eff: float, in
 
 
 @wp.func
+def raise_scale_demand(track: bool, mass_scale: wp.array[float], scale_demand: wp.array[float], i: int, ratio: float):
+    """Raise particle i's ``scale_demand`` to the inertia scale its contact of stiffness ratio
+    ``ratio`` needs (``mass_scale[i]`` times the ratio); nothing without ``track`` (the arrays are
+    then not touched). Thread i alone writes entry i."""
+    if track:
+        scale_demand[i] = wp.max(scale_demand[i], ratio * mass_scale[i])
+
+
+@wp.func
 def contact_friction_force(mat: ContactMaterial, f_normal: float, v_tangent: wp.vec3, inv_mass_t: float):
     """Regularised Coulomb friction [N] opposing the tangential slip velocity ``v_tangent``.
 

@@ -10,7 +10,7 @@ the contact point, rotation included.
 
 import warp as wp
 
-from .contact_law import ContactMaterial, static_contact_wrench
+from .contact_law import ContactMaterial, raise_scale_demand, static_contact_wrench
 from .math import ellipsoid_gaussian_radius, ellipsoid_support
 
 wp.set_module_options({"enable_backward": False})
@@ -116,7 +116,6 @@ def eval_plate_contact(
     )
     particle_f[i] = particle_f[i] + f
     particle_tau[i] = particle_tau[i] + t
-    if track_scale:
-        scale_demand[i] = wp.max(scale_demand[i], ratio * mass_scale[i])
+    raise_scale_demand(track_scale, mass_scale, scale_demand, i, ratio)
 
 

@@ -8,6 +8,7 @@ import warp as wp
 from .kernels import colliders as kcol
 from .kernels import contact as kcontact
 from .kernels import ellipsoid as kell
+from .solver import contact_masses
 
 __all__ = ["hash_grid_dims", "ContactStage", "ColliderStage", "CONTACT_METHODS", "collider_arrays", "build_collider_stage"]
 
@@ -118,8 +119,6 @@ class ContactStage:
 
     def launch(self, model, state, method: int | None = None):
         """The contact kernel on the current grid (the second half of :meth:`eval`)."""
-        from .solver import contact_masses
-
         n = model.particle_count
         cfg = model.scene.contact
         masses, track = contact_masses(model, self.scaling)
@@ -281,8 +280,6 @@ class ColliderStage:
         self.contact_count = wp.zeros(model.particle_count, dtype=wp.int32, device=dev)
 
     def eval(self, model, state):
-        from .solver import contact_masses
-
         masses, track = contact_masses(model, self.scaling)
         wp.launch(
             kcol.eval_collider_contact,

@@ -367,8 +367,8 @@ class ContactSection(_Strict):
     """The ratio S_n / k_max (Hertz stiffness over the step's cap) at which ``mass_scaling`` holds a
     filing's stiffest contact [-]: contacts below it are not scaled. Under 1 every contact keeps
     its full Hertz stiffness; above 1 fewer filings are scaled (their dynamics stay the true
-    ones), and contacts up to this ratio are softened by the cap instead (four_wires: 26 % of the
-    filings scaled at 2 against 51 % at 0.8, no filing lost with either)."""
+    ones), and contacts up to this ratio are softened by the cap instead (four_wires: 27 % of the
+    filings scaled at 2 against 51 % at 0.8, no filing lost with either; docs/performance.md)."""
 
     @model_validator(mode="after")
     def _mu(self):

@@ -133,6 +133,9 @@ class SolverSoftDEM:
         # per-step velocity factors exp(-rate dt)
         self.linear_damping = math.exp(-sim.linear_drag * self.dt) if drag else 1.0
         self.angular_damping = math.exp(-sim.angular_drag * self.dt) if drag else 1.0
+        # the scaled integrator divides the drag rates by each particle's scale: rate x dt
+        self.linear_rate_dt = sim.linear_drag * self.dt if drag else 0.0
+        self.angular_rate_dt = sim.angular_drag * self.dt if drag else 0.0
         self.scaling = MassScaling(model) if model.scene.contact.mass_scaling and model.particle_count else None
         if stages is None:
             from .magnetics import build_magnetic_stage
@@ -195,8 +198,6 @@ class SolverSoftDEM:
             for stage in self.stages:
                 stage.eval(model, state)
             if self.scaling is not None:
-                sim = model.scene.simulation
-                drag = model.scene.physics.drag
                 sc = self.scaling
                 wp.launch(
                     kint.integrate_rigid_scaled,
@@ -205,8 +206,8 @@ class SolverSoftDEM:
                         model.particle_mass,
                         model.particle_inertia,
                         model.gravity,
-                        sim.linear_drag * self.dt if drag else 0.0,
-                        sim.angular_drag * self.dt if drag else 0.0,
+                        self.linear_rate_dt,
+                        self.angular_rate_dt,
                         self.dt,
                         sc.max_scale,
                         sc.target_ratio,
