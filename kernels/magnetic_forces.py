@@ -75,16 +75,31 @@ def update_moments(
     use_dip: int,
     # State in/out:
     particle_moment: wp.array[wp.vec3],
+    moment_quat: wp.array[wp.quat],
 ):
-    """m_i <- (1 - w) m_i + w m(H_i): one Jacobi sweep of the coupled magnetization."""
+    """m_i <- (1 - w) R_i m_i + w m(H_i): one Jacobi sweep of the coupled magnetization.
+
+    ``moment_quat[i]`` is the orientation the stored moment was last set at; R_i carries the
+    stored moment with the particle's rotation since then, so that under-relaxation lags only
+    the change of the field *in the particle's frame*. Relaxing the world-frame moment instead
+    (m <- (1 - w) m + w m(H)) makes the restoring torque m x B act on a lagged orientation, a
+    delayed spring that pumps energy into a filing's oscillation about the field at a rate
+    ~omega^2 tau (tau = dt (1 - w) / w): in two_solenoids' 70 mT bore (omega ~ 1.6e4 rad/s at
+    w = 0.3, 5 us) that outgrew the angular drag and filings tumbled at 70 degrees to the field.
+    A zero ``moment_quat`` (a fresh state) carries nothing.
+    """
     i = wp.tid()
+    q = particle_quat[i]
     b = field_ext[i]
     if use_dip != 0:
         b = b + field_dip[i]
-    m = moment_model(
-        b / MU_0, particle_quat[i], particle_axes[i], particle_demag[i], saturation_magnetization, susceptibility, model_kind
-    )
-    particle_moment[i] = (1.0 - relaxation) * particle_moment[i] + relaxation * m
+    m = moment_model(b / MU_0, q, particle_axes[i], particle_demag[i], saturation_magnetization, susceptibility, model_kind)
+    m_old = particle_moment[i]
+    q_old = moment_quat[i]
+    if wp.dot(q_old, q_old) > 0.0:
+        m_old = wp.quat_rotate(q, wp.quat_rotate_inv(q_old, m_old))
+    particle_moment[i] = (1.0 - relaxation) * m_old + relaxation * m
+    moment_quat[i] = q
 
 
 @wp.kernel

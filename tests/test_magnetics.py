@@ -320,6 +320,43 @@ def test_needle_oscillates_about_field_with_analytic_period(device, model):
     assert np.abs(ang).max() <= theta0 * 1.001  # no energy gain: amplitude does not grow
 
 
+@pytest.mark.parametrize("model", ["soft", "saturated"])
+def test_under_relaxed_moment_follows_the_needle_without_pumping_energy(device, model):
+    """An under-relaxed moment (w = 0.3, one sweep) must not turn the needle's oscillation into a
+    growing one: the stored moment rotates with the needle, so only the field's change in the
+    needle's frame lags. (Relaxing the world-frame moment, as before, lags the restoring torque by
+    tau = dt (1 - w) / w; at 40 steps a period its amplitude grew ~3x a period.)"""
+    axes = np.array([[0.5e-3, 0.1e-3, 0.1e-3]])
+    b = 5.0e-3
+    h = b / MU0
+    vol = 4.0 / 3.0 * np.pi * np.prod(axes[0])
+    nd = demag_factors(axes[0])
+    if model == "soft":
+        cx, cy = 1.0 / (nd[0] + 1.0 / CHI), 1.0 / (nd[1] + 1.0 / CHI)
+        kappa = MU0 * vol * h * h * (cx - cy)
+    else:
+        hr, dn = h / MS, nd[1] - nd[0]
+        kappa = MU0 * vol * MS**2 * hr * dn / (hr + dn)
+    inertia_z = 7870.0 * vol * (axes[0, 0] ** 2 + axes[0, 1] ** 2) / 5.0
+    period = 2.0 * np.pi * np.sqrt(inertia_z / kappa)
+    dt = period / 40.0
+    theta0 = 0.05
+    sim = _sim(_scene(_uniform([b, 0.0, 0.0]), dt=dt, model=model, sweeps=1, relaxation=0.3), [[0.0, 0.0, 0.0]], [_rot_z(theta0)], axes, device)
+    m0 = np.zeros((1, 3), np.float32)
+    m0[0] = _moment_ref(np.array([b, 0.0, 0.0]), np.array(_rot_z(theta0)), axes[0], model)
+    sim.wp_state.particle_moment.assign(m0)  # start from the moment at rest (a fresh state: no carry)
+    angles = []
+    for _ in range(400):  # ten periods
+        sim.step(1)
+        q = sim.wp_state.particle_quat.numpy()[0].astype(np.float64)
+        angles.append(2.0 * np.arctan2(q[2], q[3]))
+    ang = np.array(angles)
+    assert np.abs(ang).max() <= theta0 * 1.001  # no energy gain
+    # it still swings through the field direction twice a period (the lag of the transverse
+    # moment damps it: the soft needle keeps a quarter of its amplitude after ten periods)
+    assert np.count_nonzero(np.sign(ang[:-1]) != np.sign(ang[1:])) >= 19
+
+
 def test_saturated_soft_needle_torque_is_minus_energy_derivative(device):
     """Check tau_z = -dE/dtheta for a soft needle driven past Ms (the consistent cap)."""
     axes = np.array([[0.5e-3, 0.12e-3, 0.08e-3]])

@@ -61,6 +61,8 @@ class MagneticStage:
         r_eq = np.cbrt(np.prod(axes, axis=1)) if n else np.zeros(0)  # equivalent-sphere radius [m]
         self.radius = wp.array(r_eq, dtype=float, device=dev)
         self._rate_sq = wp.zeros(n, dtype=float, device=dev)
+        # the orientation each stored moment was set at (zero: not yet set; update_moments)
+        self.moment_quat = wp.zeros(n, dtype=wp.quat, device=dev)
         self.use_dip = bool(config.dipole) and n > 1
         self.model_kind = kmag.MODEL_SATURATED if model.scene.particles.magnetization == "saturated" else kmag.MODEL_SOFT
         self.domain = None
@@ -117,14 +119,18 @@ class MagneticStage:
                 b_dip,
                 int(self.use_dip),
             ],
-            outputs=[state.particle_moment],
+            outputs=[state.particle_moment, self.moment_quat],
             device=model.device,
         )
 
     def persistent_arrays(self) -> dict:
-        """State a resumed run needs to repeat bit for bit: with ``far_every > 1`` the far field's
-        device clock and the cache of its last recomputation (``DipoleInteractions``)."""
-        return {} if self.dipoles is None else self.dipoles.persistent_arrays()
+        """State a resumed run needs to repeat bit for bit: the orientations the moments were set
+        at (``moment_quat``) and, with ``far_every > 1``, the far field's device clock and the
+        cache of its last recomputation (``DipoleInteractions``)."""
+        out = {"moment_quat": self.moment_quat}
+        if self.dipoles is not None:
+            out.update(self.dipoles.persistent_arrays())
+        return out
 
     def eval(self, model, state):
         """Add the magnetic forces and torques to ``state.particle_f`` / ``particle_tau``.
