@@ -436,7 +436,8 @@ class MagneticsSection(_Strict):
     sweeps: Annotated[int, Field(gt=0)] = 2
     """Jacobi sweeps of magnetization and near field per update (mutual induction)."""
     relaxation: Annotated[float, Field(gt=0.0, le=1.0)] = 1.0
-    """Under-relaxation w of each sweep: m <- (1 - w) m + w m(H)."""
+    """Under-relaxation w of each sweep: m <- (1 - w) R m + w m(H), R carrying the stored moment with the
+    filing's rotation since it was set (so the lag never delays the restoring torque)."""
     update_every: Annotated[int, Field(gt=0)] = 1
     """Recompute the magnetization every this many steps (forces are evaluated every step)."""
 
