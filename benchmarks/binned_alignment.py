@@ -1,0 +1,93 @@
+"""Where a frame's alignment comes from: the run's fidelity metric binned by |B| and by solenoid bore.
+
+    python benchmarks/binned_alignment.py out/two_solenoids/trajectory.h5 [--frame K]
+
+Takes the filings the metric counts (``warpmag.metrics.fidelity``: on the plate, over it, where
+|B| is not negligible) and splits them into those over the plate inside a solenoid's bore (within
+any solenoid source's radius of its axis and half its length of its centre; scenes without
+solenoids have none) and those outside it, binned by |B|. Prints count, median and p90 of the
+angle to the field per bin, and over the whole plate how many filings are inside the bores and
+above the plate there (risen, or piled more than four major semi-axes high). The tables of
+docs/performance.md ("two_solenoids at full size") come from it.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import h5py
+import numpy as np
+
+BINS_MT = (0.0, 0.5, 1.0, 2.0, 5.0, 20.0, np.inf)
+
+
+def bore_mask(pos: np.ndarray, sources) -> np.ndarray:
+    """True where a point lies within a solenoid's cylinder (radius, length)."""
+    from warpmag.fields import Solenoid
+
+    inside = np.zeros(len(pos), bool)
+    for s in sources:
+        if isinstance(s, Solenoid):
+            rel = pos - s.center
+            z = rel @ s.axis
+            rho = np.linalg.norm(rel - z[:, None] * s.axis[None, :], axis=1)
+            inside |= (np.abs(z) <= 0.5 * s.length) & (rho <= s.radius)
+    return inside
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("trajectory")
+    ap.add_argument("--frame", type=int, default=-1, help="frame index (default: the last)")
+    args = ap.parse_args(argv)
+
+    import warp as wp
+
+    wp.config.quiet = True
+    from warpmag.io_h5md import read_trajectory
+    from warpmag.metrics import alignment_angles, fidelity
+    from warpmag.scene import parse_scene
+
+    t = read_trajectory(args.trajectory)
+    with h5py.File(args.trajectory, "r") as f:
+        scene = parse_scene(f["parameters/scene"][()].decode(), path=args.trajectory)
+    k = args.frame % len(t["step"])
+    pos = t["position"][k].astype(np.float64)
+    quat = t["orientation"][k].astype(np.float64)
+    axes = t["semi_axes"].astype(np.float64)
+    fi = fidelity(pos, quat, axes, scene)
+    print(f"step {t['step'][k]}: {fi.summary()}")
+
+    # the metric's selection (warpmag.metrics.fidelity): on the plate, |B| >= 5 % of the median
+    hx, hy, z0 = scene.plate.size[0] / 2, scene.plate.size[1] / 2, scene.plate.z
+    over = np.all(np.isfinite(pos), axis=1) & (np.abs(pos[:, 0]) <= hx) & (np.abs(pos[:, 1]) <= hy) & (pos[:, 2] >= z0)
+    on = over & (pos[:, 2] < z0 + 4.0 * axes[:, 0])
+    idx = np.nonzero(on)[0]
+    b = scene.field.field(pos[idx])
+    bn = np.linalg.norm(b, axis=1)
+    keep = bn >= 0.05 * np.median(bn)
+    idx, b, bn = idx[keep], b[keep], bn[keep]
+    ang = alignment_angles(quat[idx], b)
+    bore = bore_mask(pos, scene.field.sources())
+    in_bore = bore[idx]
+
+    rows = [("inside the bores", in_bore)]
+    for lo, hi in zip(BINS_MT[:-1], BINS_MT[1:]):
+        label = f"outside, |B| {lo:g}-{hi:g} mT" if np.isfinite(hi) else f"outside, |B| > {lo:g} mT"
+        rows.append((label, ~in_bore & (bn * 1e3 >= lo) & (bn * 1e3 < hi)))
+    rows.append(("all outside", ~in_bore))
+    rows.append(("all counted", np.ones(len(idx), bool)))
+    print("| where | filings | median [deg] | p90 [deg] |\n| --- | ---: | ---: | ---: |")
+    for label, sel in rows:
+        if sel.any():
+            print(f"| {label} | {int(sel.sum()):,} | {np.median(ang[sel]):.1f} | {np.percentile(ang[sel], 90):.1f} |")
+    if bore.any():
+        zb = pos[over & bore, 2] - z0
+        print(
+            f"over the plate inside the bores: {int((over & bore).sum()):,} filings, {int((over & bore & ~on).sum()):,} above the"
+            f" plate (height median {np.median(zb) * 1e3 if zb.size else float('nan'):.2f} mm, max {zb.max() * 1e3 if zb.size else float('nan'):.2f} mm)"
+        )
+
+
+if __name__ == "__main__":
+    main()
