@@ -144,7 +144,8 @@ def test_inplane_angle_ignores_the_field_tilt_out_of_the_plate():
 def test_resume_with_the_device_fft_far_field_every_3_steps(device, tmp_path):
     """Magnetism on, second-order FFT far field recomputed every 3 steps, stopped at step 40 (not a
     multiple of 3): the resumed frames equal the uninterrupted run's bit for bit (the far-field
-    clock and its cache travel in the checkpoint; without them orientations differed by 1e-7)."""
+    clock and its cache travel in the checkpoint, as do the orientations the under-relaxed moments
+    were set at; without either the resumed frames differ)."""
     ov = {"magnetics.far_field": "fft", "magnetics.far_order": 2, "magnetics.far_every": 3}
 
     def sim():
