@@ -279,28 +279,32 @@ def test_sphere_pair_attracts_along_field_and_repels_side_by_side(device):
 # -------------------------------------------------------------------------- single needle
 
 
-@pytest.mark.parametrize("model", ["soft", "saturated"])
-def test_needle_oscillates_about_field_with_analytic_period(device, model):
-    """Measure the small-angle period of a needle in a uniform field against 2 pi sqrt(I/kappa)."""
-    axes = np.array([[0.5e-3, 0.1e-3, 0.1e-3]])
-    b = 5.0e-3  # H = 4 kA/m: the soft needle's M ~ 1.4e5 A/m < Ms (linear regime, cap inactive)
+def _needle_period(axes, b, model, density=7870.0):
+    """Small-angle period [s] of an iron needle (semi-axes ``axes``, spinning about body z) in a
+    uniform field b [T] along its long axis, from the torque stiffness kappa of its model."""
     h = b / MU0
-    vol = 4.0 / 3.0 * np.pi * np.prod(axes[0])
-    nd = demag_factors(axes[0])
+    vol = 4.0 / 3.0 * np.pi * np.prod(axes)
+    nd = demag_factors(axes)
     if model == "soft":
         # E(theta) = -(mu0 V/2) sum_k C_k H_k^2, H_body = H (cos, -sin, 0): kappa = mu0 V H^2 (C_x - C_y)
         cx, cy = 1.0 / (nd[0] + 1.0 / CHI), 1.0 / (nd[1] + 1.0 / CHI)
         kappa = MU0 * vol * h * h * (cx - cy)
-        assert cx * h < MS
+        assert cx * h < MS  # linear regime, cap inactive
     else:
         # E(theta) = min_phi mu0 V Ms^2 [-hr cos(phi + theta) + (N_x cos^2 + N_y sin^2)/2], hr = H/Ms:
         # phi = -hr theta/(hr + dN), E = E0 + theta^2/2 mu0 V Ms^2 hr dN/(hr + dN)
         hr, dn = h / MS, nd[1] - nd[0]
         kappa = MU0 * vol * MS**2 * hr * dn / (hr + dn)
-    density = 7870.0
-    mass = density * vol
-    inertia_z = mass * (axes[0, 0] ** 2 + axes[0, 1] ** 2) / 5.0
-    period = 2.0 * np.pi * np.sqrt(inertia_z / kappa)
+    inertia_z = density * vol * (axes[0] ** 2 + axes[1] ** 2) / 5.0
+    return 2.0 * np.pi * np.sqrt(inertia_z / kappa)
+
+
+@pytest.mark.parametrize("model", ["soft", "saturated"])
+def test_needle_oscillates_about_field_with_analytic_period(device, model):
+    """Measure the small-angle period of a needle in a uniform field against 2 pi sqrt(I/kappa)."""
+    axes = np.array([[0.5e-3, 0.1e-3, 0.1e-3]])
+    b = 5.0e-3  # H = 4 kA/m: the soft needle's M ~ 1.4e5 A/m < Ms (linear regime, cap inactive)
+    period = _needle_period(axes[0], b, model)
     dt = period / 200.0
     theta0 = 0.05
     sim = _sim(_scene(_uniform([b, 0.0, 0.0]), dt=dt, model=model, sweeps=1), [[0.0, 0.0, 0.0]], [_rot_z(theta0)], axes, device)
@@ -328,18 +332,7 @@ def test_under_relaxed_moment_follows_the_needle_without_pumping_energy(device, 
     tau = dt (1 - w) / w; at 40 steps a period its amplitude grew ~3x a period.)"""
     axes = np.array([[0.5e-3, 0.1e-3, 0.1e-3]])
     b = 5.0e-3
-    h = b / MU0
-    vol = 4.0 / 3.0 * np.pi * np.prod(axes[0])
-    nd = demag_factors(axes[0])
-    if model == "soft":
-        cx, cy = 1.0 / (nd[0] + 1.0 / CHI), 1.0 / (nd[1] + 1.0 / CHI)
-        kappa = MU0 * vol * h * h * (cx - cy)
-    else:
-        hr, dn = h / MS, nd[1] - nd[0]
-        kappa = MU0 * vol * MS**2 * hr * dn / (hr + dn)
-    inertia_z = 7870.0 * vol * (axes[0, 0] ** 2 + axes[0, 1] ** 2) / 5.0
-    period = 2.0 * np.pi * np.sqrt(inertia_z / kappa)
-    dt = period / 40.0
+    dt = _needle_period(axes[0], b, model) / 40.0
     theta0 = 0.05
     sim = _sim(_scene(_uniform([b, 0.0, 0.0]), dt=dt, model=model, sweeps=1, relaxation=0.3), [[0.0, 0.0, 0.0]], [_rot_z(theta0)], axes, device)
     m0 = np.zeros((1, 3), np.float32)
