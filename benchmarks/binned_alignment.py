@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 
-import h5py
 import numpy as np
 
 BINS_MT = (0.0, 0.5, 1.0, 2.0, 5.0, 20.0, np.inf)
@@ -44,30 +43,23 @@ def main(argv=None):
     import warp as wp
 
     wp.config.quiet = True
-    from warpmag.io_h5md import read_trajectory
-    from warpmag.metrics import alignment_angles, fidelity
-    from warpmag.scene import parse_scene
+    from warpmag.io_h5md import read_scene
+    from warpmag.io_usd import read_h5md_frame
+    from warpmag.metrics import alignment_angles, counted_filings, fidelity
 
-    t = read_trajectory(args.trajectory)
-    with h5py.File(args.trajectory, "r") as f:
-        scene = parse_scene(f["parameters/scene"][()].decode(), path=args.trajectory)
-    k = args.frame % len(t["step"])
-    pos = t["position"][k].astype(np.float64)
-    quat = t["orientation"][k].astype(np.float64)
-    axes = t["semi_axes"].astype(np.float64)
+    scene = read_scene(args.trajectory)
+    pos, quat, axes, step, _ = read_h5md_frame(args.trajectory, args.frame)
+    pos, quat, axes = pos.astype(np.float64), quat.astype(np.float64), axes.astype(np.float64)
     fi = fidelity(pos, quat, axes, scene)
-    print(f"step {t['step'][k]}: {fi.summary()}")
+    print(f"step {step}: {fi.summary()}")
 
-    # the metric's selection (warpmag.metrics.fidelity): on the plate, |B| >= 5 % of the median
-    hx, hy, z0 = scene.plate.size[0] / 2, scene.plate.size[1] / 2, scene.plate.z
-    over = np.all(np.isfinite(pos), axis=1) & (np.abs(pos[:, 0]) <= hx) & (np.abs(pos[:, 1]) <= hy) & (pos[:, 2] >= z0)
-    on = over & (pos[:, 2] < z0 + 4.0 * axes[:, 0])
-    idx = np.nonzero(on)[0]
-    b = scene.field.field(pos[idx])
+    sel = counted_filings(pos, axes, scene)  # the metric's own selection
+    idx, b = sel.index, sel.field
     bn = np.linalg.norm(b, axis=1)
-    keep = bn >= 0.05 * np.median(bn)
-    idx, b, bn = idx[keep], b[keep], bn[keep]
     ang = alignment_angles(quat[idx], b)
+    over = sel.inside & ~sel.below
+    on = sel.on
+    z0 = scene.plate.z
     bore = bore_mask(pos, scene.field.sources())
     in_bore = bore[idx]
 

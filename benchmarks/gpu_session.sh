@@ -6,6 +6,7 @@
 #   part "bench":  the test suite on cuda:0 and every benchmark        (about 8 minutes on an H100)
 #   part "scenes": bar_magnet and two_solenoids at full size, pictures and figures (about 5 minutes)
 #   part "scenes2": four_wires at full size, the settings table and the tapped bar magnet (about 9 minutes)
+#   part "tune":   TUNE="a.toml b.toml" scene variants at full size, binned alignment (2 minutes each)
 # usage: OUT=/tmp/out benchmarks/gpu_session.sh first|full|bench|scenes|scenes2
 #
 # The lent machine lacks warp-lang, usd-core and the small pure-Python dependencies; bundle them
@@ -45,6 +46,17 @@ elif [ "$part" = full ]; then
     t $lim python3 -m warpmag run $s --device $dev --out "$OUT/$s" --frames 20 --no-usd --quiet 2>&1 | tail -4
     cp "$OUT/$s/final.png" "$OUT/${s}_final.png" 2>/dev/null
     rm -rf "$OUT/$s"
+  done
+elif [ "$part" = tune ]; then
+  # scene variants given as TOML files (TUNE="a.toml b.toml ..."), each at full size with the
+  # alignment binned by |B| and solenoid bore from its last frame (benchmarks/binned_alignment.py)
+  nvidia-smi -L
+  for s in ${TUNE:-}; do
+    n=$(basename "$s" .toml)
+    t 150 python3 -m warpmag run "$s" --device $dev --out "$OUT/$n" --frames 20 --no-usd --quiet 2>&1 | tail -3
+    t 60 python3 benchmarks/binned_alignment.py "$OUT/$n/trajectory.h5"
+    cp "$OUT/$n/final.png" "$OUT/${n}_final.png" 2>/dev/null
+    rm -rf "$OUT/$n"
   done
 elif [ "$part" = bench ]; then
   nvidia-smi -L

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 
-import h5py
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -32,16 +31,12 @@ def main(argv=None):
 
     wp.config.quiet = True
     from warpmag.geometry import ellipsoid_overlap
-    from warpmag.io_h5md import read_trajectory
-    from warpmag.scene import parse_scene
+    from warpmag.io_h5md import read_scene
+    from warpmag.io_usd import read_h5md_frame
 
-    t = read_trajectory(args.trajectory)
-    with h5py.File(args.trajectory, "r") as f:
-        scene = parse_scene(f["parameters/scene"][()].decode(), path=args.trajectory)
-    k = args.frame % len(t["step"])
-    p = t["position"][k].astype(np.float64)
-    q = t["orientation"][k].astype(np.float64)
-    h = t["semi_axes"].astype(np.float64)
+    scene = read_scene(args.trajectory)
+    p, q, h, step, _ = read_h5md_frame(args.trajectory, args.frame)
+    p, q, h = p.astype(np.float64), q.astype(np.float64), h.astype(np.float64)
     pairs = np.array(sorted(cKDTree(p).query_pairs(2.0 * h[:, 0].max())), dtype=np.int64).reshape(-1, 2)
     i, j = pairs[:, 0], pairs[:, 1]
     keep = np.linalg.norm(p[i] - p[j], axis=1) < h[i, 0] + h[j, 0]
@@ -64,7 +59,7 @@ def main(argv=None):
     else:
         dist = np.full(len(mid), np.inf)
     near, far = dist < args.near, dist > args.far
-    print(f"step {t['step'][k]}: {touch.sum()} touching pairs, {near.sum()} within {args.near * 1e3:g} mm of a wire")
+    print(f"step {step}: {touch.sum()} touching pairs, {near.sum()} within {args.near * 1e3:g} mm of a wire")
     if near.any():
         print(f"near: median {np.median(rel[near]):.3f}  p90 {np.percentile(rel[near], 90):.3f}  max {rel[near].max():.2f} [c]")
     if far.any():

@@ -146,7 +146,11 @@ class RenderScene:
     @classmethod
     def from_toml(cls, text: str) -> "RenderScene":
         """Build from a scene TOML text (its ``[plate]`` table and ``[[sources]]`` array)."""
-        data = tomllib.loads(text)
+        return cls.from_dict(tomllib.loads(text))
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "RenderScene":
+        """Build from a scene's parsed TOML tables (``plate`` and ``sources``)."""
         plate = data.get("plate", {})
         return cls(
             plate_z=float(plate.get("z", 0.0)),

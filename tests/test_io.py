@@ -141,6 +141,64 @@ def test_inplane_angle_ignores_the_field_tilt_out_of_the_plate():
     np.testing.assert_allclose(inplane_angles(q30, b[1:2]), [30.0], atol=1e-6)
 
 
+def test_read_scene_returns_the_run_scene_or_names_the_file(device, tmp_path):
+    """The scene stored in /parameters/scene comes back as the scene that ran, with the run's
+    overrides (for the metric, the figures and the renderer's plate); a file without it raises a
+    SceneError that names the file."""
+    from warpmag.io_h5md import read_scene
+    from warpmag.io_usd import read_h5md_scene
+
+    over = {"particles.count": 7, "plate.size": [0.15, 0.09]}
+    sim = warpmag.Simulation(warpmag.load_scene("bar_magnet", overrides=over), device=device)
+    sim.run(steps=2, progress=False, out_dir=tmp_path, frames=1)
+    scene = read_scene(tmp_path / "trajectory.h5")
+    assert scene.name == "bar_magnet" and scene.particles.count == 7 and tuple(scene.plate.size) == (0.15, 0.09)
+    assert read_h5md_scene(tmp_path / "trajectory.h5").plate_size == (0.15, 0.09)
+    bare = tmp_path / "bare.h5"
+    with h5py.File(bare, "w") as f:
+        f["x"] = 1
+    with pytest.raises(warpmag.SceneError, match="bare.h5.*parameters/scene"):
+        read_scene(bare)
+
+
+def test_metric_counts_each_filing_in_exactly_one_place():
+    """On the plate, above it (risen past four long semi-axes), through it, off its outline, NaN;
+    and of those on it, only where |B| >= 5 % of the median are the angles counted."""
+    from warpmag.metrics import counted_filings, fidelity
+
+    scene = warpmag.load_scene("four_wires")  # wires through the plate: |B| ~ 1/r
+    z0, a = scene.plate.z, 0.4e-3
+    hx = scene.plate.size[0] / 2
+    wire = np.array(scene.sources[0].start[:2], float)
+    # ten filings 5 mm from a wire and one 2 mm from it (all counted), then the positions that are
+    # not on the plate
+    on = np.column_stack([np.full(10, wire[0] + 5e-3), np.linspace(-0.01, 0.01, 10), np.full(10, z0 + 0.1e-3)])
+    others = np.array([
+        [wire[0] + 2e-3, wire[1], z0 + 0.1e-3],  # on, counted
+        [0.0, 0.0, z0 + 4.5 * a],  # above: higher than four long semi-axes
+        [0.0, 0.01, z0 - 1e-4],  # through the plate
+        [hx + 1e-3, 0.0, z0 + 1e-4],  # off its outline
+        [np.nan, 0.0, 0.0],  # non-finite
+    ])  # fmt: skip
+    pos = np.vstack([on, others])
+    axes = np.tile([a, 0.1e-3, 0.1e-3], (len(pos), 1))
+    quat = np.tile([0.0, 0.0, 0.0, 1.0], (len(pos), 1))
+    sel = counted_filings(pos, axes, scene)
+    assert list(np.nonzero(sel.on)[0]) == list(range(11))
+    assert list(np.nonzero(sel.below)[0]) == [12] and not sel.inside[[13, 14]].any() and sel.inside[:13].all()
+    assert list(sel.index) == list(range(11))
+    np.testing.assert_allclose(sel.field, scene.field.field(pos[:11]))
+    # a filing where |B| < 5 % of the median is on the plate but not counted: the plate's centre,
+    # where the four wires' fields cancel
+    centre = np.vstack([pos[:11], [[0.0, 0.0, z0 + 0.1e-3]]])
+    bn = np.linalg.norm(scene.field.field(centre), axis=1)
+    assert bn[-1] < 0.05 * np.median(bn)
+    sel2 = counted_filings(centre, axes[:12], scene)
+    assert sel2.on.all() and list(sel2.index) == list(range(11))
+    fi = fidelity(pos, quat, axes, scene)
+    assert (fi.on_plate, fi.above_plate, fi.below_plate, fi.off_plate, fi.nonfinite, fi.counted) == (11, 1, 1, 1, 1, 11)
+
+
 def test_resume_with_the_device_fft_far_field_every_3_steps(device, tmp_path):
     """Magnetism on, second-order FFT far field recomputed every 3 steps, stopped at step 40 (not a
     multiple of 3): the resumed frames equal the uninterrupted run's bit for bit (the far-field

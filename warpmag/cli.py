@@ -183,7 +183,6 @@ def _render_file(traj, frame, camera, width, height, color, aa, shadows, device,
 
     from .io_usd import read_h5md_frame, read_h5md_scene
     from .render import Camera, color_by_alignment, color_by_magnitude, render_frame
-    from .scene import parse_scene
 
     pos, quat, axes, _, _ = read_h5md_frame(traj, frame)
     rscene = read_h5md_scene(traj)
@@ -194,12 +193,9 @@ def _render_file(traj, frame, camera, width, height, color, aa, shadows, device,
         cam = Camera.oblique(bounds, width=width, height=height or (3 * width) // 4)
     colors = None
     if color != "iron":
-        import h5py
+        from .io_h5md import read_scene
 
-        with h5py.File(traj, "r") as f:
-            raw = f["parameters/scene"][()]
-        text = raw.decode("utf-8") if isinstance(raw, bytes) else raw
-        b = parse_scene(text, path=str(traj)).field.field(np.asarray(pos, dtype=np.float64))
+        b = read_scene(traj).field.field(np.asarray(pos, dtype=np.float64))
         if color == "alignment":
             colors = color_by_alignment(quat, b)
         else:

@@ -73,12 +73,10 @@ def settling_curve(ax, h5_path):
 
 def comparison_figure(h5_path, out_path, image: np.ndarray | None = None, frame: int = -1, device=None) -> Path:
     """Write a three-panel PNG: rendered filings, field lines of the same source, settling curve."""
-    from .scene import parse_scene
+    from .io_h5md import read_scene
 
     plt = _agg()
-    with h5py.File(h5_path, "r") as f:
-        raw = f["parameters/scene"][()]
-    scene = parse_scene(raw.decode("utf-8") if isinstance(raw, bytes) else raw, path=str(h5_path))
+    scene = read_scene(h5_path)
     if image is None:
         from .cli import _render_file
 

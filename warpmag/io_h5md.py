@@ -160,8 +160,44 @@ def read_trajectory(path) -> dict:
         out["step"] = grp["position/step"][:]
         out["time"] = grp["position/time"][:]
         out["semi_axes"] = grp["semi_axes"][:]
-        out["scene"] = f["parameters/scene"][()].decode("utf-8") if isinstance(f["parameters/scene"][()], bytes) else f["parameters/scene"][()]
+        out["scene"] = _scene_text(f)
     return out
+
+
+def _scene_text(f: h5py.File) -> str | None:
+    """The TOML text in an open file's ``/parameters/scene`` (bytes or str, scalar or 0-d), or None."""
+    if "parameters/scene" not in f:
+        return None
+    raw = f["parameters/scene"][()]
+    if isinstance(raw, np.ndarray):
+        raw = raw.item()
+    return raw.decode("utf-8") if isinstance(raw, bytes) else str(raw)
+
+
+def read_scene_text(path) -> str | None:
+    """The scene's TOML text stored in a trajectory's ``/parameters/scene``, or None if absent."""
+    with h5py.File(path, "r") as f:
+        return _scene_text(f)
+
+
+def read_scene_overrides(path) -> dict:
+    """The run's ``-o`` overrides (``/parameters/run`` attribute ``scene_overrides``; {} if none)."""
+    import json
+
+    with h5py.File(path, "r") as f:
+        raw = f["parameters/run"].attrs.get("scene_overrides", "{}") if "parameters/run" in f else "{}"
+    return json.loads(raw.decode("utf-8") if isinstance(raw, bytes) else str(raw))
+
+
+def read_scene(path):
+    """The ``Scene`` a trajectory was run with: ``/parameters/scene`` with the run's overrides
+    (``read_scene_overrides``) applied; errors name the file."""
+    from .scene import SceneError, parse_scene
+
+    text = read_scene_text(path)
+    if text is None:
+        raise SceneError(f"trajectory '{path}': no /parameters/scene to read the scene from")
+    return parse_scene(text, path=str(path), overrides=read_scene_overrides(path) or None)
 
 
 _CKPT_ARRAYS = ("positions", "orientations", "velocities", "angular_velocities", "moments", "semi_axes")

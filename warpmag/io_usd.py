@@ -82,16 +82,17 @@ def read_h5md_frame(path, frame: int):
 
 
 def read_h5md_scene(path) -> RenderScene | None:
-    """The ``RenderScene`` of the TOML text in ``/parameters/scene``, or ``None`` if absent."""
-    with h5py.File(path, "r") as f:
-        if "parameters/scene" not in f:
-            return None
-        text = f["parameters/scene"][()]
-    if isinstance(text, bytes):
-        text = text.decode("utf-8")
-    elif isinstance(text, np.ndarray):
-        text = text.item().decode("utf-8") if isinstance(text.item(), bytes) else str(text.item())
-    return RenderScene.from_toml(text)
+    """The ``RenderScene`` of the TOML text in ``/parameters/scene`` with the run's overrides, or
+    ``None`` if absent."""
+    import tomllib
+
+    from .io_h5md import read_scene_overrides, read_scene_text
+    from .scene import apply_overrides
+
+    text = read_scene_text(path)
+    if text is None:
+        return None
+    return RenderScene.from_dict(apply_overrides(tomllib.loads(text), read_scene_overrides(path), path=str(path)))
 
 
 # --------------------------------------------------------------------------------------------

@@ -24,7 +24,7 @@ from scipy.spatial import cKDTree
 
 from .strew import quat_rotate_np
 
-__all__ = ["Fidelity", "fidelity", "alignment_angles", "inplane_angles"]
+__all__ = ["Counted", "Fidelity", "alignment_angles", "counted_filings", "fidelity", "inplane_angles"]
 
 
 @dataclass
@@ -80,6 +80,41 @@ def inplane_angles(orientations: np.ndarray, field: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(c, 0.0, 1.0)))
 
 
+@dataclass
+class Counted:
+    """Which filings of a frame the fidelity metric counts, and the field there (``counted_filings``)."""
+
+    inside: np.ndarray  # (n,) bool: finite and within the plate's outline
+    below: np.ndarray  # (n,) bool: inside and under the plate's top (through it)
+    on: np.ndarray  # (n,) bool: inside, lying on the plate (centre below four major semi-axes)
+    index: np.ndarray  # indices of the ``on`` filings whose |B| is not negligible: the counted ones
+    field: np.ndarray  # (len(index), 3) external B at them [T]
+    on_index: np.ndarray  # indices of all ``on`` filings (in order)
+    on_field: np.ndarray  # (len(on_index), 3) external B at them [T]
+    floor: float  # the |B| below which a filing is not counted [T]
+
+
+def counted_filings(positions, semi_axes, scene, field_floor: float = 0.05) -> Counted:
+    """The metric's selection: filings on the plate (not through it, not risen or piled more than four
+    major semi-axes above it) where |B| >= ``field_floor`` times the median |B| over them."""
+    pos = np.asarray(positions, dtype=np.float64)
+    axes = np.asarray(semi_axes, dtype=np.float64)
+    finite = np.all(np.isfinite(pos), axis=1)
+    hx, hy = scene.plate.size[0] / 2, scene.plate.size[1] / 2
+    z0 = scene.plate.z
+    with np.errstate(invalid="ignore"):
+        inside = finite & (np.abs(pos[:, 0]) <= hx) & (np.abs(pos[:, 1]) <= hy)
+        below = inside & (pos[:, 2] < z0)  # through the plate (past its edge they just fall: "off")
+        on = inside & ~below & (pos[:, 2] < z0 + 4.0 * axes[:, 0])
+    on_index = np.nonzero(on)[0]
+    b = scene.field.field(pos[on_index]) if on_index.size else np.zeros((0, 3))
+    bn = np.linalg.norm(b, axis=1)
+    median = float(np.median(bn)) if on_index.size else 0.0
+    floor = field_floor * median
+    keep = bn >= floor if median > 0 else np.zeros(on_index.size, bool)
+    return Counted(inside, below, on, on_index[keep], b[keep], on_index, b, floor)
+
+
 def fidelity(positions, orientations, semi_axes, scene, field_floor: float = 0.05, chain_cone_deg: float = 30.0, touch_tol: float = 0.02) -> Fidelity:
     """Fidelity metrics of one frame (numpy inputs; the field comes from ``scene.field``).
 
@@ -89,37 +124,26 @@ def fidelity(positions, orientations, semi_axes, scene, field_floor: float = 0.0
     pos = np.asarray(positions, dtype=np.float64)
     quat = np.asarray(orientations, dtype=np.float64)
     axes = np.asarray(semi_axes, dtype=np.float64)
-    n = len(pos)
     finite = np.all(np.isfinite(pos), axis=1) & np.all(np.isfinite(quat), axis=1)
-    hx, hy = scene.plate.size[0] / 2, scene.plate.size[1] / 2
-    z0 = scene.plate.z
-    inside = finite & (np.abs(pos[:, 0]) <= hx) & (np.abs(pos[:, 1]) <= hy)
-    below = inside & (pos[:, 2] < z0)  # through the plate (past its edge they just fall: "off")
-    on = inside & ~below & (pos[:, 2] < z0 + 4.0 * axes[:, 0])
+    sel = counted_filings(np.where(finite[:, None], pos, np.nan), axes, scene, field_floor)
     median = p90 = median_ip = p90_ip = float("nan")
-    counted = 0
     chain = 0.0
-    idx = np.nonzero(on)[0]
-    if idx.size:
-        b = scene.field.field(pos[idx])
-        bn = np.linalg.norm(b, axis=1)
-        keep = bn >= field_floor * np.median(bn) if np.median(bn) > 0 else np.zeros(idx.size, bool)
-        ang = alignment_angles(quat[idx][keep], b[keep])
-        counted = int(keep.sum())
-        if counted:
-            median = float(np.median(ang))
-            p90 = float(np.percentile(ang, 90))
+    counted = int(sel.index.size)
+    if counted:
+        ang = alignment_angles(quat[sel.index], sel.field)
+        median = float(np.median(ang))
+        p90 = float(np.percentile(ang, 90))
         # in-plane: where the plate's share of B is itself not negligible
-        bp = np.linalg.norm(b[:, :2], axis=1)
-        keep_ip = keep & (bp >= field_floor * np.median(bn))
+        keep_ip = np.linalg.norm(sel.field[:, :2], axis=1) >= sel.floor
         if keep_ip.any():
-            ang_ip = inplane_angles(quat[idx][keep_ip], b[keep_ip])
+            ang_ip = inplane_angles(quat[sel.index][keep_ip], sel.field[keep_ip])
             median_ip = float(np.median(ang_ip))
             p90_ip = float(np.percentile(ang_ip, 90))
-        chain = _chain_contacts(pos[idx], quat[idx], axes[idx], scene, chain_cone_deg, touch_tol)
-    above = inside & ~below & ~on
+    if sel.on_index.size:
+        chain = _chain_contacts(pos[sel.on_index], quat[sel.on_index], axes[sel.on_index], scene, chain_cone_deg, touch_tol)
+    above = sel.inside & ~sel.below & ~sel.on
     return Fidelity(
-        median, p90, counted, chain, int(on.sum()), int(below.sum()), int((finite & ~inside).sum()), int((~finite).sum()),
+        median, p90, counted, chain, int(sel.on.sum()), int(sel.below.sum()), int((finite & ~sel.inside).sum()), int((~finite).sum()),
         int(above.sum()), median_ip, p90_ip,
     )  # fmt: skip
 
