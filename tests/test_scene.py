@@ -128,6 +128,21 @@ def test_overrides_are_validated():
     assert isinstance(warpmag.load_scene("bar_magnet"), warpmag.Scene)
 
 
+def test_overrides_index_arrays_of_tables():
+    """``sources.1.current`` sets the second [[sources]] entry only; a bad index or a name where a
+    number belongs is reported with the key and the allowed range."""
+    s = load_scene("two_solenoids", overrides={"sources.1.current": 3.0, "particles.shapes.0.a": [0.2e-3, 0.4e-3]})
+    assert [x.current for x in s.sources] == [6.0, 3.0] and s.particles.shapes[0].a == (0.2e-3, 0.4e-3)
+    assert s.overrides == {"sources.1.current": 3.0, "particles.shapes.0.a": [0.2e-3, 0.4e-3]}
+    with pytest.raises(SceneError, match=r"'sources.2.current'.*2 entries \(indices 0 to 1\)"):
+        load_scene("two_solenoids", overrides={"sources.2.current": 3.0})
+    with pytest.raises(SceneError, match=r"'sources.current'.*array of tables.*'sources.0'"):
+        load_scene("two_solenoids", overrides={"sources.current": 3.0})
+    with pytest.raises(SceneError, match=r"'sources\[1\].curent': unknown key"):  # caught by validation
+        load_scene("two_solenoids", overrides={"sources.1.curent": 3.0})
+    assert load_scene("two_solenoids", overrides={"sources[0].current": 2.0}).sources[0].current == 2.0
+
+
 def test_builtin_scene_fields_are_in_the_expected_range():
     """Build each built-in scene's field: finite, and 0.1 mT to 1 T on the plate's strewing area."""
     import numpy as np

@@ -612,22 +612,44 @@ def parse_scene(text: str, path: str = "<string>", overrides: dict | None = None
 
 
 def apply_overrides(data: dict, overrides: dict, path: str = "<string>") -> dict:
-    """Return a copy of ``data`` with dotted-key ``overrides`` set (e.g. ``simulation.dt``)."""
+    """Return a copy of ``data`` with dotted-key ``overrides`` set (e.g. ``simulation.dt``).
+
+    An integer part indexes an array of tables, counted from 0 in file order: ``sources.1.current``
+    (or ``sources[1].current``, as error messages write it) is the second ``[[sources]]`` entry's
+    current, ``particles.shapes.0.a`` the first shape's ``a``.
+    """
     import copy
 
     data = copy.deepcopy(data)
     for key, value in overrides.items():
-        parts = key.split(".")
+        parts = key.replace("]", "").replace("[", ".").split(".")
         cur = data
-        for p in parts[:-1]:
-            nxt = cur.get(p) if isinstance(cur, dict) else None
+        for depth, p in enumerate(parts):
+            last = depth == len(parts) - 1
+            where = ".".join(parts[:depth]) or "the scene"
+            if isinstance(cur, list):
+                if not p.lstrip("-").isdigit():
+                    raise SceneError(f"scene file '{path}': override '{key}': '{where}' is an array of tables: index it by number, e.g. '{where}.0'")
+                k = int(p)
+                if not 0 <= k < len(cur):
+                    raise SceneError(f"scene file '{path}': override '{key}': '{where}' has {len(cur)} entries (indices 0 to {len(cur) - 1})")
+                if last:
+                    cur[k] = value
+                    break
+                if not isinstance(cur[k], dict):
+                    raise SceneError(f"scene file '{path}': override '{key}': '{where}.{p}' is not a table")
+                cur = cur[k]
+                continue
+            if last:
+                cur[p] = value
+                break
+            nxt = cur.get(p)
             if nxt is None:
                 nxt = {}
                 cur[p] = nxt
-            if not isinstance(nxt, dict):
+            if not isinstance(nxt, (dict, list)):
                 raise SceneError(f"scene file '{path}': override '{key}': '{p}' is not a table")
             cur = nxt
-        cur[parts[-1]] = value
     return data
 
 
