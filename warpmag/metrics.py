@@ -90,7 +90,6 @@ class Counted:
     index: np.ndarray  # indices of the ``on`` filings whose |B| is not negligible: the counted ones
     field: np.ndarray  # (len(index), 3) external B at them [T]
     on_index: np.ndarray  # indices of all ``on`` filings (in order)
-    on_field: np.ndarray  # (len(on_index), 3) external B at them [T]
     floor: float  # the |B| below which a filing is not counted [T]
 
 
@@ -112,7 +111,7 @@ def counted_filings(positions, semi_axes, scene, field_floor: float = 0.05) -> C
     median = float(np.median(bn)) if on_index.size else 0.0
     floor = field_floor * median
     keep = bn >= floor if median > 0 else np.zeros(on_index.size, bool)
-    return Counted(inside, below, on, on_index[keep], b[keep], on_index, b, floor)
+    return Counted(inside, below, on, on_index[keep], b[keep], on_index, floor)
 
 
 def fidelity(positions, orientations, semi_axes, scene, field_floor: float = 0.05, chain_cone_deg: float = 30.0, touch_tol: float = 0.02) -> Fidelity:
