@@ -6,8 +6,8 @@ Takes the filings the metric counts (``warpmag.metrics.fidelity``: on the plate,
 |B| is not negligible) and splits them into those over the plate inside a solenoid's bore (within
 any solenoid source's radius of its axis and half its length of its centre; scenes without
 solenoids have none) and those outside it, binned by |B|. Prints count, median and p90 of the
-angle to the field per bin, and over the whole plate how many filings are inside the bores and
-above the plate there (risen, or piled more than four major semi-axes high). The tables of
+angle to the field per bin and how many lie over 15 degrees (the p90 goal), and over the whole
+plate how many filings are inside the bores and above the plate there (risen, or piled more than four major semi-axes high). The tables of
 docs/performance.md ("two_solenoids at full size") come from it.
 """
 
@@ -69,10 +69,11 @@ def main(argv=None):
         rows.append((label, ~in_bore & (bn * 1e3 >= lo) & (bn * 1e3 < hi)))
     rows.append(("all outside", ~in_bore))
     rows.append(("all counted", np.ones(len(idx), bool)))
-    print("| where | filings | median [deg] | p90 [deg] |\n| --- | ---: | ---: | ---: |")
+    print("| where | filings | median [deg] | p90 [deg] | over 15 deg (share of all counted) |\n| --- | ---: | ---: | ---: | ---: |")
     for label, sel in rows:
         if sel.any():
-            print(f"| {label} | {int(sel.sum()):,} | {np.median(ang[sel]):.1f} | {np.percentile(ang[sel], 90):.1f} |")
+            bad = int((ang[sel] > 15.0).sum())
+            print(f"| {label} | {int(sel.sum()):,} | {np.median(ang[sel]):.1f} | {np.percentile(ang[sel], 90):.1f} | {bad:,} ({bad / len(ang):.1%}) |")
     if bore.any():
         zb = pos[over & bore, 2] - z0
         print(
