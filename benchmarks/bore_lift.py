@@ -1,27 +1,32 @@
 """The magnetic pull on a filing in two_solenoids' coils, in units of its weight.
 
-    python benchmarks/bore_lift.py [--raise 0.0005]
+    python benchmarks/bore_lift.py [--scene FILE] [--raise 0.0005]
 
 A filing aligned with the field and carrying moment m is pulled with F = m grad|B| (m near
 saturation, as in the bores: the median moment there at the end of the full-size run, 1.56e-5
 A m^2). Prints F_z / W at heights above the card's top at points of the left coil's bore (its
 centre, off the axis, near its ends), F_x / W along the axis at its end, and the in-plane pull
-toward the windings across the bore; W is the weight of a median filing (semi-axes 0.45, 0.08,
+toward the windings across the bore, and |B| over the strewn area outside the bores (a 0.5 mm grid
+at a lying filing's centre): its median and the share under 0.5 and 1 mT; W is the weight of a median filing (semi-axes 0.45, 0.08,
 0.065 mm). ``--raise`` lifts both coils (the card's top is 0.5 mm above their axis as shipped;
 0.0005 puts the axis in the card's top). The figures of docs/performance.md ("The moments' lag
 made the bores' filings tumble", "two_solenoids: the coils' current, the card's height and
-friction") come from it.
+friction") come from it, with ``--scene benchmarks/scenes/two_solenoids_30mm.toml`` (the scene's
+30 mm coils until 2026-12-15; the default is the shipped scene).
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 import numpy as np
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scene", default="two_solenoids", help="a scene name or TOML file with solenoids")
     ap.add_argument("--raise", dest="dz", type=float, default=0.0, help="lift the coils by this much [m]")
     ap.add_argument("--moment", type=float, default=1.56e-5, help="the filing's moment [A m^2]")
     args = ap.parse_args(argv)
@@ -32,7 +37,10 @@ def main(argv=None):
     from warpmag.fields import Solenoid, Superposition
     from warpmag.scene import load_scene
 
-    scene = load_scene("two_solenoids")
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from binned_alignment import bore_mask
+
+    scene = load_scene(args.scene)
     sol = [s for s in scene.sources if s.type == "solenoid"]
     field = Superposition([Solenoid(np.add(s.center, [0.0, 0.0, args.dz]), s.axis, s.radius, s.length, s.turns, s.current) for s in sol])
     z0 = scene.plate.z
@@ -57,6 +65,13 @@ def main(argv=None):
     for y in (0.0, 0.006, 0.012):
         bmag, f = pull([xc, y, z0 + 0.06e-3])
         print(f"across the bore at the card, y = {y * 1e3:.0f} mm: |B| {bmag * 1e3:.1f} mT, F_y / W {f[1]:+.1f}")
+
+    (x0, x1), (y0, y1) = scene.strew.x, scene.strew.y
+    gx, gy = np.meshgrid(np.arange(x0, x1 + 1e-9, 5e-4), np.arange(y0, y1 + 1e-9, 5e-4))
+    grid = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, z0 + 0.06e-3)])
+    outside = ~bore_mask(grid, field.sources())
+    bg = np.linalg.norm(field.field(grid[outside]), axis=1) * 1e3
+    print(f"strewn area outside the bores ({outside.mean():.1%} of it): |B| median {np.median(bg):.2f} mT, under 0.5 mT {np.mean(bg < 0.5):.1%}, under 1 mT {np.mean(bg < 1.0):.1%}")
 
 
 if __name__ == "__main__":
