@@ -5,10 +5,10 @@
 A filing aligned with the field and carrying moment m is pulled with F = m grad|B| (m near
 saturation, as in the bores: the median moment there at the end of the full-size run, 1.56e-5
 A m^2). Prints F_z / W at heights above the card's top at points of the left coil's bore (its
-centre, off the axis, near its ends), F_x / W along the axis at its end, and the in-plane pull
-toward the windings across the bore, and |B| over the strewn area outside the bores (a 0.5 mm grid
-at a lying filing's centre): its median and the share under 0.5 and 1 mT; W is the weight of a median filing (semi-axes 0.45, 0.08,
-0.065 mm). ``--raise`` lifts both coils (the card's top is 0.5 mm above their axis as shipped;
+centre, 12 mm off the axis, 10 mm along it either way: near the ends of a 30 mm coil), F_x / W
+along the axis at its end, the in-plane pull toward the windings across the bore, and |B| over
+the strewn area outside the bores (a 0.5 mm grid at a lying filing's centre): its median and the
+share under 0.5 and 1 mT. W is the weight of a median filing (semi-axes 0.45, 0.08, 0.065 mm). ``--raise`` lifts both coils (the card's top is 0.5 mm above their axis as shipped;
 0.0005 puts the axis in the card's top). The figures of docs/performance.md ("The moments' lag
 made the bores' filings tumble", "two_solenoids: the coils' current, the card's height and
 friction") come from it, with ``--scene benchmarks/scenes/two_solenoids_30mm.toml`` (the scene's
