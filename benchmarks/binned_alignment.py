@@ -7,8 +7,9 @@ Takes the filings the metric counts (``warpmag.metrics.fidelity``: on the plate,
 any solenoid source's radius of its axis and half its length of its centre; scenes without
 solenoids have none) and those outside it, binned by |B|. Prints count, median and p90 of the
 angle to the field per bin and how many lie over 15 degrees (the p90 goal), and over the whole
-plate how many filings are inside the bores and above the plate there (risen, or piled more than four major semi-axes high). The tables of
-docs/performance.md ("two_solenoids at full size") come from it.
+plate how many filings are inside the bores and above the plate there (risen, or piled more
+than four major semi-axes high). The tables of docs/performance.md ("two_solenoids at full
+size") come from it.
 """
 
 from __future__ import annotations

@@ -6,13 +6,17 @@ A filing aligned with the field and carrying moment m is pulled with F = m grad|
 saturation, as in the bores: the median moment there at the end of the full-size run, 1.56e-5
 A m^2). Prints F_z / W at heights above the card's top at points of the left coil's bore (its
 centre, 12 mm off the axis, 10 mm along it either way: near the ends of a 30 mm coil), F_x / W
-along the axis at its end, the in-plane pull toward the windings across the bore, and |B| over
-the strewn area outside the bores (a 0.5 mm grid at a lying filing's centre): its median and the
-share under 0.5 and 1 mT. W is the weight of a median filing (semi-axes 0.45, 0.08, 0.065 mm). ``--raise`` lifts both coils (the card's top is 0.5 mm above their axis as shipped;
-0.0005 puts the axis in the card's top). The figures of docs/performance.md ("The moments' lag
-made the bores' filings tumble", "two_solenoids: the coils' current, the card's height and
-friction") come from it, with ``--scene benchmarks/scenes/two_solenoids_30mm.toml`` (the scene's
-30 mm coils until 2026-12-15; the default is the shipped scene).
+along the axis at its end, the in-plane pull toward the windings across the bore, |B| on the
+axis at the strewn area's ends, and |B| over the strewn area outside the bores (a 0.5 mm grid at
+a lying filing's centre): its median and the share under 0.5 and 1 mT. W is the weight of a
+median filing (semi-axes 0.45, 0.08, 0.065 mm). ``--raise`` lifts both coils (the card's top is
+0.5 mm above their axis as shipped; 0.0005 puts the axis in the card's top).
+
+The figures of docs/performance.md ("The moments' lag made the bores' filings tumble",
+"two_solenoids: the coils' current, the card's height and friction") come from it with the
+scene's 30 mm coils, shipped until 2026-12-15 (``python benchmarks/solenoid_variant.py --length
+0.03 --gap 0.04 --turns 400 --plate 0.2 0.12 --out ts30.toml``, then ``--scene ts30.toml``);
+the default is the shipped scene.
 """
 
 from __future__ import annotations
@@ -67,6 +71,8 @@ def main(argv=None):
         print(f"across the bore at the card, y = {y * 1e3:.0f} mm: |B| {bmag * 1e3:.1f} mT, F_y / W {f[1]:+.1f}")
 
     (x0, x1), (y0, y1) = scene.strew.x, scene.strew.y
+    ends = np.linalg.norm(field.field(np.array([[x0, 0.0, z0 + 0.06e-3], [x1, 0.0, z0 + 0.06e-3]])), axis=1) * 1e3
+    print(f"on the axis at the strewn area's ends (x = {x0 * 1e3:.0f}, {x1 * 1e3:.0f} mm): |B| {ends[0]:.1f}, {ends[1]:.1f} mT")
     gx, gy = np.meshgrid(np.arange(x0, x1 + 1e-9, 5e-4), np.arange(y0, y1 + 1e-9, 5e-4))
     grid = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, z0 + 0.06e-3)])
     outside = ~bore_mask(grid, field.sources())
