@@ -17,7 +17,7 @@ install: $(VENV)/.installed
 
 # Runs the bar magnet at a size that finishes in about a minute on a CPU; writes out/bar_magnet/.
 demo: install
-	$(VENV)/bin/warpmag run bar_magnet --particles 3000 --steps 3000 --frames 30 --out out/bar_magnet --overwrite
+	$(VENV)/bin/warpmag run bar_magnet --steps 3000 --frames 30 --out out/bar_magnet --overwrite
 
 test: install
 	$(PY) -m pytest -q

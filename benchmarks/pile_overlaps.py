@@ -18,6 +18,22 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 
+def touching_overlaps(p, q, h, device="cpu"):
+    """Pairs (i, j) of touching ellipsoids and their penetration depth in minor semi-axes c of the
+    thinner one (float64 positions ``p``, quaternions ``q``, semi-axes ``h``)."""
+    from warpmag.geometry import ellipsoid_overlap
+
+    pairs = np.array(sorted(cKDTree(p).query_pairs(2.0 * h[:, 0].max())), dtype=np.int64).reshape(-1, 2)
+    i, j = pairs[:, 0], pairs[:, 1]
+    keep = np.linalg.norm(p[i] - p[j], axis=1) < h[i, 0] + h[j, 0]
+    i, j = i[keep], j[keep]
+    c = ellipsoid_overlap(p[i], q[i], h[i], p[j], q[j], h[j], device=device, closest_points=False)
+    depth = np.asarray(c.depth)
+    touch = ~np.asarray(c.separated) & (depth > 0)
+    i, j, depth = i[touch], j[touch], depth[touch]
+    return i, j, depth / np.minimum(h[i, 2], h[j, 2])
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("trajectory")
@@ -30,22 +46,13 @@ def main(argv=None):
     import warp as wp
 
     wp.config.quiet = True
-    from warpmag.geometry import ellipsoid_overlap
     from warpmag.io_h5md import read_scene
     from warpmag.io_usd import read_h5md_frame
 
     scene = read_scene(args.trajectory)
     p, q, h, step, _ = read_h5md_frame(args.trajectory, args.frame)
     p, q, h = p.astype(np.float64), q.astype(np.float64), h.astype(np.float64)
-    pairs = np.array(sorted(cKDTree(p).query_pairs(2.0 * h[:, 0].max())), dtype=np.int64).reshape(-1, 2)
-    i, j = pairs[:, 0], pairs[:, 1]
-    keep = np.linalg.norm(p[i] - p[j], axis=1) < h[i, 0] + h[j, 0]
-    i, j = i[keep], j[keep]
-    c = ellipsoid_overlap(p[i], q[i], h[i], p[j], q[j], h[j], device=args.device, closest_points=False)
-    depth = np.asarray(c.depth)
-    touch = ~np.asarray(c.separated) & (depth > 0)
-    i, j, depth = i[touch], j[touch], depth[touch]
-    rel = depth / np.minimum(h[i, 2], h[j, 2])
+    i, j, rel = touching_overlaps(p, q, h, device=args.device)
     wires = []
     for s in scene.sources:
         if s.type == "wire":
@@ -59,7 +66,7 @@ def main(argv=None):
     else:
         dist = np.full(len(mid), np.inf)
     near, far = dist < args.near, dist > args.far
-    print(f"step {step}: {touch.sum()} touching pairs, {near.sum()} within {args.near * 1e3:g} mm of a wire")
+    print(f"step {step}: {len(i)} touching pairs, {near.sum()} within {args.near * 1e3:g} mm of a wire")
     if near.any():
         print(f"near: median {np.median(rel[near]):.3f}  p90 {np.percentile(rel[near], 90):.3f}  max {rel[near].max():.2f} [c]")
     if far.any():

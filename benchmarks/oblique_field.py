@@ -1,0 +1,56 @@
+"""How far a filing lying on the plate stands up into a field that leaves the plate.
+
+    python benchmarks/oblique_field.py [--scene bar_magnet] [--fields 2 3 5 10 20] [--elevation 20]
+        [--particles 60] [--steps 4000] [--device cpu]
+
+Runs the scene's filings (shapes, material, contact law, drag, time step) in a uniform field of
+each strength [mT] rising out of the plate at ``--elevation`` degrees, strewn sparsely over the
+scene's strewn area (60 filings over 94 x 64 mm in bar_magnet: each alone, no chains), and prints
+the median elevation of the filings' long axes and the metric's median / p90 angle to the field.
+An isolated filing tilts up until the field's torque on it balances gravity's about its lower
+tip, so it lags the field's elevation by an angle that shrinks as |B|^2 grows; docs/performance.md
+("Where the 3-D angle comes from") sets these against the filings of the full scene, which are
+held in chains.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+import numpy as np
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scene", default="bar_magnet", help="built-in scene name or scene file")
+    ap.add_argument("--fields", type=float, nargs="+", default=[2.0, 3.0, 5.0, 10.0, 20.0], help="|B| [mT]")
+    ap.add_argument("--elevation", type=float, default=20.0, help="the field's angle out of the plate [deg]")
+    ap.add_argument("--particles", type=int, default=60)
+    ap.add_argument("--steps", type=int, default=4000)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+
+    import warp as wp
+
+    wp.config.quiet = True
+    import warpmag
+    from warpmag.strew import quat_rotate_np
+
+    el = math.radians(args.elevation)
+    print(f"{'|B| [mT]':>8s} {'elevation [deg]':>15s} {'filing elevation median':>23s} {'angle median / p90 [deg]':>24s} {'on the plate':>12s}")
+    for bmt in args.fields:
+        b = bmt * 1e-3
+        src = [{"type": "uniform", "B": [b * math.cos(el), 0.0, b * math.sin(el)]}]
+        scene = warpmag.load_scene(args.scene, overrides={"sources": src, "colliders": [], "simulation.steps": args.steps})
+        sim = warpmag.Simulation(scene, particles=args.particles, device=args.device, seed=args.seed)
+        sim.run(progress=False)
+        fi = sim.fidelity()
+        ex = quat_rotate_np(sim.state.orientations.astype(np.float64), np.broadcast_to([1.0, 0.0, 0.0], (args.particles, 3)))
+        fel = np.degrees(np.arcsin(np.clip(np.abs(ex[:, 2]), 0.0, 1.0)))
+        print(f"{bmt:8.1f} {args.elevation:15.1f} {np.median(fel):23.1f} {fi.median_angle_deg:13.1f} / {fi.p90_angle_deg:8.1f} {fi.on_plate:12d}")
+
+
+if __name__ == "__main__":
+    main()
