@@ -8,9 +8,9 @@ each strength [mT] rising out of the plate at ``--elevation`` degrees, strewn sp
 scene's strewn area (60 filings over 94 x 64 mm in bar_magnet: each alone, no chains), and prints
 the median elevation of the filings' long axes and the metric's median / p90 angle to the field.
 An isolated filing tilts up until the field's torque on it balances gravity's about its lower
-tip, so it lags the field's elevation by an angle that shrinks as |B|^2 grows; docs/performance.md
-("Where the 3-D angle comes from") sets these against the filings of the full scene, which are
-held in chains.
+tip, so it lags the field's elevation by an angle that grows with its length and falls as |B|^2
+grows; docs/performance.md ("Fine filings") sets these against the filings of the full scene,
+which chains hold flat.
 """
 
 from __future__ import annotations
