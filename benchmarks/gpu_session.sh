@@ -39,9 +39,10 @@ if [ "$part" = first ]; then
   t 80 python3 benchmarks/bench_magnetics.py --device $dev --n 1000000 --far fft --order 3 --cell 2 --block 2 --sample 100 --repeat 3 --json "$OUT/json/magnetics_1e6_block2.json"
   t 170 python3 -m pytest tests/test_lattice_fft.py tests/test_contacts.py tests/test_far_field.py tests/test_render.py tests/test_fields.py -q -k cuda --device $dev -p no:cacheprovider 2>&1 | grep -E "^(FAILED|ERROR|E )|passed|failed" | head -30
 elif [ "$part" = full ]; then
-  # the three scenes at full size as shipped (rendered final frame, alignment on the last line)
+  # the three scenes at full size as shipped (rendered final frame, alignment on the last line);
+  # SCENES="bar_magnet two_solenoids" runs fewer when little device time is left
   nvidia-smi -L
-  for s in bar_magnet two_solenoids four_wires; do
+  for s in ${SCENES:-bar_magnet two_solenoids four_wires}; do
     case $s in four_wires) lim=330;; *) lim=110;; esac
     t $lim python3 -m warpmag run $s --device $dev --out "$OUT/$s" --frames 20 --no-usd --quiet 2>&1 | tail -4
     cp "$OUT/$s/final.png" "$OUT/${s}_final.png" 2>/dev/null
