@@ -94,6 +94,20 @@ def test_unknown_source_key_lists_that_sources_keys(tmp_path):
     assert "sources[0].size" in msg and "dimensions" in msg and "polarization" in msg
 
 
+def test_rotation_must_be_a_unit_quaternion(tmp_path):
+    """Reject a source's or a box collider's rotation whose norm is not 1 (a mistyped component),
+    naming the key and the norm; accept one rounded to six decimals."""
+    pol = GOOD[GOOD.index("polarization"):].splitlines()[0]
+    msg, _ = _err(GOOD.replace(pol, pol + "\nrotation = [0.0, 0.0, -0.92388, 0.82683]"), tmp_path)
+    assert "sources[0].rotation" in msg and "unit quaternion" in msg and "1.2398" in msg
+    p = tmp_path / "ok.toml"
+    p.write_text(GOOD.replace(pol, pol + "\nrotation = [0.0, 0.0, -0.923880, 0.382683]"))
+    assert load_scene(p).sources[0].rotation == (0.0, 0.0, -0.92388, 0.382683)
+    box = '\n[[colliders]]\ntype = "box"\ncenter = [0.0, 0.0, 0.01]\ndimensions = [0.01, 0.01, 0.01]\nrotation = [0.0, 0.0, 0.0, 2.0]\n'
+    msg, _ = _err(GOOD + box, tmp_path, name="box.toml")
+    assert "colliders[0].rotation" in msg and "norm is 2" in msg
+
+
 def test_missing_file_and_bad_toml(tmp_path):
     """Report a missing file (listing built-ins) and a file that is not TOML."""
     with pytest.raises(SceneError) as exc:

@@ -44,6 +44,16 @@ class _Strict(BaseModel):
 # --------------------------------------------------------------------------------------------
 
 
+def _unit_quat(v):
+    """A rotation must be a unit quaternion (x, y, z, w) to 1e-3: a norm far from 1 is a typo."""
+    if v is None:
+        return v
+    n = math.sqrt(sum(c * c for c in v))
+    if abs(n - 1.0) > 1e-3:
+        raise ValueError(f"rotation must be a unit quaternion (x, y, z, w); its norm is {n:.6g} (each component divided by it gives the unit one)")
+    return v
+
+
 def _nonzero(v: Vec3, what: str) -> Vec3:
     if math.hypot(*v) == 0.0:
         raise ValueError(f"{what} must be a non-zero vector")
@@ -64,12 +74,7 @@ class CuboidSource(_Strict):
     rotation: Quat | None = None
     """Orientation (x, y, z, w), local to world; ``None`` is the identity."""
 
-    @field_validator("rotation")
-    @classmethod
-    def _unit(cls, v):
-        if v is not None and math.sqrt(sum(c * c for c in v)) == 0.0:
-            raise ValueError("rotation must be a non-zero quaternion (x, y, z, w)")
-        return v
+    _unit = field_validator("rotation")(lambda cls, v: _unit_quat(v))
 
 
 class CylinderSource(_Strict):
@@ -216,6 +221,8 @@ class BoxCollider(_Strict):
     """Full edge lengths along the box's local x, y, z [m]."""
     rotation: Quat | None = None
     """Orientation (x, y, z, w), local to world; none is the identity."""
+
+    _unit = field_validator("rotation")(lambda cls, v: _unit_quat(v))
 
 
 Collider = Annotated[Union[CapsuleCollider, CylinderCollider, BoxCollider], Field(discriminator="type")]
