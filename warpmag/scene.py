@@ -72,7 +72,7 @@ class CuboidSource(_Strict):
     polarization: Vec3
     """Magnetic polarization J = mu0 M in the box's local frame [T]."""
     rotation: Quat | None = None
-    """Orientation (x, y, z, w), local to world; ``None`` is the identity."""
+    """Orientation, a unit quaternion (x, y, z, w; norm 1 to 1e-3), local to world; ``None`` is the identity."""
 
     _unit = field_validator("rotation")(lambda cls, v: _unit_quat(v))
 
@@ -220,7 +220,7 @@ class BoxCollider(_Strict):
     dimensions: tuple[PositiveFloat, PositiveFloat, PositiveFloat]
     """Full edge lengths along the box's local x, y, z [m]."""
     rotation: Quat | None = None
-    """Orientation (x, y, z, w), local to world; none is the identity."""
+    """Orientation, a unit quaternion (x, y, z, w; norm 1 to 1e-3), local to world; none is the identity."""
 
     _unit = field_validator("rotation")(lambda cls, v: _unit_quat(v))
 
