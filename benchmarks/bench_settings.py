@@ -61,10 +61,10 @@ def main(argv=None) -> int:
     device = warpmag.resolve_device(a.device)
     out = []
     print(f"{'setting':32s} {'steps':>7s} {'wall s':>8s} {'ms/step':>8s} {'median':>7s} {'p90':>6s} {'chains':>6s} {'off':>4s} {'above':>6s} {'ovl p90':>7s} {'scaled':>7s}")
+    dt0 = warpmag.load_scene(a.scene).simulation.dt  # "x2" and "x0.5" rows scale the scene's step
     for name, ov in ROWS:
         if a.filter not in name:
             continue
-        dt0 = warpmag.load_scene(a.scene).simulation.dt
         ov = {k: 0.5 * a.time if v == "half" else float(v[1:]) * dt0 if isinstance(v, str) and v[:1] == "x" else v for k, v in ov.items()}
         scene = warpmag.load_scene(a.scene, overrides=ov or None)
         steps = int(round(a.time / scene.simulation.dt))

@@ -8,7 +8,8 @@ any solenoid source's radius of its axis and half its length of its centre; scen
 solenoids have none) and those outside it, binned by |B|. Prints count, median and p90 of the
 angle to the field per bin and how many lie over 15 degrees (the p90 goal), and over the whole
 plate how many filings are inside the bores and above the plate there (risen, or piled more
-than four major semi-axes high). The tables of docs/performance.md ("two_solenoids at full
+than four major semi-axes high), and the share of 3 mm squares of the strewn area with no filing
+lying on the plate. The tables of docs/performance.md ("two_solenoids at full
 size") come from it.
 """
 
@@ -75,6 +76,12 @@ def main(argv=None):
         if sel.any():
             bad = int((ang[sel] > 15.0).sum())
             print(f"| {label} | {int(sel.sum()):,} | {np.median(ang[sel]):.1f} | {np.percentile(ang[sel], 90):.1f} | {bad:,} ({bad / len(ang):.1%}) |")
+    # bare glass: the share of 3 mm squares of the strewn area with no filing lying on the plate
+    # (the poles' and windings' pull clears the ground around them)
+    ex = np.arange(scene.strew.x[0], scene.strew.x[1] + 1e-9, 3e-3)
+    ey = np.arange(scene.strew.y[0], scene.strew.y[1] + 1e-9, 3e-3)
+    cells, _, _ = np.histogram2d(pos[on, 0], pos[on, 1], bins=[ex, ey])
+    print(f"empty 3 mm cells of the strewn area: {(cells == 0).mean():.1%}")
     if bore.any():
         zb = pos[over & bore, 2] - z0
         print(

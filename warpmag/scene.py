@@ -17,7 +17,7 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 __all__ = ["Scene", "SceneError", "load_scene", "parse_scene", "apply_overrides"]
 
@@ -26,11 +26,19 @@ class SceneError(ValueError):
     """A scene file could not be read or failed validation (the message says where and why)."""
 
 
+def _unit_quat(v):
+    """A rotation must be a unit quaternion (x, y, z, w) to 1e-3: a norm far from 1 is a typo."""
+    n = math.sqrt(sum(c * c for c in v))
+    if abs(n - 1.0) > 1e-3:
+        raise ValueError(f"rotation must be a unit quaternion (x, y, z, w); its norm is {n:.6g} (each component divided by it gives the unit one)")
+    return v
+
+
 PositiveFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 Vec3 = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
-Quat = tuple[FiniteFloat, FiniteFloat, FiniteFloat, FiniteFloat]
+Quat = Annotated[tuple[FiniteFloat, FiniteFloat, FiniteFloat, FiniteFloat], AfterValidator(_unit_quat)]
 Range = tuple[FiniteFloat, FiniteFloat]
 LengthSpec = Union[PositiveFloat, tuple[PositiveFloat, PositiveFloat]]
 
@@ -42,16 +50,6 @@ class _Strict(BaseModel):
 # --------------------------------------------------------------------------------------------
 # Field sources. The keys are the constructor arguments of warpmag.fields' source classes.
 # --------------------------------------------------------------------------------------------
-
-
-def _unit_quat(v):
-    """A rotation must be a unit quaternion (x, y, z, w) to 1e-3: a norm far from 1 is a typo."""
-    if v is None:
-        return v
-    n = math.sqrt(sum(c * c for c in v))
-    if abs(n - 1.0) > 1e-3:
-        raise ValueError(f"rotation must be a unit quaternion (x, y, z, w); its norm is {n:.6g} (each component divided by it gives the unit one)")
-    return v
 
 
 def _nonzero(v: Vec3, what: str) -> Vec3:
@@ -73,8 +71,6 @@ class CuboidSource(_Strict):
     """Magnetic polarization J = mu0 M in the box's local frame [T]."""
     rotation: Quat | None = None
     """Orientation, a unit quaternion (x, y, z, w; norm 1 to 1e-3), local to world; ``None`` is the identity."""
-
-    _unit = field_validator("rotation")(lambda cls, v: _unit_quat(v))
 
 
 class CylinderSource(_Strict):
@@ -221,8 +217,6 @@ class BoxCollider(_Strict):
     """Full edge lengths along the box's local x, y, z [m]."""
     rotation: Quat | None = None
     """Orientation, a unit quaternion (x, y, z, w; norm 1 to 1e-3), local to world; none is the identity."""
-
-    _unit = field_validator("rotation")(lambda cls, v: _unit_quat(v))
 
 
 Collider = Annotated[Union[CapsuleCollider, CylinderCollider, BoxCollider], Field(discriminator="type")]
