@@ -24,21 +24,14 @@ def child(n: int, steps: int, device: str, scene: str, verify: bool) -> dict:
     wp.config.verify_cuda = verify
     wp.config.quiet = True
     from warpmag.kernels import integrate as kint
-    from warpmag.scene import load_scene
+    from warpmag.bench import scaled_scene
     from warpmag.simulation import Simulation
 
     out = {"n": n, "scene": scene, "verify_cuda": verify, "stage": None, "ok": False}
-    s0 = load_scene(scene)
-    k = max(1.0, (n / s0.particles.count) ** 0.5)
-    ov = {"plate.size": [s0.plate.size[0] * k, s0.plate.size[1] * k]}
-    if s0.strew.x:
-        ov["strew.x"] = [s0.strew.x[0] * k, s0.strew.x[1] * k]
-    if s0.strew.y:
-        ov["strew.y"] = [s0.strew.y[0] * k, s0.strew.y[1] * k]
     try:
         out["stage"] = "build"
         t0 = time.perf_counter()
-        sim = Simulation(load_scene(scene, overrides=ov), particles=n, device=device, seed=0)
+        sim = Simulation(scaled_scene(scene, n), particles=n, device=device, seed=0)
         wp.synchronize_device(device)
         out["build_s"] = time.perf_counter() - t0
         out["particles"] = sim.particle_count

@@ -309,8 +309,10 @@ def find_contact_candidates(
     ``neighbor`` list in hash-grid query order (the capsule test in canonical (min, max) order,
     so that i lists j exactly when j lists i); those with j > i also go to i's ``owned`` list,
     the pairs whose narrow phase i's slots will hold. ``owned_count_grid[tid]`` is the owned count
-    in thread order, for the compaction. Candidates beyond a list's length are counted in
-    ``overflow`` (their contacts would be missed; the simulation reports it).
+    in thread order, for the compaction. Candidates beyond a list's length are never written:
+    they are counted in ``overflow[0]`` (neighbour list full) or ``overflow[1]`` (owned list
+    full), and the contact stage grows its lists at the next host check (their contacts were
+    missed until then; the simulation reports how many).
     """
     tid = wp.tid()
     i = wp.hash_grid_point_id(grid, tid)
@@ -345,7 +347,7 @@ def find_contact_candidates(
                 owned_partner[i, no] = j
                 no += 1
             else:
-                wp.atomic_add(overflow, 0, 1)
+                wp.atomic_add(overflow, 1, 1)
     neighbor_count[i] = nn
     owned_count[i] = no
     owned_count_grid[tid] = no

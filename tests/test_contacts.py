@@ -592,18 +592,78 @@ def test_deep_pairs_second_pass_equals_the_one_kernel_gather(device):
     assert not np.array_equal(f_warm, f_pairs)  # the warm path did run
 
 
-def test_full_contact_lists_are_counted_and_reported(device, monkeypatch):
-    """Candidates beyond a particle's list length are counted (the run summary reports them), none when the lists suffice."""
-    from warpmag.contacts import ContactStage
-
+def _staggered_layer():
     ix, iy = np.meshgrid(np.arange(6), np.arange(10), indexing="ij")
     pos = np.stack([ix.ravel() * 0.4975e-3 + 0.25e-3 * (iy.ravel() % 2), iy.ravel() * 0.0995e-3, np.full(ix.size, 0.05e-3)], 1)
     quat = np.tile([0.0, 0.0, 0.0, 1.0], (ix.size, 1))
     axes = np.tile([0.25e-3, 0.05e-3, 0.05e-3], (ix.size, 1))
-    counts = {}
+    return pos, quat, axes
+
+
+def test_short_contact_lists_grow_before_the_first_step(device, monkeypatch):
+    """Lists too short for the state are grown before any step uses them: nothing dropped, and the
+    trajectory equals the one with long lists bit for bit (capacity never changes the physics)."""
+    pos, quat, axes = _staggered_layer()
+    runs = {}
     for slots in (32, 2):
         monkeypatch.setattr(ContactStage, "neighbor_slots", slots)
+        monkeypatch.setattr(ContactStage, "pair_slots", max(1, slots // 2))
         sim = warpmag.Simulation.from_arrays(make_scene(), pos, quat, axes, device=device)
-        counts[slots] = sim.run(steps=2, progress=False).contact_overflow
-    assert counts[32] == 0
-    assert counts[2] > 0
+        summary = sim.run(steps=20, progress=False)
+        runs[slots] = (sim, summary)
+    stage32, stage2 = runs[32][0].solver.stages[0], runs[2][0].solver.stages[0]
+    assert runs[32][1].contact_overflow == 0 and runs[2][1].contact_overflow == 0
+    assert stage32.growth_log == [] and stage2.growth_log  # the short lists grew, the long ones did not
+    assert stage2.neighbor_slots > 2 and stage2.neighbor_slots >= stage2._neighbor_count.numpy().max()
+    assert stage2.pair_slots >= stage2._owned_count.numpy().max() > 1
+    a, b = runs[32][0].state, runs[2][0].state
+    np.testing.assert_array_equal(a.positions, b.positions)
+    np.testing.assert_array_equal(a.angular_velocities, b.angular_velocities)
+
+
+def test_lists_overflowing_during_a_run_are_counted_and_grown(device, monkeypatch):
+    """A state that outgrows the lists between host checks: the dropped candidates are counted
+    (the run summary reports them), nothing is written past a list, and the lists grow at the
+    next check, after which none are dropped."""
+    monkeypatch.setattr(ContactStage, "neighbor_slots", 8)  # the layer needs 6
+    pos, quat, axes = _staggered_layer()
+    sim = warpmag.Simulation.from_arrays(make_scene(), pos, quat, axes, device=device)
+    stage = sim.solver.stages[0]
+    sim.step(1)  # sized to this layer
+    slots0 = stage.neighbor_slots
+    # squeeze the layer to 30 % in y: particles now have more neighbours than the lists hold
+    st = sim.wp_state
+    p = st.particle_pos.numpy()
+    p[:, 1] *= 0.3
+    st.particle_pos.assign(p)
+    stage.eval(sim.model, st)  # one step's contacts, between host checks
+    dropped = int(stage.overflow.numpy().sum())
+    assert dropped > 0
+    assert stage._neighbor_count.numpy().max() == slots0  # filled to capacity, not past it
+    sim.step(1)  # the check at the start of this block grows the lists
+    assert stage.neighbor_slots > slots0 and stage.dropped == dropped
+    assert stage._neighbor_count.numpy().max() < stage.neighbor_slots
+    assert int(stage.overflow.numpy().sum()) == 0
+    assert sim.run(steps=sim.wp_state.step + 2, progress=False).contact_overflow == dropped
+
+
+def test_contact_lists_refuse_an_impossible_capacity(device, monkeypatch):
+    """Particles strewn on top of each other need more candidates than any pile: a clear error
+    naming the capacity instead of lists grown without bound."""
+    n = 40
+    pos = np.zeros((n, 3)) + [0.0, 0.0, 0.05e-3]
+    quat = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
+    axes = np.tile([0.25e-3, 0.05e-3, 0.05e-3], (n, 1))
+    monkeypatch.setattr(ContactStage, "max_slots", 16)
+    sim = warpmag.Simulation.from_arrays(make_scene(), pos, quat, axes, device=device)
+    with pytest.raises(ValueError, match="more than 16 contact candidates"):
+        sim.step(1)
+
+
+def test_list_capacity_refuses_int32_overflow():
+    """n x slots list entries past the int32 index range are refused with the numbers, before allocation."""
+    from warpmag.contacts import check_list_capacity
+
+    check_list_capacity(10_000_000, 32)  # the 1e7 case at the default sizes fits
+    with pytest.raises(ValueError, match="exceeds the int32 index range"):
+        check_list_capacity(100_000_000, 32)

@@ -48,23 +48,31 @@ def _provenance(device: str) -> dict:
     return {"commit": commit, "warp": wp.config.version, "device": wp.get_device(device).name, "python": platform.python_version(), "precision": "float32 (rotation float64)"}
 
 
+def scaled_scene(name: str, particles: int, overrides: dict | None = None):
+    """Scene ``name`` with its plate and strewing region scaled by sqrt(particles / count), so
+    that ``particles`` filings lie at the scene's own density (per area of plate): the
+    large-N cases (``bar_magnet_1e6``) are the shipped scene grown, and the same call with
+    fewer particles gives a small plate at the same density (tests of the large cases)."""
+    from .scene import load_scene
+
+    s0 = load_scene(name)
+    k = (particles / s0.particles.count) ** 0.5
+    ov = dict(overrides or {})
+    ov.setdefault("plate.size", [s0.plate.size[0] * k, s0.plate.size[1] * k])
+    if s0.strew.x:
+        ov.setdefault("strew.x", [s0.strew.x[0] * k, s0.strew.x[1] * k])
+    if s0.strew.y:
+        ov.setdefault("strew.y", [s0.strew.y[0] * k, s0.strew.y[1] * k])
+    return load_scene(name, overrides=ov)
+
+
 def run_case(case: str, scene_name: str, particles: int, steps: int, device: str, seed: int = 0, overrides: dict | None = None) -> BenchResult:
     """Time one case; ``scene_name`` may carry a suffix (``bar_magnet_1e6``) that only renames the case."""
     from .scene import load_scene
     from .simulation import Simulation
 
     base = re.sub(r"_1e\d+$", "", scene_name)
-    ov = dict(overrides or {})
-    if particles > load_scene(base).particles.count:
-        # a larger population on the same scene: scale the plate and strewing region with sqrt(N)
-        s0 = load_scene(base)
-        k = (particles / s0.particles.count) ** 0.5
-        ov.setdefault("plate.size", [s0.plate.size[0] * k, s0.plate.size[1] * k])
-        if s0.strew.x:
-            ov.setdefault("strew.x", [s0.strew.x[0] * k, s0.strew.x[1] * k])
-        if s0.strew.y:
-            ov.setdefault("strew.y", [s0.strew.y[0] * k, s0.strew.y[1] * k])
-    scene = load_scene(base, overrides=ov or None)
+    scene = scaled_scene(base, particles, overrides) if particles > load_scene(base).particles.count else load_scene(base, overrides=overrides or None)
     sim = Simulation(scene, particles=particles, device=device, seed=seed)
     t0 = time.perf_counter()
     sim.step(min(10, steps))

@@ -33,6 +33,19 @@ def hash_grid_dims(plate_size, cell: float, layers: int = 8, max_cells: int = 1 
     return (max(4, int(nx / shrink)), max(4, int(ny / shrink)), layers)
 
 
+INT32_MAX = 2**31 - 1
+
+
+def check_list_capacity(n: int, slots: int):
+    """Per-particle lists of ``slots`` entries for ``n`` particles are indexed ``i * slots + k``
+    in int32 (Warp's array shapes and the kernels' slot arithmetic): refuse a size past it."""
+    if n * slots > INT32_MAX:
+        raise ValueError(
+            f"contacts: {n:,d} particles x {slots} list slots = {n * slots:,d} entries exceeds the int32 index range "
+            f"({INT32_MAX:,d}); use fewer particles per device (a distributed run splits them)"
+        )
+
+
 class ContactStage:
     """Soft-particle contacts between all pairs of touching ellipsoids.
 
@@ -88,7 +101,26 @@ class ContactStage:
         one narrow phase per pair, a gather in query order); ``"gather"``: one kernel in which both
         particles of a pair evaluate it (twice the narrow phases, and on a GPU each thread's loop
         diverges). Same forces bit for bit (tested)."""
+        self.overflow = wp.zeros(2, dtype=wp.int32, device=dev)
+        """Candidates dropped since the last :meth:`grow_if_needed` because a particle had more
+        than ``neighbor_slots`` neighbours (``[0]``) or owned more than ``pair_slots`` pairs
+        (``[1]``); 0 in every scene shipped. Nothing past a list's end is ever written."""
+        self.dropped = 0
+        """Candidates dropped over the run so far, counted at each host check (their contacts
+        were missed in the steps before the lists grew)."""
+        self.growth_log: list[str] = []
+        """One line per growth of the lists (what grew, to what, and why)."""
+        self._allocate_lists(n)
+
+    max_slots = 1024
+    """Upper bound of ``neighbor_slots`` and ``pair_slots``: a particle with more candidates than
+    this is not a pile of filings but an input error (particles strewn on top of each other)."""
+
+    def _allocate_lists(self, n: int):
+        """The per-particle candidate and pair lists at the current slot counts (zeroed)."""
+        dev = self.model.device
         p, nb = self.pair_slots, self.neighbor_slots
+        check_list_capacity(n, max(p, nb, self.history_slots))
         self._neighbor = wp.zeros((n, nb), dtype=wp.int32, device=dev)
         self._neighbor_count = wp.zeros(n, dtype=wp.int32, device=dev)
         self._owned = wp.zeros((n, p), dtype=wp.int32, device=dev)
@@ -105,9 +137,54 @@ class ContactStage:
         self._pair_radius = wp.zeros((n, p), dtype=float, device=dev)
         self._pair_normal = wp.zeros((n, p), dtype=wp.vec3, device=dev)
         self._pair_ratio = wp.zeros((n, p), dtype=float, device=dev)
-        self.overflow = wp.zeros(1, dtype=wp.int32, device=dev)
-        """Candidates dropped because a particle had more than ``neighbor_slots`` neighbours or
-        owned more than ``pair_slots`` pairs (cumulative over steps; 0 in every scene shipped)."""
+
+    def grow_if_needed(self, model, state=None) -> bool:
+        """Read the overflow counters (a host synchronisation) and double the lists that overflowed.
+
+        With ``state``, first find this state's candidates once, so the lists are sized before
+        a step uses them (the solver does this before its first step); the pass only counts and
+        changes no particle's state. Returns True when the lists were reallocated (a captured
+        graph that recorded the old ones must then be captured again).
+
+        Raises:
+            ValueError: a particle has more candidates than ``max_slots`` (particles strewn on
+                top of each other, or a cell size far below the particles' size).
+        """
+        n = model.particle_count
+        grew = False
+        while True:
+            if state is not None:
+                self.overflow.zero_()
+                self.build_grid(state)
+                self._find_candidates(model, state)
+            over = self.overflow.numpy()
+            if not over.any():
+                return grew
+            if state is None:
+                self.dropped += int(over.sum())
+            what = []
+            if over[0]:
+                self.neighbor_slots *= 2
+                what.append(f"neighbor_slots -> {self.neighbor_slots}")
+            if over[1]:
+                self.pair_slots *= 2
+                what.append(f"pair_slots -> {self.pair_slots}")
+            if max(self.neighbor_slots, self.pair_slots) > self.max_slots:
+                raise ValueError(
+                    f"contacts: a particle has more than {self.max_slots} contact candidates (neighbor_slots / pair_slots capacity "
+                    f"{self.max_slots}); particles lie on top of each other (check the strewing region and particles.count)"
+                )
+            check_list_capacity(n, max(self.neighbor_slots, self.pair_slots))
+            self.growth_log.append(f"step {getattr(state, 'step', '?')}: {int(over[0])} + {int(over[1])} candidates over the lists: " + ", ".join(what))
+            self._allocate_lists(n)
+            self.overflow.zero_()
+            grew = True
+            if state is None:
+                return grew
+
+    def dropped_candidates(self) -> int:
+        """Candidates dropped over the run, including those not yet counted by a host check."""
+        return self.dropped + int(self.overflow.numpy().sum())
 
     def persistent_arrays(self) -> dict[str, wp.array]:
         """The stage's state that a resumed run needs to repeat bit for bit (by name)."""
@@ -159,13 +236,7 @@ class ContactStage:
         else:
             dev = model.device
             pairs = [self._pair_force, self._pair_torque_a, self._pair_torque_b, self._pair_radius, self._pair_normal, self._pair_ratio]
-            wp.launch(
-                kcontact.find_contact_candidates,
-                dim=n,
-                inputs=[self.grid.id, self.cell, model.particle_axes, state.particle_pos, state.particle_quat],
-                outputs=[self._neighbor, self._neighbor_count, self._owned, self._owned_count, self._owned_count_grid, self.overflow],
-                device=dev,
-            )
+            self._find_candidates(model, state)
             wp.utils.array_scan(self._owned_count_grid, self._owned_offset_grid, inclusive=False)
             wp.launch(
                 kcontact.compact_contact_pairs,
@@ -190,6 +261,15 @@ class ContactStage:
                 outputs=[state.particle_f, state.particle_tau, self.contact_count, self.history_partner, self.history_radius, self.history_normal, *track],
                 device=dev,
             )
+
+    def _find_candidates(self, model, state):
+        wp.launch(
+            kcontact.find_contact_candidates,
+            dim=model.particle_count,
+            inputs=[self.grid.id, self.cell, model.particle_axes, state.particle_pos, state.particle_quat],
+            outputs=[self._neighbor, self._neighbor_count, self._owned, self._owned_count, self._owned_count_grid, self.overflow],
+            device=model.device,
+        )
 
     def eval(self, model, state):
         self.build_grid(state)

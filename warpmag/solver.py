@@ -161,6 +161,7 @@ class SolverSoftDEM:
                 stage.scaling = self.scaling
         self._graph = None
         self._graph_steps = 0
+        self._sized = False
 
     def persistent_arrays(self) -> dict[str, np.ndarray]:
         """Host copies of the stages' own state (``"stage/name"`` -> array) for checkpoints."""
@@ -237,9 +238,32 @@ class SolverSoftDEM:
         state.step += 1
         state.time = state.step * self.dt
 
+    def check_capacity(self, state: State | None = None) -> bool:
+        """Grow the stages' fixed-capacity lists that overflowed since the last check (a host
+        synchronisation: one small read per stage). With ``state`` (before the first step) the
+        lists are first sized to that state's needs. Returns True when a list was reallocated;
+        a captured graph is then dropped and captured again on the next block."""
+        grew = False
+        for stage in self.stages:
+            grow = getattr(stage, "grow_if_needed", None)
+            if grow is not None and grow(self.model, state):
+                grew = True
+        if grew:
+            self._graph = None
+        return grew
+
     def advance(self, state: State, steps: int, graph_steps: int = 10):
-        """Advance ``state`` by ``steps`` steps; on CUDA, in captured graphs of ``graph_steps`` steps."""
+        """Advance ``state`` by ``steps`` steps; on CUDA, in captured graphs of ``graph_steps`` steps.
+
+        Before the first step the stages' lists are sized to the state; at the start of every
+        later call, lists that overflowed in the previous call are grown (see
+        :meth:`check_capacity`), so a pile denser than the defaults loses contacts for at most
+        one block of steps, and nothing is ever written past a list's end.
+        """
         device = self.model.device
+        if self.model.particle_count:
+            self.check_capacity(state if not self._sized else None)
+            self._sized = True
         use_graph = device.is_cuda and self.model.particle_count > 0 and all(getattr(s, "capturable", True) for s in self.stages)
         if not use_graph:
             for _ in range(steps):
