@@ -29,11 +29,11 @@ export PYTHONUNBUFFERED=1
 dev=cuda:0
 t() { local s=$1; shift; echo "### $*" ; timeout "$s" "$@" ; echo "### rc=$?"; }
 if [ "$part" = probe ]; then
-  # the 1e6 crash: each stage with Warp's per-launch check at growing N, then the step timed at
-  # 1e6 and 1e7 without it, then the three scenes' whole step (one call, under ten minutes)
+  # the 1e6 crash: each stage with Warp's per-launch check at growing N; the scaling cases
+  # (settled layers at 1e4 .. 1e7, per stage and kernel); the three scenes' whole step (one call)
   nvidia-smi -L
   t 200 python3 benchmarks/gpu_probe.py --device $dev --n 100000 1000000 --steps 3 --json "$OUT/json/probe_verify.json"
-  t 200 python3 benchmarks/gpu_probe.py --device $dev --n 1000000 ${PROBE_BIG:-10000000} --steps 3 --no-verify --json "$OUT/json/probe.json"
+  t 240 python3 -m warpmag bench --device $dev --scaling --sizes ${SIZES:-1e4 1e5 1e6 1e7} --output "$OUT/json/scaling.json"
   t 100 python3 -m warpmag bench --device $dev -f "bar_magnet$|two_solenoids|four_wires" --steps 100 --output "$OUT/json/step.json"
   cp "$OUT"/json/*.json "$OUT/" 2>/dev/null
 elif [ "$part" = first ]; then

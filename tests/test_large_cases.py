@@ -59,3 +59,46 @@ def test_large_case_capacities_stay_in_int32(n):
     assert int(np.prod(dip._dims)) < INT32_MAX
     gd = np.clip(dip._dims + 2, 2 * cfg.near_block + 2, dip.grid_dim_max)
     assert np.prod(gd) < INT32_MAX and _GRID_CELLS_MAX < INT32_MAX
+
+
+def test_settled_layer_has_the_scene_density_and_chains():
+    """The scaling cases' layer: N filings of the scene's shapes on its strewing region at its
+    density, lying flat on the plate, each row a chain touching tip to tip (no pair apart along
+    a row, none sunk deeper than the laid overlap)."""
+    from warpmag.bench_scaling import settled_layer
+
+    n = 3000
+    scene = scaled_scene("bar_magnet", n)
+    pos, quat, axes = settled_layer(scene, n, seed=1, order="rows")
+    (x0, x1), (y0, y1) = scene.strew.x, scene.strew.y
+    assert np.all((pos[:, 0] > x0) & (pos[:, 0] < x1) & (pos[:, 1] > y0) & (pos[:, 1] < y1))
+    np.testing.assert_allclose(pos[:, 2], scene.plate.z + axes[:, 2])  # lying flat on the glass
+    np.testing.assert_allclose(np.linalg.norm(quat, axis=1), 1.0, rtol=1e-12)
+    a_range = scene.particles.shapes[0].a
+    assert a_range[0] <= axes[:, 0].min() and axes[:, 0].max() <= a_range[1]
+    rows = np.unique(pos[:, 1])
+    # the rows' count gives the scene's filings per area: their total length fills the width
+    assert len(rows) == np.ceil((2 * axes[:, 0] - 0.02 * axes[:, 2]).sum() / (x1 - x0))
+    same = pos[1:, 1] == pos[:-1, 1]
+    gap = (pos[1:, 0] - pos[:-1, 0]) - (axes[1:, 0] + axes[:-1, 0])  # along the axis, tip to tip
+    np.testing.assert_allclose(gap[same], -0.02 * axes[1:, 2][same], rtol=1e-9, atol=1e-15)
+    shuffled = settled_layer(scene, n, seed=1)[0]
+    assert not np.array_equal(shuffled, pos) and np.allclose(np.sort(shuffled[:, 0]), np.sort(pos[:, 0]))
+
+
+def test_bench_scaling_reports_stages_memory_and_kernel_bytes(tmp_path, device):
+    """``warpmag bench --scaling`` at a tiny size: its JSON has the step, every stage, the
+    memory per particle, and bytes per particle for each kernel of the step; the chains touch."""
+    import json
+
+    from warpmag.bench import main
+
+    out = tmp_path / "scaling.json"
+    assert main(["--scaling", "--sizes", "600", "--steps", "2", "--device", device, "--output", str(out)]) == 0
+    (r,) = json.loads(out.read_text())
+    assert r["n"] == 600 and r["step_ms"] > 0 and set(r["stages_ms"]) == {"magnetics", "contacts", "plate"}
+    assert 1.5 < r["touching_per_particle"] < 2.0  # chains: two contacts each, one at a row's ends
+    assert 500 < r["array_bytes_per_particle"] < 20000
+    k = r["kernels"]
+    assert "integrate_rigid" in k and k["integrate_rigid"]["launches_per_step"] == 1
+    assert k["integrate_rigid"]["bytes_per_particle"] >= 6 * 12  # reads and writes pos, vel, omega at least

@@ -11,6 +11,7 @@ import json
 import platform
 import re
 import subprocess
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 
@@ -104,20 +105,48 @@ def main(argv=None) -> int:
     p.add_argument("-f", "--filter", default=".*", help="regular expression on case names")
     p.add_argument("--device")
     p.add_argument("--steps", type=int, help="override each case's step count")
-    p.add_argument("--scale", type=float, default=1.0, help="multiply each case's particle count (e.g. 0.05 on a CPU)")
+    p.add_argument("--scale", type=float, help="multiply each case's particle count (default 1 on a GPU, 0.02 on the CPU)")
+    p.add_argument("--scaling", action="store_true", help="the scaling cases instead: settled layers of bar_magnet's filings at --sizes")
+    p.add_argument("--sizes", type=float, nargs="+", help="particle counts of the scaling cases (default 1e4 1e5 1e6 1e7 on a GPU, 1e3 1e4 on the CPU)")
+    p.add_argument("--density", type=float, default=1.0, help="scaling cases: rows of chains per width, times the scene's density")
+    p.add_argument("--order", choices=["shuffled", "rows"], default="shuffled", help="scaling cases: particle order in memory (shuffled: as strewn)")
     p.add_argument("--format", choices=["human", "json"], default="human")
-    p.add_argument("--output", help="also write the JSON results here")
+    p.add_argument("--output", "--json", dest="output", help="also write the JSON results here")
     a = p.parse_args(argv)
     device = resolve_device(a.device)
+    on_cpu = not wp.get_device(device).is_cuda
+    if a.scaling:
+        from .bench_scaling import SIZES, print_table, run_scaling_case
+
+        sizes = [int(v) for v in a.sizes] if a.sizes else ([1000, 10000] if on_cpu else SIZES)
+        if on_cpu and not a.sizes:
+            print("warpmag bench: on the CPU the scaling cases run at 1e3 and 1e4 filings (--sizes to choose)", file=sys.stderr)
+        results = []
+        for n in sizes:
+            results.append(run_scaling_case(n, device, steps=a.steps or (5 if on_cpu else 50), density=a.density, order=a.order))
+            if a.output:  # written after every case: a later case that runs out of memory keeps the earlier ones
+                with open(a.output, "w") as f:
+                    json.dump(results, f, indent=1)
+        if a.format == "json":
+            print(json.dumps(results, indent=1))
+        else:
+            print_table(results)
+        return 0
+    scale = a.scale
+    if scale is None:
+        scale = 0.02 if on_cpu else 1.0
+        if on_cpu:
+            print("warpmag bench: on the CPU the cases run at 2 % of their particle counts (--scale 1 for full size)", file=sys.stderr)
+    from tqdm import tqdm
+
+    cases = [c for c in CASES if re.search(a.filter, c[0])]
     results = []
-    for case, n, steps in CASES:
-        if not re.search(a.filter, case):
-            continue
-        r = run_case(case, case, max(2, int(n * a.scale)), a.steps or steps, device)
+    for case, n, steps in tqdm(cases, desc="bench", unit="case", disable=a.format != "human" or len(cases) < 2, leave=False):
+        r = run_case(case, case, max(2, int(n * scale)), a.steps or steps, device)
         results.append(r)
         if a.format == "human":
             st = ", ".join(f"{k} {v:.3f}" for k, v in r.stages_ms.items())
-            print(f"{r.case:16s} N={r.particles:>8d} {r.step_ms:9.3f} ms/step  {r.particle_steps_per_s:9.3g} particle-steps/s  jit {r.jit_s:5.1f} s  [{st}] ms  on {r.device_name}", flush=True)
+            tqdm.write(f"{r.case:16s} N={r.particles:>8d} {r.step_ms:9.3f} ms/step  {r.particle_steps_per_s:9.3g} particle-steps/s  jit {r.jit_s:5.1f} s  [{st}] ms  on {r.device_name}")
     data = [asdict(r) for r in results]
     if a.format == "json":
         print(json.dumps(data, indent=1))

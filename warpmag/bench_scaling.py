@@ -1,0 +1,225 @@
+"""The scaling benchmark: the full step on settled layers of bar_magnet's filings at N = 1e4 .. 1e7.
+
+``warpmag bench --scaling [--sizes 1e4 1e6] [--device cuda:0] [--output scaling.json]``
+
+Each case lays N of the scene's filings flat on its plate, in chains along x (tip to tip, each
+contact an overlap of 2 % of the minor semi-axis along the axis, headings jittered by
++-0.5 degrees: wider and the tips slide past each other), the rows spaced so that the layer has the scene's own density (filings per area
+of strewing region; the plate and region grown with sqrt(N), ``bench.scaled_scene``); every
+stage the scene enables runs (magnetization, charge-pair near field, contacts, plate,
+integration). Per case it reports:
+
+* ms per step of the whole step (captured graphs on CUDA) and particle-steps/s;
+* ms per step of each stage run alone, and on CUDA of each kernel (Warp's CUDA-event timing);
+* memory: bytes of every Warp array the simulation holds, per particle, and on CUDA the
+  device memory in use after construction;
+* per kernel, the bytes its array arguments hold per particle (each read or written once: a
+  lower bound of its traffic; neighbour gathers read more), the floor time those bytes take
+  at the card's copy bandwidth (measured in the same run), and the efficiency floor / time.
+
+JSON out, and a short table at the end. Timings are from ``wp.synchronize_device`` brackets.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+
+import numpy as np
+import warp as wp
+
+SIZES = [10_000, 100_000, 1_000_000, 10_000_000]
+
+
+def settled_layer(scene, n: int, seed: int = 0, density: float = 1.0, order: str = "shuffled"):
+    """Positions, quaternions (x, y, z, w) and semi-axes of ``n`` of the scene's filings lying in
+    chains on its plate (see the module docstring); ``density`` multiplies the rows per width.
+    ``order``: ``"shuffled"`` (particle index unrelated to place, as strewing leaves it) or
+    ``"rows"`` (row by row, tip to tip: neighbours in space are neighbours in memory)."""
+    from .strew import sample_shapes
+
+    rng = np.random.default_rng(seed)
+    # sorted by thickness c: neighbours in a chain then lie at the same height (tips meet, as a
+    # chain's do on the glass), not offset by up to c_max - c_min, far more than a tip's radius
+    axes = sample_shapes(scene, n, rng)
+    axes = axes[np.argsort(axes[:, 2], kind="stable")]
+    x0, x1 = scene.strew.x or (-0.5 * scene.plate.size[0], 0.5 * scene.plate.size[0])
+    y0, y1 = scene.strew.y or (-0.5 * scene.plate.size[1], 0.5 * scene.plate.size[1])
+    width = x1 - x0
+    overlap = 0.02 * axes[:, 2]
+    # each filing takes 2a - overlap of its row; rows of equal length, their count from the density
+    length = 2.0 * axes[:, 0] - overlap
+    rows = max(1, int(np.ceil(length.sum() / width * density)))  # no row longer than the region
+    rows = min(rows, n)
+    row = np.minimum((np.cumsum(length) / (length.sum() / rows)).astype(np.int64), rows - 1)
+    start = np.searchsorted(row, np.arange(rows))
+    x = np.empty(n)
+    for r in range(rows):  # within a row: centres one half-length after the previous tip
+        a = axes[start[r] : (start[r + 1] if r + 1 < rows else n), 0]
+        o = overlap[start[r] : (start[r + 1] if r + 1 < rows else n)]
+        if a.size == 0:
+            continue
+        tips = np.cumsum(2.0 * a - o)
+        x[start[r] : start[r] + a.size] = x0 + tips - a
+    dy = (y1 - y0) / rows
+    y = y0 + (row + 0.5) * dy
+    z = scene.plate.z + axes[:, 2]
+    ang = np.radians(rng.uniform(-0.5, 0.5, n))
+    quat = np.stack([np.zeros(n), np.zeros(n), np.sin(ang / 2), np.cos(ang / 2)], 1)
+    pos = np.stack([x, y, z], 1)
+    if order == "shuffled":  # memory order unrelated to space, as in a freshly strewn run
+        perm = rng.permutation(n)
+        pos, quat, axes = pos[perm], quat[perm], axes[perm]
+    return pos, quat, axes
+
+
+def _arrays(obj, seen=None, depth=0):
+    """Every distinct wp.array reachable from ``obj``'s attributes (a few levels deep)."""
+    seen = {} if seen is None else seen
+    if depth > 4 or obj is None:
+        return seen
+    items = obj.items() if isinstance(obj, dict) else (enumerate(obj) if isinstance(obj, (list, tuple)) else vars(obj).items() if hasattr(obj, "__dict__") else ())
+    for _, v in items:
+        if isinstance(v, wp.array):
+            seen[v.ptr if v.ptr else id(v)] = v
+        elif isinstance(v, (dict, list, tuple)) or (hasattr(v, "__dict__") and type(v).__module__.startswith("warpmag")):
+            _arrays(v, seen, depth + 1)
+    return seen
+
+
+def array_bytes(sim) -> int:
+    """Bytes of the Warp arrays the simulation holds (model, state, solver and stages)."""
+    found = {}
+    for part in (sim.model, sim.wp_state, sim.solver, *sim.solver.stages):
+        _arrays(part, found)
+    return int(sum(a.capacity if a.capacity else a.size * wp.types.type_size_in_bytes(a.dtype) for a in found.values()))
+
+
+def launch_bytes(sim) -> dict[str, dict]:
+    """Per kernel of one step: launches, and the bytes its array arguments hold (summed over launches)."""
+    rec: dict[str, dict] = defaultdict(lambda: {"launches": 0, "bytes": 0})
+    real = wp.launch
+
+    def spy(kernel, dim=0, inputs=(), outputs=(), *args, **kw):
+        name = getattr(kernel, "key", str(kernel))
+        r = rec[name]
+        r["launches"] += 1
+        for a in list(inputs) + list(outputs):
+            if isinstance(a, wp.array):
+                r["bytes"] += a.size * wp.types.type_size_in_bytes(a.dtype)
+        return real(kernel, dim, inputs, outputs, *args, **kw)
+
+    wp.launch = spy
+    try:
+        sim.solver.step(sim.wp_state)
+        wp.synchronize_device(sim.device)
+    finally:
+        wp.launch = real
+    return dict(rec)
+
+
+def copy_bandwidth(device, nbytes: int = 1 << 30) -> float:
+    """Device-to-device copy bandwidth [B/s] (read + write counted), median of 5."""
+    n = nbytes // 4
+    a = wp.zeros(n, dtype=wp.float32, device=device)
+    b = wp.zeros(n, dtype=wp.float32, device=device)
+    wp.copy(b, a)
+    ts = []
+    for _ in range(5):
+        wp.synchronize_device(device)
+        t0 = time.perf_counter()
+        wp.copy(b, a)
+        wp.synchronize_device(device)
+        ts.append(time.perf_counter() - t0)
+    return 2.0 * n * 4 / float(np.median(ts))
+
+
+def kernel_times(sim, reps: int) -> dict[str, float]:
+    """CUDA: ms per step of each kernel (and Warp's built-in kernels: sort, scan, hash grid)."""
+    if not wp.get_device(sim.device).is_cuda:
+        return {}
+    wp.synchronize_device(sim.device)
+    wp.timing_begin(cuda_filter=wp.TIMING_KERNEL | wp.TIMING_KERNEL_BUILTIN)
+    for _ in range(reps):
+        sim.solver.step(sim.wp_state)
+    results = wp.timing_end()
+    out: dict[str, float] = defaultdict(float)
+    for r in results:
+        out[r.name] += r.elapsed / reps
+    return dict(out)
+
+
+def run_scaling_case(n: int, device: str, steps: int = 50, seed: int = 0, density: float = 1.0, scene_name: str = "bar_magnet", order: str = "shuffled") -> dict:
+    """Build the layer of ``n`` filings, time the step, its stages and kernels, account bytes."""
+    from .bench import _provenance, scaled_scene
+    from .simulation import Simulation
+
+    scene = scaled_scene(scene_name, n)
+    pos, quat, axes = settled_layer(scene, n, seed, density, order)
+    dev = wp.get_device(device)
+    free0 = dev.free_memory if dev.is_cuda else 0
+    t0 = time.perf_counter()
+    sim = Simulation.from_arrays(scene, pos, quat, axes, device=device)
+    wp.synchronize_device(device)
+    build_s = time.perf_counter() - t0
+    out = {"n": sim.particle_count, "scene": scene_name, "density": density, "order": order, "device": dev.name, "build_s": build_s}
+    t0 = time.perf_counter()
+    sim.step(min(10, steps))
+    wp.synchronize_device(device)
+    out["jit_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    sim.step(steps)
+    wp.synchronize_device(device)
+    wall = time.perf_counter() - t0
+    out["step_ms"] = wall / steps * 1e3
+    out["particle_steps_per_s"] = steps / wall * n
+    reps = max(1, min(steps, 10))
+    stages = {}
+    for stage in sim.solver.stages:
+        wp.synchronize_device(device)
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            stage.eval(sim.model, sim.wp_state)
+        wp.synchronize_device(device)
+        stages[stage.name] = (time.perf_counter() - t0) / reps * 1e3
+    out["stages_ms"] = stages
+    out["array_bytes_per_particle"] = array_bytes(sim) / n
+    if dev.is_cuda:
+        out["device_bytes_per_particle"] = (free0 - dev.free_memory) / n
+    contacts = next((s for s in sim.solver.stages if s.name == "contacts"), None)
+    if contacts is not None:
+        out["touching_per_particle"] = float(contacts.contact_count.numpy().mean())
+        out["contact_lists_grown"] = list(contacts.growth_log)
+    mag = next((s for s in sim.solver.stages if s.name == "magnetics"), None)
+    if mag is not None and mag.dipoles is not None and mag.dipoles.neighbor_count is not None:
+        out["near_set_per_particle"] = float(mag.dipoles.neighbor_count.numpy().mean())
+    kb = launch_bytes(sim)
+    kt = kernel_times(sim, reps)
+    bw = copy_bandwidth(device) if dev.is_cuda else None
+    out["copy_bandwidth_GBps"] = bw / 1e9 if bw else None
+    kernels = {}
+    for name, r in kb.items():
+        k = {"launches_per_step": r["launches"], "bytes_per_particle": r["bytes"] / n}
+        t = sum(v for key, v in kt.items() if key.startswith(name))
+        if t > 0:
+            k["ms"] = t
+            k["floor_ms"] = r["bytes"] / bw * 1e3
+            k["efficiency"] = k["floor_ms"] / t
+        kernels[name] = k
+    out["kernels"] = kernels
+    out["builtin_kernels_ms"] = {k: v for k, v in kt.items() if not any(k.startswith(name) for name in kb)}
+    out["provenance"] = _provenance(device)
+    return out
+
+
+def print_table(results: list[dict]):
+    print(f"{'N':>10s} {'ms/step':>9s} {'p-steps/s':>10s} {'B/particle':>10s}  stages ms")
+    for r in results:
+        st = ", ".join(f"{k} {v:.3f}" for k, v in r["stages_ms"].items())
+        print(f"{r['n']:>10,d} {r['step_ms']:9.3f} {r['particle_steps_per_s']:10.3g} {r['array_bytes_per_particle']:10.0f}  {st}")
+    for r in results:
+        ks = sorted(((k, v) for k, v in r["kernels"].items() if "ms" in v), key=lambda kv: -kv[1]["ms"])[:6]
+        if ks:
+            print(f"N = {r['n']:,d}: slowest kernels (ms, bytes/particle, efficiency against {r['copy_bandwidth_GBps']:.0f} GB/s)")
+            for k, v in ks:
+                print(f"  {k[:48]:48s} {v['ms']:8.3f} {v['bytes_per_particle']:8.0f} {v['efficiency']:7.3f}")
