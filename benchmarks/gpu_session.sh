@@ -34,6 +34,8 @@ if [ "$part" = probe ]; then
   nvidia-smi -L
   t 200 python3 benchmarks/gpu_probe.py --device $dev --n 100000 1000000 --steps 3 --json "$OUT/json/probe_verify.json"
   t 240 python3 -m warpmag bench --device $dev --scaling --sizes ${SIZES:-1e4 1e5 1e6 1e7} --output "$OUT/json/scaling.json"
+  t 60 python3 -m warpmag bench --device $dev --scaling --sizes 1e6 --sort-every 100 --output "$OUT/json/scaling_sorted.json"
+  t 60 python3 -m warpmag bench --device $dev --scaling --sizes 1e6 --order rows --output "$OUT/json/scaling_rows.json"
   t 100 python3 -m warpmag bench --device $dev -f "bar_magnet$|two_solenoids|four_wires" --steps 100 --output "$OUT/json/step.json"
   cp "$OUT"/json/*.json "$OUT/" 2>/dev/null
 elif [ "$part" = first ]; then

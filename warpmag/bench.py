@@ -110,6 +110,7 @@ def main(argv=None) -> int:
     p.add_argument("--sizes", type=float, nargs="+", help="particle counts of the scaling cases (default 1e4 1e5 1e6 1e7 on a GPU, 1e3 1e4 on the CPU)")
     p.add_argument("--density", type=float, default=1.0, help="scaling cases: rows of chains per width, times the scene's density")
     p.add_argument("--order", choices=["shuffled", "rows"], default="shuffled", help="scaling cases: particle order in memory (shuffled: as strewn)")
+    p.add_argument("--sort-every", type=int, default=0, help="scaling cases: sort the particles in memory every K steps (0: never)")
     p.add_argument("--format", choices=["human", "json"], default="human")
     p.add_argument("--output", "--json", dest="output", help="also write the JSON results here")
     a = p.parse_args(argv)
@@ -123,7 +124,7 @@ def main(argv=None) -> int:
             print("warpmag bench: on the CPU the scaling cases run at 1e3 and 1e4 filings (--sizes to choose)", file=sys.stderr)
         results = []
         for n in sizes:
-            results.append(run_scaling_case(n, device, steps=a.steps or (5 if on_cpu else 50), density=a.density, order=a.order))
+            results.append(run_scaling_case(n, device, steps=a.steps or (5 if on_cpu else 50), density=a.density, order=a.order, sort_every=a.sort_every))
             if a.output:  # written after every case: a later case that runs out of memory keeps the earlier ones
                 with open(a.output, "w") as f:
                     json.dump(results, f, indent=1)

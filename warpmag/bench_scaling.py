@@ -149,12 +149,12 @@ def kernel_times(sim, reps: int) -> dict[str, float]:
     return dict(out)
 
 
-def run_scaling_case(n: int, device: str, steps: int = 50, seed: int = 0, density: float = 1.0, scene_name: str = "bar_magnet", order: str = "shuffled") -> dict:
+def run_scaling_case(n: int, device: str, steps: int = 50, seed: int = 0, density: float = 1.0, scene_name: str = "bar_magnet", order: str = "shuffled", sort_every: int = 0) -> dict:
     """Build the layer of ``n`` filings, time the step, its stages and kernels, account bytes."""
     from .bench import _provenance, scaled_scene
     from .simulation import Simulation
 
-    scene = scaled_scene(scene_name, n)
+    scene = scaled_scene(scene_name, n, {"simulation.sort_every": int(sort_every)})
     pos, quat, axes = settled_layer(scene, n, seed, density, order)
     dev = wp.get_device(device)
     free0 = dev.free_memory if dev.is_cuda else 0
@@ -162,7 +162,7 @@ def run_scaling_case(n: int, device: str, steps: int = 50, seed: int = 0, densit
     sim = Simulation.from_arrays(scene, pos, quat, axes, device=device)
     wp.synchronize_device(device)
     build_s = time.perf_counter() - t0
-    out = {"n": sim.particle_count, "scene": scene_name, "density": density, "order": order, "device": dev.name, "build_s": build_s}
+    out = {"n": sim.particle_count, "scene": scene_name, "density": density, "order": order, "sort_every": int(sort_every), "device": dev.name, "build_s": build_s}
     t0 = time.perf_counter()
     sim.step(min(10, steps))
     wp.synchronize_device(device)

@@ -190,6 +190,14 @@ class ContactStage:
         """The stage's state that a resumed run needs to repeat bit for bit (by name)."""
         return {"history_partner": self.history_partner, "history_radius": self.history_radius, "history_normal": self.history_normal}
 
+    def particle_arrays(self) -> dict[str, wp.array]:
+        """Arrays whose first axis is the particle (permuted when the particles are sorted)."""
+        return {"history_radius": self.history_radius, "history_normal": self.history_normal, "contact_count": self.contact_count}
+
+    def particle_index_arrays(self) -> dict[str, wp.array]:
+        """Per-particle lists of particle indices (renamed when the particles are sorted)."""
+        return {"history_partner": self.history_partner}
+
     def build_grid(self, state):
         """Bin the particle centres (the first half of :meth:`eval`)."""
         self.grid.build(state.particle_pos, self.cell)
@@ -358,6 +366,10 @@ class ColliderStage:
         self.quat = wp.array(arrays["quat"], dtype=wp.quat, device=dev)
         self.size = wp.array(arrays["size"], dtype=wp.vec3, device=dev)
         self.contact_count = wp.zeros(model.particle_count, dtype=wp.int32, device=dev)
+
+    def particle_arrays(self) -> dict[str, wp.array]:
+        """Arrays whose first axis is the particle (permuted when the particles are sorted)."""
+        return {"contact_count": self.contact_count}
 
     def eval(self, model, state):
         masses, track = contact_masses(model, self.scaling)

@@ -458,6 +458,13 @@ class DipoleInteractions:
         names = ("far_clock", "far_due", "cache_lattice", "cache_key", "cache_count", "cache_pos", "cache_field", "cache_grad", "cache_hess", "cache_d3", "cache_particle_cell")
         return {name: getattr(self, "_" + name) for name in names}
 
+    def particle_arrays(self) -> dict[str, wp.array]:
+        """Per-particle arrays that outlive a call: with ``far_every > 1`` each particle's cell in
+        the far field's cache; otherwise none (everything else is recomputed by ``bind``)."""
+        if self.far_field == "none" or self.far_every == 1 or self._capacity < 0:
+            return {}
+        return {"cache_particle_cell": self._cache_particle_cell}
+
     def _far_fft(self):
         """Far field of the occupied cells by the device FFT convolution (``warpmag.lattice_fft``):
         device launches only; the kernels skip their work when ``far_every`` reuses the cache."""

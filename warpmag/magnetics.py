@@ -132,6 +132,17 @@ class MagneticStage:
             out.update(self.dipoles.persistent_arrays())
         return out
 
+    def particle_arrays(self) -> dict:
+        """Arrays whose first axis is the particle and that outlive a step (permuted when the
+        particles are sorted); the rest (applied field, offsets, dipole fields) are recomputed
+        from the state before each use."""
+        out = {"demag": self.demag, "radius": self.radius, "moment_quat": self.moment_quat}
+        if self.charges:
+            out["smear"] = self.smear
+        if self.dipoles is not None:
+            out.update(self.dipoles.particle_arrays())
+        return out
+
     def eval(self, model, state):
         """Add the magnetic forces and torques to ``state.particle_f`` / ``particle_tau``.
 

@@ -251,6 +251,11 @@ class SimulationSection(_Strict):
     """Linear velocity damping rate [1/s] (air drag and settling): v *= exp(-rate dt)."""
     angular_drag: NonNegFloat = 0.0
     """Angular velocity damping rate [1/s]."""
+    sort_every: Annotated[int, Field(ge=0)] = 0
+    """Sort the particles in memory along a Z-order curve of the plate's cells every this many
+    steps (0: never). Neighbours in space are then neighbours in memory, which speeds up the
+    neighbour loops; a sorted run is deterministic but not bit-identical to an unsorted one
+    (the sums over neighbours run in another order). Output is in particle-id order either way."""
 
 
 class PlateSection(_Strict):

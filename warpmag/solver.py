@@ -53,6 +53,10 @@ class MassScaling:
         self.mass_eff = wp.clone(model.particle_mass)
         self.inertia_eff = wp.clone(model.particle_inertia)
 
+    def particle_arrays(self) -> dict:
+        """Arrays whose first axis is the particle (permuted when the particles are sorted)."""
+        return {"scale": self.scale, "demand": self.demand, "mass_eff": self.mass_eff, "inertia_eff": self.inertia_eff}
+
     def apply(self, model: Model):
         """Recompute the scaled mass and inertia from ``scale`` (after a restore)."""
         if model.particle_count:
@@ -162,16 +166,44 @@ class SolverSoftDEM:
         self._graph = None
         self._graph_steps = 0
         self._sized = False
+        self.sort_every = int(model.scene.simulation.sort_every)
+        self._order = None
+        self._sorted_at = -1
 
-    def persistent_arrays(self) -> dict[str, np.ndarray]:
-        """Host copies of the stages' own state (``"stage/name"`` -> array) for checkpoints."""
+    def particle_order(self, state: State):
+        """The :class:`~warpmag.reorder.ParticleOrder` that sorts ``state``'s particles (made on first use)."""
+        if self._order is None or self._order.state is not state:
+            from .reorder import ParticleOrder
+
+            a_max = float(self.model.semi_axes_np[:, 0].max()) if self.model.particle_count else 0.0
+            holders = list(self.stages) + ([self.scaling] if self.scaling is not None else [])
+            self._order = ParticleOrder(self.model, state, holders, 2.0 * a_max)
+        return self._order
+
+    def persistent_arrays(self, state: State | None = None) -> dict[str, np.ndarray]:
+        """Host copies of the stages' own state (``"stage/name"`` -> array) for checkpoints, in
+        memory order; with ``state`` and particles out of id order also ``solver/particle_order``
+        (the id at each memory index), which :meth:`restore_order` applies on resume."""
         out = {}
+        if state is not None:
+            ids = state.particle_id.numpy()
+            if not np.array_equal(ids, np.arange(len(ids))):
+                out["solver/particle_order"] = ids.copy()
         for stage in self.stages:
             for key, arr in getattr(stage, "persistent_arrays", dict)().items():
                 out[f"{stage.name}/{key}"] = arr.numpy().copy()
         if self.scaling is not None:
             out["solver/mass_scale"] = self.scaling.scale.numpy().copy()
         return out
+
+    def restore_order(self, state: State, arrays: dict[str, np.ndarray]):
+        """Put ``state`` (assigned in id order) and everything per particle into the memory
+        order a checkpoint was written in (its ``solver/particle_order``; none: id order).
+        Call before :meth:`restore_persistent`, whose arrays are in that memory order."""
+        ids = arrays.get("solver/particle_order")
+        if ids is not None:
+            self.particle_order(state).permute(np.asarray(ids))
+            self._graph = None
 
     def restore_persistent(self, arrays: dict[str, np.ndarray]):
         """Load what :meth:`persistent_arrays` saved (a missing entry keeps the fresh state)."""
@@ -260,6 +292,20 @@ class SolverSoftDEM:
         :meth:`check_capacity`), so a pile denser than the defaults loses contacts for at most
         one block of steps, and nothing is ever written past a list's end.
         """
+        if self.sort_every > 0 and self.model.particle_count > 1:
+            # sort before every step whose index is a multiple of sort_every, however the
+            # steps are split into calls and graphs (a resumed run sorts where the first did)
+            while steps > 0:
+                if state.step % self.sort_every == 0 and self._sorted_at != state.step:
+                    self.particle_order(state).sort()
+                    self._sorted_at = state.step
+                chunk = min(steps, self.sort_every - state.step % self.sort_every)
+                self._advance(state, chunk, graph_steps)
+                steps -= chunk
+            return
+        self._advance(state, steps, graph_steps)
+
+    def _advance(self, state: State, steps: int, graph_steps: int):
         device = self.model.device
         if self.model.particle_count:
             self.check_capacity(state if not self._sized else None)

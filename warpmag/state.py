@@ -57,6 +57,9 @@ class State:
         """Force accumulator [N], dtype vec3."""
         self.particle_tau = z3()
         """Torque accumulator about the centre [N m], dtype vec3."""
+        self.particle_id = wp.array(np.arange(n, dtype=np.int32), dtype=wp.int32, device=self.device)
+        """Each particle's id (its index in frames and checkpoints), int32: the memory order
+        changes when the particles are sorted (``warpmag.reorder``), the ids travel with them."""
         self.clock = wp.zeros(1, dtype=wp.int32, device=self.device)
         """The step counter on the device, for time-dependent kernels inside captured graphs."""
         self.step = 0
@@ -81,16 +84,29 @@ class State:
         put(self.particle_vel, velocities, 3)
         put(self.particle_omega, angular_velocities, 3)
         put(self.particle_moment, moments, 3)
+        self.particle_id.assign(np.arange(n, dtype=np.int32))
+
+    def in_id_order(self, a: np.ndarray, ids: np.ndarray | None = None) -> np.ndarray:
+        """A host copy of a per-particle array in memory order, rearranged into id order."""
+        ids = self.particle_id.numpy() if ids is None else ids
+        if np.array_equal(ids, np.arange(len(ids))):
+            return a.copy()
+        out = np.empty_like(a)
+        out[ids] = a
+        return out
 
     def snapshot(self, semi_axes: np.ndarray) -> Snapshot:
-        """Numpy copies of the state (one device-to-host copy per array)."""
+        """Numpy copies of the state in particle-id order (one device-to-host copy per array).
+
+        ``semi_axes`` is the model's host copy, which stays in id order."""
+        ids = self.particle_id.numpy()
         return Snapshot(
             step=self.step,
             time=self.time,
-            positions=self.particle_pos.numpy().copy(),
-            orientations=self.particle_quat.numpy().copy(),
-            velocities=self.particle_vel.numpy().copy(),
-            angular_velocities=self.particle_omega.numpy().copy(),
-            moments=self.particle_moment.numpy().copy(),
+            positions=self.in_id_order(self.particle_pos.numpy(), ids),
+            orientations=self.in_id_order(self.particle_quat.numpy(), ids),
+            velocities=self.in_id_order(self.particle_vel.numpy(), ids),
+            angular_velocities=self.in_id_order(self.particle_omega.numpy(), ids),
+            moments=self.in_id_order(self.particle_moment.numpy(), ids),
             semi_axes=semi_axes.copy(),
         )
