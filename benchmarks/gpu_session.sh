@@ -15,7 +15,7 @@
 #   ../shared/device/prepare-wheels warp-lang==1.19.0 usd-core==26.11 pydantic==2.13.4 \
 #       pydantic-core==2.46.4 annotated-types==0.7.0 typing-inspection==0.4.2 \
 #       typing-extensions==4.15.0 tqdm==4.67.1 imageio==2.37.0 magpylib==6.3.0
-# (then `bash benchmarks/device_resplit.sh` when the 60 MB parts no longer fit beside the tracked
+# (then `bash tools/device_resplit.sh` when the 60 MB parts no longer fit beside the tracked
 # tree: it writes 46 MB parts to .device/q1 .. q4, with the calls to make in its header)
 # and make its calls back to back; the last one runs
 #   .device/q4/install && export PYTHONPATH=/tmp/site && python3 -m pip install -q --no-deps \
@@ -32,11 +32,11 @@ if [ "$part" = probe ]; then
   # the 1e6 crash: each stage with Warp's per-launch check at growing N; the scaling cases
   # (settled layers at 1e4 .. 1e7, per stage and kernel); the three scenes' whole step (one call)
   nvidia-smi -L
-  t 200 python3 benchmarks/gpu_probe.py --device $dev --n 100000 1000000 --steps 3 --json "$OUT/json/probe_verify.json"
-  t 240 python3 -m warpmag bench --device $dev --scaling --sizes ${SIZES:-1e4 1e5 1e6 1e7} --output "$OUT/json/scaling.json"
-  t 60 python3 -m warpmag bench --device $dev --scaling --sizes 1e6 --sort-every 100 --output "$OUT/json/scaling_sorted.json"
-  t 60 python3 -m warpmag bench --device $dev --scaling --sizes 1e6 --order rows --output "$OUT/json/scaling_rows.json"
-  t 100 python3 -m warpmag bench --device $dev -f "bar_magnet$|two_solenoids|four_wires" --steps 100 --output "$OUT/json/step.json"
+  # (json/ stays under $OUT if the call runs out of time: each benchmark writes after each case)
+  t 180 python3 benchmarks/gpu_probe.py --device $dev --n 100000 1000000 --steps 2 --json "$OUT/json/probe_verify.json"
+  t 220 python3 -m warpmag bench --device $dev --scaling --sizes ${SIZES:-1e4 1e5 1e6 1e7} --output "$OUT/json/scaling.json"
+  t 70 python3 -m warpmag bench --device $dev --scaling --sizes 1e6 --sort-every 100 --output "$OUT/json/scaling_sorted.json"
+  t 80 python3 -m warpmag bench --device $dev -f "bar_magnet$|two_solenoids|four_wires" --steps 100 --output "$OUT/json/step.json"
   cp "$OUT"/json/*.json "$OUT/" 2>/dev/null
 elif [ "$part" = first ]; then
   # one call of under ten minutes, the goals' figures first: step times, contacts, renderer and
@@ -61,12 +61,12 @@ elif [ "$part" = full ]; then
   done
 elif [ "$part" = tune ]; then
   # scene variants given as TOML files (TUNE="a.toml b.toml ..."), each at full size with the
-  # alignment binned by |B| and solenoid bore from its last frame (benchmarks/binned_alignment.py)
+  # alignment binned by |B| and solenoid bore from its last frame (tools/binned_alignment.py)
   nvidia-smi -L
   for s in ${TUNE:-}; do
     n=$(basename "$s" .toml)
     t 150 python3 -m warpmag run "$s" --device $dev --out "$OUT/$n" --frames 20 --no-usd --quiet 2>&1 | tail -3
-    t 60 python3 benchmarks/binned_alignment.py "$OUT/$n/trajectory.h5"
+    t 60 python3 tools/binned_alignment.py "$OUT/$n/trajectory.h5"
     cp "$OUT/$n/final.png" "$OUT/${n}_final.png" 2>/dev/null
     rm -rf "$OUT/$n"
   done

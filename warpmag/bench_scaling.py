@@ -13,9 +13,11 @@ integration). Per case it reports:
 * ms per step of each stage run alone, and on CUDA of each kernel (Warp's CUDA-event timing);
 * memory: bytes of every Warp array the simulation holds, per particle, and on CUDA the
   device memory in use after construction;
-* per kernel, the bytes its array arguments hold per particle (each read or written once: a
-  lower bound of its traffic; neighbour gathers read more), the floor time those bytes take
-  at the card's copy bandwidth (measured in the same run), and the efficiency floor / time.
+* per kernel, the bytes its array arguments hold per particle, and of those its per-particle
+  (1-D) arrays', each read or written once: a lower bound of its traffic (the mostly empty
+  slot lists and the neighbour gathers' repeated reads left out); the floor time those bytes
+  take at the card's copy bandwidth (measured in the same run), and the efficiency floor /
+  time, a lower bound of the fraction of bandwidth the kernel reaches.
 
 JSON out, and a short table at the end. Timings are from ``wp.synchronize_device`` brackets.
 """
@@ -96,8 +98,12 @@ def array_bytes(sim) -> int:
 
 
 def launch_bytes(sim) -> dict[str, dict]:
-    """Per kernel of one step: launches, and the bytes its array arguments hold (summed over launches)."""
-    rec: dict[str, dict] = defaultdict(lambda: {"launches": 0, "bytes": 0})
+    """Per kernel of one step: launches, the bytes its array arguments hold (summed over launches),
+    and of those the 1-D arrays' (``dense_bytes``): the per-particle arrays that each thread
+    reads or writes once. The per-particle slot lists (2-D) are mostly empty, so ``bytes``
+    overstates their traffic; ``dense_bytes`` leaves them and the neighbour gathers' repeated
+    reads out, so it is a lower bound of the traffic and its floor a lower bound of the time."""
+    rec: dict[str, dict] = defaultdict(lambda: {"launches": 0, "bytes": 0, "dense_bytes": 0})
     real = wp.launch
 
     def spy(kernel, dim=0, inputs=(), outputs=(), *args, **kw):
@@ -106,7 +112,10 @@ def launch_bytes(sim) -> dict[str, dict]:
         r["launches"] += 1
         for a in list(inputs) + list(outputs):
             if isinstance(a, wp.array):
-                r["bytes"] += a.size * wp.types.type_size_in_bytes(a.dtype)
+                b = a.size * wp.types.type_size_in_bytes(a.dtype)
+                r["bytes"] += b
+                if a.ndim == 1:  # per-particle arrays each thread reads or writes once
+                    r["dense_bytes"] += b
         return real(kernel, dim, inputs, outputs, *args, **kw)
 
     wp.launch = spy
@@ -199,11 +208,11 @@ def run_scaling_case(n: int, device: str, steps: int = 50, seed: int = 0, densit
     out["copy_bandwidth_GBps"] = bw / 1e9 if bw else None
     kernels = {}
     for name, r in kb.items():
-        k = {"launches_per_step": r["launches"], "bytes_per_particle": r["bytes"] / n}
+        k = {"launches_per_step": r["launches"], "bytes_per_particle": r["bytes"] / n, "dense_bytes_per_particle": r["dense_bytes"] / n}
         t = sum(v for key, v in kt.items() if key.startswith(name))
         if t > 0:
             k["ms"] = t
-            k["floor_ms"] = r["bytes"] / bw * 1e3
+            k["floor_ms"] = r["dense_bytes"] / bw * 1e3
             k["efficiency"] = k["floor_ms"] / t
         kernels[name] = k
     out["kernels"] = kernels
@@ -220,6 +229,6 @@ def print_table(results: list[dict]):
     for r in results:
         ks = sorted(((k, v) for k, v in r["kernels"].items() if "ms" in v), key=lambda kv: -kv[1]["ms"])[:6]
         if ks:
-            print(f"N = {r['n']:,d}: slowest kernels (ms, bytes/particle, efficiency against {r['copy_bandwidth_GBps']:.0f} GB/s)")
+            print(f"N = {r['n']:,d}: slowest kernels (ms, per-particle bytes, efficiency against {r['copy_bandwidth_GBps']:.0f} GB/s)")
             for k, v in ks:
-                print(f"  {k[:48]:48s} {v['ms']:8.3f} {v['bytes_per_particle']:8.0f} {v['efficiency']:7.3f}")
+                print(f"  {k[:48]:48s} {v['ms']:8.3f} {v['dense_bytes_per_particle']:8.0f} {v['efficiency']:7.3f}")
