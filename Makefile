@@ -19,8 +19,9 @@ install: $(VENV)/.installed
 demo: install
 	$(VENV)/bin/warpmag run bar_magnet --steps 3000 --frames 30 --out out/bar_magnet --overwrite
 
+# in parallel, one worker per core (pytest-xdist); each test writes only under its own tmp_path
 test: install
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto
 
 # the same suite on the first GPU
 test-gpu: install

@@ -225,3 +225,62 @@ def test_resume_with_the_device_fft_far_field_every_3_steps(device, tmp_path):
     other = warpmag.Simulation(warpmag.load_scene("bar_magnet", overrides=ov_none), particles=N, device=device, seed=3)
     other.step(60)
     assert not np.array_equal(other.state.moments, res.state.moments)
+
+
+def _export_run(tmp_path):
+    scene = warpmag.load_scene("bar_magnet")
+    sim = warpmag.Simulation(scene, particles=N, device="cpu", seed=4)
+    sim.run(steps=20, progress=False, out_dir=tmp_path, frames=2)
+    return tmp_path / "trajectory.h5", read_trajectory(tmp_path / "trajectory.h5")
+
+
+def test_gsd_export_reads_back_in_gsd_and_mdanalysis(tmp_path, capsys):
+    """warpmag export --format gsd: the gsd package and MDAnalysis read every frame; positions,
+    orientations (HOOMD order w, x, y, z), semi-axes and moments equal the H5MD frames."""
+    gsd_hoomd = pytest.importorskip("gsd.hoomd")
+    mda = pytest.importorskip("MDAnalysis")
+    from warpmag.cli import main
+
+    traj, ref = _export_run(tmp_path)
+    out = tmp_path / "t.gsd"
+    assert main(["export", str(traj), "--format", "gsd", "--out", str(out), "--quiet"]) == 0
+    with gsd_hoomd.open(out) as g:
+        assert len(g) == 3
+        for k, fr in enumerate(g):
+            assert fr.configuration.step == ref["step"][k] and fr.particles.types == ["filing"]
+            np.testing.assert_array_equal(fr.particles.position, ref["position"][k])
+            np.testing.assert_array_equal(fr.particles.orientation[:, 0], ref["orientation"][k][:, 3])
+            np.testing.assert_array_equal(fr.particles.orientation[:, 1:], ref["orientation"][k][:, :3])
+            np.testing.assert_array_equal(fr.log["particles/semi_axes"], ref["semi_axes"])
+            np.testing.assert_array_equal(fr.log["particles/moment"], ref["moment"][k])
+        assert g[0].particles.type_shapes[0]["type"] == "Ellipsoid"
+    u = mda.Universe(str(out))
+    assert u.trajectory.n_frames == 3 and u.atoms.n_atoms == N
+    for k, ts in enumerate(u.trajectory):
+        np.testing.assert_array_equal(u.atoms.positions, ref["position"][k])
+
+
+def test_vtk_export_reads_back_in_meshio(tmp_path):
+    """warpmag export --format vtk: a .pvd of .vtu frames that meshio reads; the points,
+    orientations and semi-axes equal the H5MD frames and the shape tensor's eigenvalues are the
+    semi-axes, its eigenvectors the rotated body axes (for ParaView's Tensor Glyph)."""
+    meshio = pytest.importorskip("meshio")
+    from warpmag.cli import main
+
+    traj, ref = _export_run(tmp_path)
+    out = tmp_path / "t.pvd"
+    assert main(["export", str(traj), "--out", str(out), "--quiet"]) == 0
+    assert out.read_text().count("<DataSet ") == 3
+    for k in range(3):
+        m = meshio.read(tmp_path / "t_frames" / f"frame_{k:05d}.vtu")
+        np.testing.assert_array_equal(m.points, ref["position"][k])
+        np.testing.assert_array_equal(m.point_data["orientation"], ref["orientation"][k])
+        np.testing.assert_array_equal(m.point_data["semi_axes"], ref["semi_axes"])
+        t = m.point_data["shape_tensor"].reshape(N, 3, 3).astype(np.float64)
+        ev = np.sort(np.linalg.eigvalsh(t), axis=1)[:, ::-1]
+        np.testing.assert_allclose(ev, ref["semi_axes"], rtol=1e-5)
+        from warpmag.strew import quat_rotate_np
+
+        ex = quat_rotate_np(ref["orientation"][k].astype(np.float64), np.tile([1.0, 0, 0], (N, 1)))
+        np.testing.assert_allclose(np.einsum("nij,nj->ni", t, ex), ex * ref["semi_axes"][:, :1], rtol=1e-4, atol=1e-9)
+

@@ -71,16 +71,38 @@ def settling_curve(ax, h5_path):
     ax.set_title("settling")
 
 
-def comparison_figure(h5_path, out_path, image: np.ndarray | None = None, frame: int = -1, device=None) -> Path:
-    """Write a three-panel PNG: rendered filings, field lines of the same source, settling curve."""
+def comparison_figure(h5_path, out_path, image: np.ndarray | None = None, frame: int = -1, device=None, progress: bool = False) -> Path:
+    """Write a three-panel PNG: rendered filings, field lines of the same source, settling curve.
+
+    ``progress`` shows a bar over its four parts (render, field lines, settling curve, PNG).
+    """
     from .io_h5md import read_scene
 
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=4, desc=f"figure of {Path(h5_path).name}", unit="part", dynamic_ncols=True, mininterval=0.0)
+
+    def tick(what):
+        if bar is not None:
+            bar.set_postfix_str(what)
+            bar.update(1)
+
+    try:
+        return _comparison_figure(h5_path, out_path, image, frame, device, read_scene(h5_path), tick)
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def _comparison_figure(h5_path, out_path, image, frame, device, scene, tick) -> Path:
     plt = _agg()
-    scene = read_scene(h5_path)
     if image is None:
         from .cli import _render_file
 
         image = _render_file(Path(h5_path), frame, "top", 1200, None, "iron", 2, True, device)
+    tick("filings rendered")
     aspect = scene.plate.size[1] / scene.plate.size[0]
     fig = plt.figure(figsize=(18, 6.2 * max(aspect, 0.5) + 0.8), dpi=110)
     gs = fig.add_gridspec(1, 3, width_ratios=[1.0, 1.0, 0.7])
@@ -89,9 +111,12 @@ def comparison_figure(h5_path, out_path, image: np.ndarray | None = None, frame:
     a0.set_axis_off()
     a0.set_title(f"{scene.name}: simulated filings")
     field_line_figure(fig.add_subplot(gs[1]), scene)
+    tick("field lines drawn")
     settling_curve(fig.add_subplot(gs[2]), h5_path)
+    tick("settling curve drawn")
     fig.tight_layout()
     out_path = Path(out_path)
-    fig.savefig(out_path)
+    fig.savefig(out_path, format="png")
     plt.close(fig)
+    tick("saved")
     return out_path

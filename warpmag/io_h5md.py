@@ -15,14 +15,18 @@ Trajectory layout (``trajectory.h5``)::
                                alignment_inplane_p90_deg, chain_contacts, on_plate, off_plate, above_plate, below_plate
 
 Frames are appended as the run goes and the file is flushed after each, so a crash loses at most
-the frame being written. The checkpoint (``checkpoint.h5``) holds the full state (velocities
-too) bit for bit; it is written to a temporary file and renamed over the old one, so a crash
-while writing never leaves a broken checkpoint.
+the frame being written (a resumed run drops the frames past its checkpoint and writes them
+again). The checkpoint (``checkpoint.h5``) holds the full state (velocities too) bit for bit,
+each dataset and the header with a CRC-32; it is written to a temporary file, flushed to disk
+and renamed into place, and the checkpoint before it is kept as ``checkpoint.prev.h5``, so a
+crash, a full disk or a damaged file costs at most the steps since the previous checkpoint
+(``load_latest_checkpoint``).
 """
 
 from __future__ import annotations
 
 import os
+import zlib
 from pathlib import Path
 
 import h5py
@@ -30,9 +34,38 @@ import numpy as np
 
 from .state import Snapshot
 
-__all__ = ["WriterH5MD", "read_trajectory", "save_checkpoint", "load_checkpoint", "TIME_SERIES"]
+__all__ = ["WriterH5MD", "read_trajectory", "save_checkpoint", "load_checkpoint", "load_latest_checkpoint", "CheckpointError", "TIME_SERIES"]
 
 TIME_SERIES = {"position": (3, "m"), "orientation": (4, ""), "moment": (3, "A m2")}
+
+
+WRITE_MARGIN = 256 << 10
+"""Bytes of head room a frame or checkpoint write wants beyond its data (HDF5 chunk indices,
+heaps, the superblock). HDF5 does not survive a write that fails half-way (the file's recorded
+end lies past its real end and it no longer opens), so each write first checks that the disk
+and the file-size limit leave this much more than its data, and refuses cleanly otherwise."""
+
+
+def ensure_room(file: Path, needed: int):
+    """Raise ``OSError`` (ENOSPC or EFBIG) when writing ``needed`` more bytes into ``file``
+    (existing or not) would not fit on its disk or under the process's file-size limit
+    (``ulimit -f``), before anything is written."""
+    import errno
+    import resource
+
+    file = Path(file)
+    needed = int(needed) + WRITE_MARGIN
+    try:
+        st = os.statvfs(file.parent)
+        free = st.f_bavail * st.f_frsize
+    except OSError:
+        free = None
+    if free is not None and free < needed:
+        raise OSError(errno.ENOSPC, f"No space left on device: {free:,d} bytes free where '{file.name}' needs about {needed:,d}")
+    soft, _ = resource.getrlimit(resource.RLIMIT_FSIZE)
+    size = file.stat().st_size if file.exists() else 0
+    if soft != resource.RLIM_INFINITY and size + needed > soft:
+        raise OSError(errno.EFBIG, f"File too large: '{file.name}' would pass the file-size limit of {soft:,d} bytes (ulimit -f)")
 
 
 def _version() -> str:
@@ -73,34 +106,42 @@ class WriterH5MD:
             return
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_name(self.path.name + ".partial")
-        f = h5py.File(tmp, "w")
-        h5 = f.create_group("h5md")
-        h5.attrs["version"] = np.array([1, 1], dtype=np.int32)
-        h5.create_group("author").attrs["name"] = os.environ.get("USER", "warpmag user") or "warpmag user"
-        cr = h5.create_group("creator")
-        cr.attrs["name"] = "warpmag"
-        cr.attrs["version"] = _version()
-        grp = f.create_group("particles/filings")
-        box = grp.create_group("box")
-        box.attrs["dimension"] = np.int32(3)
-        box.attrs["boundary"] = np.array([b"none", b"none", b"none"], dtype="S4")
-        chunk_n = max(1, min(n, 1 << 18))
-        for name, (k, unit) in TIME_SERIES.items():
-            g = grp.create_group(name)
-            v = g.create_dataset("value", shape=(0, n, k), maxshape=(None, n, k), dtype=np.float32, chunks=(1, chunk_n, k))
-            if unit:
-                v.attrs["unit"] = unit
-            g.create_dataset("step", shape=(0,), maxshape=(None,), dtype=np.int64, chunks=(256,))
-            t = g.create_dataset("time", shape=(0,), maxshape=(None,), dtype=np.float64, chunks=(256,))
-            t.attrs["unit"] = "s"
-        sa = grp.create_dataset("semi_axes", data=np.asarray(semi_axes, dtype=np.float32))
-        sa.attrs["unit"] = "m"
-        par = f.create_group("parameters")
-        par.create_dataset("scene", data=scene_text, dtype=h5py.string_dtype("utf-8"))
-        run = par.create_group("run")
-        for k, v in run_info.items():
-            run.attrs[k] = v
-        f.close()
+        try:
+            f = h5py.File(tmp, "w")
+            h5 = f.create_group("h5md")
+            h5.attrs["version"] = np.array([1, 1], dtype=np.int32)
+            h5.create_group("author").attrs["name"] = os.environ.get("USER", "warpmag user") or "warpmag user"
+            cr = h5.create_group("creator")
+            cr.attrs["name"] = "warpmag"
+            cr.attrs["version"] = _version()
+            grp = f.create_group("particles/filings")
+            box = grp.create_group("box")
+            box.attrs["dimension"] = np.int32(3)
+            box.attrs["boundary"] = np.array([b"none", b"none", b"none"], dtype="S4")
+            chunk_n = max(1, min(n, 1 << 18))
+            for name, (k, unit) in TIME_SERIES.items():
+                g = grp.create_group(name)
+                v = g.create_dataset("value", shape=(0, n, k), maxshape=(None, n, k), dtype=np.float32, chunks=(1, chunk_n, k))
+                if unit:
+                    v.attrs["unit"] = unit
+                g.create_dataset("step", shape=(0,), maxshape=(None,), dtype=np.int64, chunks=(256,))
+                t = g.create_dataset("time", shape=(0,), maxshape=(None,), dtype=np.float64, chunks=(256,))
+                t.attrs["unit"] = "s"
+            sa = grp.create_dataset("semi_axes", data=np.asarray(semi_axes, dtype=np.float32))
+            sa.attrs["unit"] = "m"
+            par = f.create_group("parameters")
+            par.create_dataset("scene", data=scene_text, dtype=h5py.string_dtype("utf-8"))
+            run = par.create_group("run")
+            for k, v in run_info.items():
+                run.attrs[k] = v
+            f.close()
+        except BaseException:
+            try:
+                f.close()
+            except Exception:
+                pass
+            tmp.unlink(missing_ok=True)  # no half-written file left behind
+            raise
         os.replace(tmp, self.path)
         self.f = h5py.File(self.path, "r+")
 
@@ -109,9 +150,11 @@ class WriterH5MD:
         return int(self.f["particles/filings/position/step"].shape[0])
 
     def write_frame(self, snap: Snapshot):
-        """Append one frame and flush it to disk."""
+        """Append one frame and flush it to disk (``OSError`` before writing anything if it would
+        not fit: ``ensure_room``)."""
         grp = self.f["particles/filings"]
         data = {"position": snap.positions, "orientation": snap.orientations, "moment": snap.moments}
+        ensure_room(self.path, sum(np.asarray(a, dtype=np.float32).nbytes + 16 for a in data.values()) + 4096)
         for name, arr in data.items():
             g = grp[name]
             t = g["step"].shape[0]
@@ -202,35 +245,188 @@ def read_scene(path):
 
 _CKPT_ARRAYS = ("positions", "orientations", "velocities", "angular_velocities", "moments", "semi_axes")
 
+CHECKPOINT_NAME = "checkpoint.h5"
+"""The newest checkpoint in a run's folder."""
+PREVIOUS_CHECKPOINT_NAME = "checkpoint.prev.h5"
+"""The checkpoint before it, kept in case the newest is lost or damaged (two restart files, as
+long-running MD codes keep)."""
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be used: missing, truncated, not HDF5, or failing its checksums."""
+
+
+def _crc(data) -> int:
+    """CRC-32 of an array's or a string's bytes, with its dtype and shape (so a reshaped or
+    retyped array does not pass as the same)."""
+    if isinstance(data, bytes):
+        return zlib.crc32(data)
+    if isinstance(data, str):
+        return zlib.crc32(data.encode("utf-8"))
+    a = np.ascontiguousarray(np.asarray(data))
+    head = f"{a.dtype.str}{a.shape}".encode()
+    return zlib.crc32(a.tobytes(), zlib.crc32(head))
+
+
+def _attrs_crc(attrs) -> int:
+    """CRC-32 of a file's root attributes (step, time, run settings) in name order."""
+    crc = 0
+    for k in sorted(attrs):
+        if k == "header_crc32":
+            continue
+        v = attrs[k]
+        if isinstance(v, bytes):
+            v = v.decode("utf-8")
+        b = v.encode("utf-8") if isinstance(v, str) else (lambda a: a.dtype.str.encode() + a.tobytes())(np.asarray(v))
+        crc = zlib.crc32(k.encode("utf-8") + b"=" + b, crc)
+    return crc
+
+
+def _fsync(path: Path):
+    with open(path, "rb+") as fh:
+        os.fsync(fh.fileno())
+
+
+def _fsync_dir(path: Path):
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
 
 def save_checkpoint(path, snap: Snapshot, run_info: dict, scene_text: str):
-    """Write the full state atomically (temporary file, then rename)."""
+    """Write the full state so that a crash at any moment leaves a usable checkpoint.
+
+    The file is written to ``<path>.tmp``, every dataset and the header attributes with a CRC-32
+    (``crc32`` on each dataset, ``header_crc32`` on the root), flushed to disk (fsync), then the
+    old checkpoint is renamed to ``checkpoint.prev.h5`` beside it and the new one into its place.
+    A write that fails (a full disk) removes the temporary file and leaves both checkpoints as
+    they were.
+    """
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    with h5py.File(tmp, "w") as f:
-        for k in _CKPT_ARRAYS:
-            f.create_dataset(k, data=getattr(snap, k))
-        for k, v in snap.stage_arrays.items():
-            f.create_dataset("stages/" + k, data=v)
-        f.attrs["step"] = np.int64(snap.step)
-        f.attrs["time"] = np.float64(snap.time)
-        f.create_dataset("scene", data=scene_text, dtype=h5py.string_dtype("utf-8"))
-        for k, v in run_info.items():
-            f.attrs["run_" + k] = v
-    os.replace(tmp, path)
+    size = sum(np.asarray(getattr(snap, k)).nbytes for k in _CKPT_ARRAYS) + sum(np.asarray(v).nbytes for v in snap.stage_arrays.values())
+    ensure_room(tmp, size + len(scene_text.encode("utf-8")))
+    try:
+        with h5py.File(tmp, "w") as f:
+            for k in _CKPT_ARRAYS:
+                data = np.asarray(getattr(snap, k))
+                f.create_dataset(k, data=data).attrs["crc32"] = np.uint32(_crc(data))
+            for k, v in snap.stage_arrays.items():
+                v = np.asarray(v)
+                f.create_dataset("stages/" + k, data=v).attrs["crc32"] = np.uint32(_crc(v))
+            f.attrs["step"] = np.int64(snap.step)
+            f.attrs["time"] = np.float64(snap.time)
+            f.create_dataset("scene", data=scene_text, dtype=h5py.string_dtype("utf-8")).attrs["crc32"] = np.uint32(_crc(scene_text))
+            for k, v in run_info.items():
+                f.attrs["run_" + k] = v
+            f.attrs["header_crc32"] = np.uint32(_attrs_crc(f.attrs))
+        _fsync(tmp)
+        if path.exists():
+            os.replace(path, path.with_name(PREVIOUS_CHECKPOINT_NAME))
+        os.replace(tmp, path)
+        _fsync_dir(path.parent)
+    except BaseException:
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+        raise
 
 
 def load_checkpoint(path) -> tuple[Snapshot, dict, str]:
-    """Read a checkpoint: (snapshot, run_info, scene_text)."""
-    with h5py.File(path, "r") as f:
-        arrays = {k: f[k][:] for k in _CKPT_ARRAYS}
-        stages = {}
-        if "stages" in f:
-            f["stages"].visititems(lambda name, obj: stages.__setitem__(name, obj[:]) if isinstance(obj, h5py.Dataset) else None)
-        arrays["stage_arrays"] = stages
-        step = int(f.attrs["step"])
-        time = float(f.attrs["time"])
-        raw = f["scene"][()]
-        text = raw.decode("utf-8") if isinstance(raw, bytes) else raw
-        info = {k[4:]: (v.item() if hasattr(v, "item") else v) for k, v in f.attrs.items() if k.startswith("run_")}
+    """Read and verify a checkpoint: (snapshot, run_info, scene_text).
+
+    Raises:
+        CheckpointError: the file is missing, truncated, not HDF5, lacks a dataset, or a CRC-32
+            does not match (checkpoints written before checksums were added are read unchecked).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint '{path}': no such file")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        size = path.stat().st_size
+        raise CheckpointError(f"checkpoint '{path}': not a readable HDF5 file ({size:,d} bytes; truncated or damaged: {_short(exc)})") from None
+    try:
+        with f:
+            missing = [k for k in (*_CKPT_ARRAYS, "scene") if k not in f] + [f"attribute {k}" for k in ("step", "time") if k not in f.attrs]
+            if missing:
+                raise CheckpointError(f"checkpoint '{path}': lacks {', '.join(missing)}")
+            arrays = {}
+            checked = "header_crc32" in f.attrs
+
+            def read(name, ds):
+                data = ds[()]
+                if "crc32" in ds.attrs and _crc(data) != int(ds.attrs["crc32"]):
+                    raise CheckpointError(f"checkpoint '{path}': dataset '{name}' fails its CRC-32 check (damaged)")
+                return data
+
+            for k in _CKPT_ARRAYS:
+                arrays[k] = read(k, f[k])
+            stages = {}
+            if "stages" in f:
+                names = []
+                f["stages"].visititems(lambda name, obj: names.append(name) if isinstance(obj, h5py.Dataset) else None)
+                for name in names:
+                    stages[name] = read("stages/" + name, f["stages"][name])
+            arrays["stage_arrays"] = stages
+            if checked and _attrs_crc(f.attrs) != int(f.attrs["header_crc32"]):
+                raise CheckpointError(f"checkpoint '{path}': its header attributes (step, time, run settings) fail their CRC-32 check (damaged)")
+            step = int(f.attrs["step"])
+            time = float(f.attrs["time"])
+            raw = f["scene"][()]
+            text = raw.decode("utf-8") if isinstance(raw, bytes) else str(raw)
+            if "crc32" in f["scene"].attrs and _crc(text) != int(f["scene"].attrs["crc32"]):
+                raise CheckpointError(f"checkpoint '{path}': dataset 'scene' fails its CRC-32 check (damaged)")
+            info = {k[4:]: (v.item() if hasattr(v, "item") else v) for k, v in f.attrs.items() if k.startswith("run_")}
+    except CheckpointError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError, RuntimeError) as exc:  # HDF5 errors inside a damaged file
+        raise CheckpointError(f"checkpoint '{path}': damaged ({_short(exc)})") from None
+    n = len(arrays["positions"])
+    bad = [k for k in _CKPT_ARRAYS if len(arrays[k]) != n]
+    if bad:
+        raise CheckpointError(f"checkpoint '{path}': {', '.join(bad)} do not have {n} rows like positions")
     return Snapshot(step=step, time=time, **arrays), info, text
+
+
+def _short(exc: BaseException) -> str:
+    """The first line of an exception's message (h5py's can run over several)."""
+    text = str(exc).strip().splitlines()
+    return text[0] if text else type(exc).__name__
+
+
+def load_latest_checkpoint(out_dir) -> tuple[Snapshot, dict, str, Path, str | None]:
+    """The newest usable checkpoint in a run's folder: ``checkpoint.h5``, else ``checkpoint.prev.h5``.
+
+    Returns:
+        (snapshot, run_info, scene_text, path, problem): ``problem`` is ``None`` when the newest
+        was used, otherwise why it was not (the caller warns).
+
+    Raises:
+        CheckpointError: neither is usable (the message gives both reasons).
+    """
+    out_dir = Path(out_dir)
+    newest, prev = out_dir / CHECKPOINT_NAME, out_dir / PREVIOUS_CHECKPOINT_NAME
+    try:
+        snap, info, text = load_checkpoint(newest)
+        return snap, info, text, newest, None
+    except CheckpointError as exc:
+        problem = str(exc)
+    if not prev.exists():
+        if not newest.exists():
+            raise CheckpointError(f"--resume: no checkpoint in '{out_dir}' (expected {newest})")
+        raise CheckpointError(f"{problem}; there is no earlier checkpoint ({prev.name}) to fall back on")
+    try:
+        snap, info, text = load_checkpoint(prev)
+    except CheckpointError as exc2:
+        raise CheckpointError(f"{problem}; the earlier one is unusable too: {exc2}") from None
+    return snap, info, text, prev, problem

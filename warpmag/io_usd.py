@@ -443,7 +443,7 @@ class WriterUSD:
         self.close()
 
 
-def export_usd(h5_path, usd_path, scene: RenderScene | None = None, frames=None, fps: float = 24.0) -> Path:
+def export_usd(h5_path, usd_path, scene: RenderScene | None = None, frames=None, fps: float = 24.0, progress: bool = False) -> Path:
     """Convert an H5MD filings trajectory to USD, one frame at a time.
 
     Args:
@@ -452,6 +452,7 @@ def export_usd(h5_path, usd_path, scene: RenderScene | None = None, frames=None,
         scene: Geometry to draw; default the file's ``/parameters/scene`` TOML, if any.
         frames: Frame indices to export (default all); each frame index is its time code.
         fps: Time codes per second.
+        progress: Show a progress bar over the frames (tqdm, on stderr).
 
     Returns:
         The output path.
@@ -462,6 +463,10 @@ def export_usd(h5_path, usd_path, scene: RenderScene | None = None, frames=None,
         scene = read_h5md_scene(h5_path)
     _, _, axes, _, _ = read_h5md_frame(h5_path, 0)
     with WriterUSD(usd_path, axes, scene, fps=fps) as writer:
+        if progress:
+            from tqdm import tqdm
+
+            frames = tqdm(frames, total=len(frames), desc=f"exporting {Path(h5_path).name}", unit="frame", dynamic_ncols=True, mininterval=0.5)
         for f in frames:
             pos, quat, _, step, time = read_h5md_frame(h5_path, f)
             writer.write_frame(f, pos, quat, step=step, time=time)

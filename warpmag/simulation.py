@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time as _time
 from dataclasses import dataclass
 from pathlib import Path
@@ -11,18 +12,23 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-from .io_h5md import WriterH5MD, load_checkpoint, save_checkpoint
+from .io_h5md import CHECKPOINT_NAME, CheckpointError, WriterH5MD, load_latest_checkpoint, save_checkpoint
 from .model import build_model
 from .scene import Scene, SceneError, load_scene, parse_scene
 from .solver import SolverSoftDEM
 from .state import Snapshot, State
 from .strew import strew as strew_particles
 
-__all__ = ["Simulation", "SimulationError", "DeviceError", "resolve_device", "RunSummary"]
+__all__ = ["Simulation", "SimulationError", "OutputError", "DeviceError", "resolve_device", "RunSummary"]
 
 
 class SimulationError(RuntimeError):
     """The run went wrong (a non-finite state, an unusable output folder)."""
+
+
+class OutputError(SimulationError):
+    """Writing the run's output failed (a full disk, a folder that cannot be written): the
+    frames and checkpoints written before are kept."""
 
 
 class DeviceError(ValueError):
@@ -79,6 +85,9 @@ class Simulation:
         particles: particle count (default: the scene's ``particles.count``).
         device: ``"cpu"``, ``"cuda"``, ``"cuda:K"`` or ``None`` (the GPU when there is one).
         seed: strewing seed; the same scene, seed and device give the same trajectory.
+        check_memory: refuse (``warpmag.resources.ResourceError``) before allocating anything
+            when the run's estimated memory exceeds what the device has free
+            (``warpmag.resources.estimate_memory``).
 
     Example:
         >>> import warpmag
@@ -89,7 +98,7 @@ class Simulation:
         (50, 3)
     """
 
-    def __init__(self, scene, particles: int | None = None, device=None, seed: int = 0, *, _initial: Snapshot | None = None):
+    def __init__(self, scene, particles: int | None = None, device=None, seed: int = 0, *, check_memory: bool = True, _initial: Snapshot | None = None):
         if not isinstance(scene, Scene):
             scene = load_scene(scene)
         if particles is not None and particles < 0:
@@ -97,6 +106,11 @@ class Simulation:
         self.scene = scene
         self.seed = int(seed)
         self.device = resolve_device(device)
+        if check_memory:
+            from .resources import check_memory as _check_memory
+
+            count = len(_initial.positions) if _initial is not None else (scene.particles.count if particles is None else int(particles))
+            _check_memory(scene, count, self.device)
         if _initial is None:
             n = scene.particles.count if particles is None else int(particles)
             pos, quat, axes = strew_particles(scene, n, self.seed)
@@ -106,10 +120,16 @@ class Simulation:
         self.wp_state = State(n, self.device)
         self.wp_state.assign(_initial.positions, _initial.orientations, _initial.velocities, _initial.angular_velocities, _initial.moments)
         self.solver = SolverSoftDEM(self.model, scene.simulation.dt)
+        self.solver.restore_order(self.wp_state, _initial.stage_arrays)
         self.solver.restore_persistent(_initial.stage_arrays)
         self.wp_state.set_step(_initial.step, self.solver.dt)
         self._resume_info: dict | None = None
         """Run settings read from a checkpoint (total steps, frames) when resumed."""
+        self.resume_warning: str | None = None
+        """When resumed from the previous checkpoint because the newest was unusable: why."""
+        self._damaged_checkpoint: Path | None = None
+        """That unusable newest checkpoint: set aside (``checkpoint.h5.damaged``) when the run
+        goes on, so that the next checkpoint does not rotate it over the good previous one."""
         self.last_fidelity = None
         """The fidelity of the last frame written (``warpmag.metrics.Fidelity``), if any."""
 
@@ -136,17 +156,34 @@ class Simulation:
         return cls(scene, device=device, _initial=snap)
 
     @classmethod
-    def resume(cls, out_dir, device=None) -> "Simulation":
-        """Continue a run from ``out_dir/checkpoint.h5`` (scene, seed and state come from it)."""
+    def resume(cls, out_dir, device=None, check_memory: bool = True) -> "Simulation":
+        """Continue a run from ``out_dir/checkpoint.h5`` (scene, seed and state come from it).
+
+        A newest checkpoint that is missing, truncated or fails its checksums gives way to the
+        previous one (``checkpoint.prev.h5``); ``resume_warning`` then says why and from which
+        step the run goes on. Neither usable: :class:`SimulationError`.
+        """
         out_dir = Path(out_dir)
-        ckpt = out_dir / "checkpoint.h5"
-        if not ckpt.exists():
-            raise SimulationError(f"--resume: no checkpoint in '{out_dir}' (expected {ckpt})")
-        snap, info, text = load_checkpoint(ckpt)
-        overrides = json.loads(info.get("scene_overrides", "{}"))
-        scene = parse_scene(text, path=str(info.get("scene_path", ckpt)), overrides=overrides or None)
-        sim = cls(scene, device=device, seed=int(info.get("seed", 0)), _initial=snap)
+        try:
+            snap, info, text, ckpt, problem = load_latest_checkpoint(out_dir)
+        except CheckpointError as exc:
+            raise SimulationError(str(exc)) from None
+        try:
+            overrides = json.loads(info.get("scene_overrides", "{}"))
+            scene = parse_scene(text, path=str(info.get("scene_path", ckpt)), overrides=overrides or None)
+        except (ValueError, TypeError) as exc:  # SceneError is a ValueError
+            raise SimulationError(f"checkpoint '{ckpt}': its scene cannot be rebuilt: {exc}") from None
+        try:
+            sim = cls(scene, device=device, seed=int(info.get("seed", 0)), check_memory=check_memory, _initial=snap)
+        except ValueError as exc:  # stage arrays of the wrong shape (solver.restore_persistent)
+            if isinstance(exc, (SceneError, DeviceError)):
+                raise
+            raise SimulationError(f"checkpoint '{ckpt}': {exc}") from None
         sim._resume_info = info
+        if problem is not None:
+            sim.resume_warning = f"{problem}; resuming from the previous checkpoint '{ckpt}' at step {snap.step:,d}"
+            damaged = out_dir / CHECKPOINT_NAME
+            sim._damaged_checkpoint = damaged if damaged.exists() else None
         return sim
 
     # ----------------------------------------------------------------------------------------
@@ -198,25 +235,34 @@ class Simulation:
         writer = None
         ckpt_every = self.scene.output.checkpoint_every
         run_info = self.run_info(total, nframes)
+        end = total if stop_at is None else min(total, max(int(stop_at), start))
+        fresh = False  # a new trajectory file that no checkpoint refers to yet (removed if the run fails)
         if out_dir is not None:
             out_dir = Path(out_dir)
             traj = out_dir / "trajectory.h5"
+            if self.particle_count == 0:
+                raise SimulationError(f"output folder '{out_dir}': a run with no particles has nothing to write (particles.count must be >= 1)")
             try:
+                if self._damaged_checkpoint is not None and self._damaged_checkpoint.exists():
+                    os.replace(self._damaged_checkpoint, self._damaged_checkpoint.with_name(self._damaged_checkpoint.name + ".damaged"))
+                    self._damaged_checkpoint = None
                 if info is not None and traj.exists():
                     writer = WriterH5MD(traj, self.model.semi_axes_np, self.scene.text, run_info, resume_step=start)
                 else:
                     writer = WriterH5MD(traj, self.model.semi_axes_np, self.scene.text, run_info)
-            except OSError as exc:
-                raise SimulationError(f"output folder '{out_dir}': cannot write {traj.name}: {exc}") from None
-            if writer.frame_count == 0:
-                self._write(writer, out_dir, run_info, checkpoint=True)
+                    fresh = True
+            except (OSError, KeyError, ValueError) as exc:  # KeyError, ValueError: a damaged trajectory's layout
+                what = "cannot open" if info is not None and traj.exists() else "cannot write"
+                raise OutputError(f"output folder '{out_dir}': {what} {traj.name}: {_first_line(exc)}") from None
         frames_written = 0
         bar = None
         if progress:
             from tqdm import tqdm
 
+            # a resumed run's bar counts from the checkpoint's step
             bar = tqdm(
-                total=max((total if stop_at is None else min(total, stop_at)) - start, 0),
+                total=end,
+                initial=min(start, end),
                 unit="step",
                 dynamic_ncols=True,
                 desc=self.scene.name,
@@ -224,8 +270,11 @@ class Simulation:
                 bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}<{remaining}{postfix}]",
             )
         t0 = _time.perf_counter()
-        end = total if stop_at is None else min(total, max(int(stop_at), start))
+        done = False
         try:
+            if writer is not None and writer.frame_count == 0:
+                self._write_safely(writer, out_dir, run_info, checkpoint=True)
+                fresh = False
             while state.step < end:
                 nxt = min(total, (state.step // interval + 1) * interval)
                 block = nxt - state.step
@@ -238,19 +287,49 @@ class Simulation:
                     bar.set_postfix_str(f"{rate:,.0f} steps/s, {rate * self.particle_count:.3g} particle-steps/s")
                 if writer is not None:
                     k = state.step // interval
-                    self._write(writer, out_dir, run_info, checkpoint=(k % ckpt_every == 0) or state.step >= end)
+                    self._write_safely(writer, out_dir, run_info, checkpoint=(k % ckpt_every == 0) or state.step >= end)
                     frames_written += 1
                 else:
                     self._check_finite()
+            done = True
         finally:
             if bar is not None:
                 bar.close()
             if writer is not None:
-                writer.close()
+                try:
+                    writer.close()
+                except OSError as exc:
+                    if done:
+                        raise OutputError(f"output folder '{out_dir}': closing {traj.name} failed: {_first_line(exc)}") from None
+            if fresh and not done:
+                # nothing refers to this file yet (no checkpoint was written): leave no half run
+                try:
+                    traj.unlink()
+                except OSError:
+                    pass
         wall = _time.perf_counter() - t0
         contacts = next((st for st in self.solver.stages if st.name == "contacts"), None)
-        overflow = int(contacts.overflow.numpy()[0]) if contacts is not None else 0
+        overflow = contacts.dropped_candidates() if contacts is not None else 0
         return RunSummary(state.step - start, wall, self.particle_count, frames_written, self.device, overflow)
+
+    def _write_safely(self, writer: WriterH5MD, out_dir: Path, run_info: dict, checkpoint: bool):
+        """:meth:`_write`, with a failed write (a full disk, a file-size limit) reported as an
+        :class:`OutputError` that says what is kept."""
+        try:
+            self._write(writer, out_dir, run_info, checkpoint)
+        except OSError as exc:
+            step = self.wp_state.step
+            raise OutputError(
+                f"output folder '{out_dir}': writing step {step:,d} failed: {_first_line(exc)}; the frames and checkpoint written "
+                "before it are kept: free space (or lift the limit) and continue with --resume"
+            ) from None
+        except RuntimeError as exc:  # HDF5 failing inside a write (the room check passed, then the disk filled)
+            if isinstance(exc, SimulationError):
+                raise
+            raise OutputError(
+                f"output folder '{out_dir}': writing step {self.wp_state.step:,d} failed inside HDF5: {_first_line(exc)}; "
+                "the checkpoints are kept, the trajectory may be damaged"
+            ) from None
 
     def _check_finite(self, snap: Snapshot | None = None) -> Snapshot:
         snap = snap or self.state
@@ -293,5 +372,15 @@ class Simulation:
                     },
                 )
         if checkpoint:
-            snap.stage_arrays = self.solver.persistent_arrays()
+            snap.stage_arrays = self.solver.persistent_arrays(self.wp_state)
             save_checkpoint(out_dir / "checkpoint.h5", snap, run_info, self.scene.text)
+
+
+def _first_line(exc: BaseException) -> str:
+    """An OS or HDF5 error in one line (h5py's messages can run over several)."""
+    lines = str(exc).strip().splitlines()
+    text = lines[0] if lines else type(exc).__name__
+    errno = getattr(exc, "errno", None)
+    if errno and os.strerror(errno) not in text:
+        text += f" ({os.strerror(errno)})"
+    return text
