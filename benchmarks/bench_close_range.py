@@ -17,17 +17,18 @@ measures are relative, so the value does not matter).
 
 from __future__ import annotations
 
-import argparse
-import json
-import platform
-import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import warp as wp
 from scipy.special import roots_jacobi
 
-import warpmag.magnet_reference as mr
+if not __package__:  # run as a file (python benchmarks/<name>.py): the repository root on the path
+    sys.path.append(str(Path(__file__).resolve().parents[1]))
+import warpmag.magnet_reference as mr  # noqa: E402
+from benchmarks import harness  # noqa: E402
 
 Q0 = np.array([0.0, 0.0, 0.0, 1.0])
 M_ABS = 1.0e5  # [A/m]
@@ -38,13 +39,6 @@ MODELS = (("point dipole", "point_dipole", 0.0), ("charge pair", "charge_pair", 
 
 def _rel(a, b):
     return np.linalg.norm(a - b, axis=-1) / np.linalg.norm(b, axis=-1)
-
-
-def _git_commit():
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None
 
 
 def line_charge_model(n_pairs, pos_i, axis_i, m_i, pos_j, axis_j, m_j, f):
@@ -197,41 +191,22 @@ def timing(device, n_pairs, repeat, rng):
     out = {}
     for name, model, kappa in MODELS:
         args = dict(dim=n_pairs, inputs=[mr.PAIR_MODELS[model], kappa, *arrs], outputs=[fo, to], device=device)
-        wp.launch(kc.eval_pair_model, **args)
-        wp.synchronize_device(device)
-        ts = []
-        for _ in range(repeat):
-            t0 = time.perf_counter()
-            wp.launch(kc.eval_pair_model, **args)
-            wp.synchronize_device(device)
-            ts.append(time.perf_counter() - t0)
-        out[name] = float(np.median(ts)) / n_pairs
+        out[name] = harness.time_call(lambda args=args: wp.launch(kc.eval_pair_model, **args), device, repeat=repeat, warmup=1, stat="median") / n_pairs
     return out
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--device", default="cpu")
+def main(argv=None):
+    parser = harness.parser(__doc__)
     parser.add_argument("--random", type=int, default=200, help="random placements per aspect and kind")
     parser.add_argument("--pairs", type=int, default=200_000, help="pairs per timing launch")
     parser.add_argument("--repeat", type=int, default=5)
-    parser.add_argument("--json", default=None)
-    args = parser.parse_args()
-    wp.config.log_level = wp.LOG_WARNING
-    wp.init()
+    parser.add_argument("--aspects", type=int, nargs="+", default=[5, 10], help="needle aspect ratios a / b (the reference row of the timing table is the last one's)")
+    args = parser.parse_args(argv)
+    args.device = harness.setup(args)
     rng = np.random.default_rng(42)
-    result = {
-        "provenance": {
-            "commit": _git_commit(),
-            "warp": wp.__version__,
-            "device": str(wp.get_device(args.device).name),
-            "host": platform.processor() or platform.machine(),
-            "precision": "float32 inputs/outputs; charge-pair sums float64",
-        },
-        "aspects": {},
-    }
+    result = {"aspects": {}}
     names = [n for n, _, _ in MODELS] + ["2 pairs (numpy)", "3 pairs (numpy)"]
-    for aspect in (5, 10):
+    for aspect in args.aspects:
         ax, cases, rand = configurations(aspect, rng, args.random)
         res = {"convergence": convergence(ax), "cases": {}, "random": {}}
         print(f"\n=== {aspect}:1 needles, a = {ax[0]:.1e} m, b = c = {ax[1]:.1e} m ===")
@@ -277,13 +252,17 @@ def main():
     for k, v in result["float32_cancellation"].items():
         print(f"  {k}: {v:.1e}")
     result["seconds_per_pair"] = timing(args.device, args.pairs, args.repeat, rng)
-    print(f"\nTime per pair evaluation ({args.device}, {args.pairs} pairs per launch, median of {args.repeat}):")
-    for k, v in result["seconds_per_pair"].items():
-        print(f"  {k:14s} {v * 1e9:8.1f} ns")
-    print(f"  reference      {result['aspects']['10']['reference_seconds_per_pair'] * 1e3:8.1f} ms (numpy, converged, 10:1 fixed cases)")
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(result, fh, indent=2)
+    last = str(args.aspects[-1])
+    rows = [{"model": k, "seconds_per_pair": v, "ns_per_pair": v * 1e9} for k, v in result["seconds_per_pair"].items()]
+    rows.append({"model": "reference", "seconds_per_pair": result["aspects"][last]["reference_seconds_per_pair"], "note": f"numpy, converged, {last}:1 fixed cases"})
+    cols = [
+        harness.Column("model", "model"),
+        harness.Column("time per pair", lambda r: f"{r['ns_per_pair']:.1f} ns" if "ns_per_pair" in r else f"{r['seconds_per_pair'] * 1e3:.1f} ms", align="right"),
+        harness.Column("", "note"),
+    ]
+    harness.print_table(rows, cols, title=f"\nTime per pair evaluation ({args.device}, {args.pairs} pairs per launch, median of {args.repeat}):")
+    meta = harness.provenance(args.device, args, precision="float32 inputs/outputs; charge-pair sums float64")
+    harness.write_json(args.json, rows, meta, indent=2, **result)
 
 
 if __name__ == "__main__":

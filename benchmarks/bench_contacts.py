@@ -18,13 +18,15 @@ Usage:
 
 from __future__ import annotations
 
-import argparse
-import json
-import subprocess
-import time
+import sys
+from pathlib import Path
 
 import numpy as np
 import warp as wp
+
+if not __package__:  # run as a file (python benchmarks/<name>.py): the repository root on the path
+    sys.path.append(str(Path(__file__).resolve().parents[1]))
+from benchmarks import harness  # noqa: E402
 
 
 def monolayer(n: int, aspect: float, spread: float, rng: np.random.Generator, b0: float = 0.05e-3, jitter: float = 10.0):
@@ -44,15 +46,7 @@ def monolayer(n: int, aspect: float, spread: float, rng: np.random.Generator, b0
 
 
 def _time(fn, device, repeat):
-    fn()
-    wp.synchronize_device(device)
-    best = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        wp.synchronize_device(device)
-        best.append(time.perf_counter() - t0)
-    return float(np.median(best))
+    return harness.time_call(fn, device, repeat=repeat, warmup=1, stat="median")
 
 
 def run_case(n: int, aspect: float, spread: float, device: str, repeat: int, seed: int = 42, order: str = "lattice", jitter: float = 10.0) -> dict:
@@ -101,7 +95,7 @@ def run_case(n: int, aspect: float, spread: float, device: str, repeat: int, see
     stage.mode = "pairs"
     out["touching_per_particle"] = float(stage.contact_count.numpy().mean())
     if wp.get_device(device).is_cuda:
-        from kernel_resources import kernel_resources
+        from tools.kernel_resources import kernel_resources
 
         out["kernel_resources"] = kernel_resources(
             [kcontact.count_contact_candidates, kcontact.find_contact_candidates, kcontact.pair_list_kernel(CONTACT_METHODS['depth']), kcontact.pair_list_kernel(CONTACT_METHODS['depth'], True), kcontact.pair_list_kernel(CONTACT_METHODS['perram_wertheim']), kcontact.gather_contact_pair_list, kcontact.eval_contact_ellipsoid], device
@@ -138,63 +132,47 @@ def run_case(n: int, aspect: float, spread: float, device: str, repeat: int, see
     return out
 
 
-def main():
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--device", default="cpu")
+def main(argv=None):
+    p = harness.parser(__doc__)
     p.add_argument("--n", type=int, nargs="+", default=[2000, 5000, 10000])
     p.add_argument("--aspect", type=float, default=5.0)
     p.add_argument("--spread", type=float, nargs="+", default=[1.0, 2.0], help="size spread factors (1: uniform sizes)")
     p.add_argument("--repeat", type=int, default=5)
     p.add_argument("--order", nargs="+", default=["lattice"], choices=["lattice", "shuffled"], help="particle memory order: lattice rows, or a random permutation")
     p.add_argument("--jitter", type=float, nargs="+", default=[10.0], help="orientation jitter [deg]: 10 sinks many tips deep into the next row (a quarter of the touching pairs deeper than 0.25 minor axes), 2 gives shallow contacts")
-    p.add_argument("--json", default=None, help="write the results to this JSON file")
-    args = p.parse_args()
-    wp.config.quiet = True
-    wp.init()
+    args = p.parse_args(argv)
+    args.device = harness.setup(args)
     rows = [run_case(n, args.aspect, s, args.device, args.repeat, order=o, jitter=jit) for jit in args.jitter for o in args.order for s in args.spread for n in args.n]
+    def err(m):
+        return lambda r: f"{r[m + '_depth_err_median']:.1e}/{r[m + '_depth_err_p95']:.1e}"
+
     cols = [
-        ("N", "n", "{:d}"),
-        ("spread", "spread", "{:.1f}"),
-        ("order", "order", "{}"),
-        ("jitter", "jitter_deg", "{:.0f}"),
-        ("cand/p", "candidates_per_particle", "{:.1f}"),
-        ("caps/p", "capsule_pass_per_particle", "{:.1f}"),
-        ("touch/p", "touching_per_particle", "{:.2f}"),
-        ("deep", "deep_fraction", "{:.2f}"),
-        ("grid us", "grid_build_us", "{:.0f}"),
-        ("broad us", "broad_only_us", "{:.0f}"),
-        ("broad + sep test us", "separation_test_us", "{:.0f}"),
-        ("depth us", "kernel_depth_us", "{:.0f}"),
-        ("depth 1-kernel us", "kernel_depth_onekernel_us", "{:.0f}"),
-        ("PW us", "kernel_perram_wertheim_us", "{:.0f}"),
-        ("descent us", "kernel_descent_us", "{:.0f}"),
-        ("PW err med/p95", None, None),
-        ("desc err med/p95", None, None),
-        ("3rd-law max", "unordered_force_mismatch_max", "{:.1e}"),
+        harness.Column("N", "n", "d"),
+        harness.Column("spread", "spread", ".1f"),
+        harness.Column("order", "order"),
+        harness.Column("jitter", "jitter_deg", ".0f"),
+        harness.Column("cand/p", "candidates_per_particle", ".1f"),
+        harness.Column("caps/p", "capsule_pass_per_particle", ".1f"),
+        harness.Column("touch/p", "touching_per_particle", ".2f"),
+        harness.Column("deep", "deep_fraction", ".2f"),
+        harness.Column("grid us", "grid_build_us", ".0f"),
+        harness.Column("broad us", "broad_only_us", ".0f"),
+        harness.Column("broad + sep test us", "separation_test_us", ".0f"),
+        harness.Column("depth us", "kernel_depth_us", ".0f"),
+        harness.Column("depth 1-kernel us", "kernel_depth_onekernel_us", ".0f"),
+        harness.Column("PW us", "kernel_perram_wertheim_us", ".0f"),
+        harness.Column("descent us", "kernel_descent_us", ".0f"),
+        harness.Column("PW err med/p95", err("perram_wertheim")),
+        harness.Column("desc err med/p95", err("descent")),
+        harness.Column("3rd-law max", "unordered_force_mismatch_max", ".1e"),
     ]
-    print(" | ".join(c[0] for c in cols))
-    for r in rows:
-        cells = []
-        for title, key, fmt in cols:
-            if key is None:
-                m = "perram_wertheim" if title.startswith("PW") else "descent"
-                cells.append(f"{r[m + '_depth_err_median']:.1e}/{r[m + '_depth_err_p95']:.1e}")
-            else:
-                cells.append(fmt.format(r[key]))
-        print(" | ".join(cells))
+    harness.print_table(rows, cols)
     for r in rows[-1:]:
         if "kernel_resources" in r:
-            from kernel_resources import format_resources
+            from tools.kernel_resources import format_resources
 
             print(format_resources(r["kernel_resources"]))
-    if args.json:
-        try:
-            commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
-        except OSError:
-            commit = ""
-        meta = {"commit": commit, "warp": wp.config.version, "device": str(wp.get_device(args.device)), "device_name": wp.get_device(args.device).name}
-        with open(args.json, "w") as f:
-            json.dump({"meta": meta, "cases": rows}, f, indent=2)
+    harness.write_json(args.json, rows, harness.provenance(args.device, args))
 
 
 if __name__ == "__main__":

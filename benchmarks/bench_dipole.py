@@ -12,21 +12,18 @@ B (= of H, since H = B/mu0) and of F against the float64 numpy O(N^2) sum, over 
 
 from __future__ import annotations
 
-import argparse
-import json
-import subprocess
-import time
+import sys
+from pathlib import Path
 
 import numpy as np
 import warp as wp
 
-from warpmag.dipole import (
-    DipoleInteractions,
-    dipole_fields_all_pairs,
-    dipole_fields_direct,
-    dipole_forces_direct,
-    sample_plate_layer,
-)
+if not __package__:  # run as a file (python benchmarks/<name>.py): the repository root on the path
+    sys.path.append(str(Path(__file__).resolve().parents[1]))
+from benchmarks import harness  # noqa: E402
+from benchmarks.dipole_layer import plate_layer, time_forces  # noqa: E402
+from benchmarks.harness import rel_rms as _rel_rms  # noqa: E402
+from warpmag.dipole import DipoleInteractions, dipole_fields_all_pairs  # noqa: E402
 
 METHODS = (
     ("near only", dict(far_field="none")),
@@ -36,42 +33,15 @@ METHODS = (
 )
 
 
-def _rel_rms(a, b):
-    return float(np.sqrt(np.sum((a - b) ** 2) / np.sum(b**2)))
-
-
-def _git_commit():
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None
-
-
 def bench_one(n, spacing, cell, repeat, sample, device, rng):
-    x, m = sample_plate_layer(n, spacing, rng)
-    x = x.astype(np.float32).astype(np.float64)
-    m = m.astype(np.float32).astype(np.float64)
-    px = wp.array(x, dtype=wp.vec3, device=device)
-    pm = wp.array(m, dtype=wp.vec3, device=device)
-    targets = np.sort(rng.choice(n, size=min(n, sample), replace=False))
-    t0 = time.perf_counter()
-    b_ref, _ = dipole_fields_direct(x, m, targets=targets)
-    f_ref, _ = dipole_forces_direct(x, m, targets=targets)
-    numpy_ms = 1e3 * (time.perf_counter() - t0) * n / len(targets)
+    layer = plate_layer(n, spacing, sample, device, rng)
+    px, pm, targets, b_ref, f_ref = layer.px, layer.pm, layer.targets, layer.b_ref, layer.f_ref
+    numpy_ms = 1e3 * layer.ref_seconds * n / len(targets)
     rows = []
     h = cell * spacing
     for name, kw in METHODS:
         dip = DipoleInteractions(h, device=device, profile=True, **kw)
-        dip.forces(px, pm)  # JIT + allocation
-        dip.stage_times.clear()
-        wp.synchronize_device(device)
-        t0 = time.perf_counter()
-        for _ in range(repeat):
-            f, _ = dip.forces(px, pm)
-        wp.synchronize_device(device)
-        total = (time.perf_counter() - t0) / repeat
-        st = {k: 1e3 * v / repeat for k, v in dip.stage_times.items()}
-        b = dip._field if kw["far_field"] != "none" else dip._near_field
+        total, st, f, b = time_forces(dip, layer, repeat, device, far=kw["far_field"] != "none")
         rows.append(
             dict(
                 n=n,
@@ -90,12 +60,10 @@ def bench_one(n, spacing, cell, repeat, sample, device, rng):
             )
         )
     dipole_fields_all_pairs(px, pm)  # JIT
-    wp.synchronize_device(device)
-    t0 = time.perf_counter()
-    for _ in range(repeat):
-        out = dipole_fields_all_pairs(px, pm)
-    wp.synchronize_device(device)
-    total = (time.perf_counter() - t0) / repeat
+    with harness.timer(device) as t:
+        for _ in range(repeat):
+            out = dipole_fields_all_pairs(px, pm)
+    total = t.seconds / repeat
     rows.append(
         dict(
             n=n,
@@ -112,50 +80,43 @@ def bench_one(n, spacing, cell, repeat, sample, device, rng):
     return rows
 
 
+def _ms(v):
+    return f"{v:.2f}" if isinstance(v, float) else ""
+
+
+COLUMNS = [
+    harness.Column("N", "n", "d"),
+    harness.Column("method", "method"),
+    harness.Column("total ms", "total_ms", ".2f"),
+    harness.Column("grid", "grid_build_ms", _ms),
+    harness.Column("bin", "bin_ms", _ms),
+    harness.Column("near", "near_ms", _ms),
+    harness.Column("cells", "cells_ms", _ms),
+    harness.Column("far", "far_ms", _ms),
+    harness.Column("|Omega|", "neighbors_mean", ".1f"),
+    harness.Column("M", "cell_count", "d"),
+    harness.Column("err B", "err_B", ".1e"),
+    harness.Column("err F", "err_F", ".1e"),
+]
+
+
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--device", default="cpu")
+    p = harness.parser(__doc__)
     p.add_argument("--n", type=int, nargs="+", default=[2000, 5000])
     p.add_argument("--spacing", type=float, default=1.0e-3, help="lattice pitch of the layer [m]")
     p.add_argument("--cell", type=float, default=2.0, help="cell size h in units of the pitch")
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--sample", type=int, default=2000, help="particles checked against the float64 sum")
     p.add_argument("--seed", type=int, default=42)
-    p.add_argument("--json", default=None, help="write results to this file")
     args = p.parse_args(argv)
-    wp.config.quiet = True
-    wp.init()
+    args.device = harness.setup(args)
     rng = np.random.default_rng(args.seed)
     rows = []
     for n in args.n:
         rows += bench_one(n, args.spacing, args.cell, args.repeat, args.sample, args.device, rng)
-    hdr = (
-        f"{'N':>7} {'method':24} {'total ms':>9} {'grid':>7} {'bin':>7} {'near':>8} {'cells':>7} {'far':>8} "
-        f"{'|Omega|':>7} {'M':>6} {'err B':>8} {'err F':>8}"
-    )
     print(f"device {wp.get_device(args.device).name}, h = {args.cell} x {args.spacing} m")
-    print(hdr)
-    for r in rows:
-        def c(k):
-            v = r.get(k)
-            return f"{v:7.2f}" if isinstance(v, float) else f"{'':>7}"
-
-        m_count = r.get("cell_count")
-        print(
-            f"{r['n']:>7} {r['method']:24} {r['total_ms']:9.2f} {c('grid_build_ms')} {c('bin_ms')} "
-            f"{c('near_ms'):>8} {c('cells_ms')} {c('far_ms'):>8} {r['neighbors_mean']:7.1f} "
-            f"{'' if m_count is None else m_count:>6} {r['err_B']:8.1e} {r['err_F']:8.1e}"
-        )
-    if args.json:
-        meta = dict(
-            warp=wp.config.version,
-            device=wp.get_device(args.device).name,
-            commit=_git_commit(),
-            precision="float32 pairs, float64 sums; FFT float64 on host",
-            args=vars(args),
-        )
-        with open(args.json, "w") as fh:
-            json.dump(dict(meta=meta, rows=rows), fh, indent=2)
+    harness.print_table(rows, COLUMNS)
+    harness.write_json(args.json, rows, harness.provenance(args.device, args, precision="float32 pairs, float64 sums; FFT float64 on host"))
 
 
 if __name__ == "__main__":

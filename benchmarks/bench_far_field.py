@@ -36,14 +36,19 @@ the fourth derivatives of B at the cell for the step) appears only here. Errors:
 from __future__ import annotations
 
 import argparse
-import json
-import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import warp as wp
 
-from warpmag.dipole import DipoleInteractions, dipole_fields_direct, dipole_forces_direct, sample_plate_layer
+if not __package__:  # run as a file (python benchmarks/<name>.py): the repository root on the path
+    sys.path.append(str(Path(__file__).resolve().parents[1]))
+from benchmarks import harness  # noqa: E402
+from benchmarks.dipole_layer import plate_layer, time_forces  # noqa: E402
+from benchmarks.harness import rel_rms as _rel_rms  # noqa: E402
+from warpmag.dipole import DipoleInteractions, dipole_fields_direct, sample_plate_layer  # noqa: E402
 
 METHODS = (
     ("near only", dict(far_field="none")),
@@ -56,44 +61,18 @@ METHODS = (
 )
 
 
-def _rel_rms(a, b):
-    return float(np.sqrt(np.sum((a - b) ** 2) / np.sum(b**2)))
-
-
-def _git_commit():
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None
-
-
 # ------------------------------------------------------------------ speed against error
 
 
 def bench_speed(n, spacing, cell, repeat, sample, device, rng, methods=None, block=1):
-    x, m = sample_plate_layer(n, spacing, rng)
-    x = x.astype(np.float32).astype(np.float64)
-    m = m.astype(np.float32).astype(np.float64)
-    px = wp.array(x, dtype=wp.vec3, device=device)
-    pm = wp.array(m, dtype=wp.vec3, device=device)
-    targets = np.sort(rng.choice(n, size=min(n, sample), replace=False))
-    b_ref, _ = dipole_fields_direct(x, m, targets=targets)
-    f_ref, _ = dipole_forces_direct(x, m, targets=targets)
+    layer = plate_layer(n, spacing, sample, device, rng)
+    targets, b_ref, f_ref = layer.targets, layer.b_ref, layer.f_ref
     rows = []
     for name, kw in METHODS:
         if methods and name not in methods:
             continue
         dip = DipoleInteractions(cell * spacing, device=device, profile=True, near_block=block, **kw)
-        dip.forces(px, pm)  # JIT + allocation
-        dip.stage_times.clear()
-        wp.synchronize_device(device)
-        t0 = time.perf_counter()
-        for _ in range(repeat):
-            f, _ = dip.forces(px, pm)
-        wp.synchronize_device(device)
-        total = (time.perf_counter() - t0) / repeat
-        st = {k: 1e3 * v / repeat for k, v in dip.stage_times.items()}
-        b = dip._field if kw["far_field"] != "none" else dip._near_field
+        total, st, f, b = time_forces(dip, layer, repeat, device, far=kw["far_field"] != "none")
         rows.append(
             dict(
                 n=n,
@@ -112,15 +91,24 @@ def bench_speed(n, spacing, cell, repeat, sample, device, rng, methods=None, blo
     return rows
 
 
+SPEED_COLUMNS = [
+    harness.Column("N", "n", "d"),
+    harness.Column("block", "near_block", "d"),
+    harness.Column("h", "cell", ".2g"),
+    harness.Column("method", "method"),
+    harness.Column("ms/eval", "total_ms", ".1f"),
+    harness.Column("near", "near_ms", ".1f"),
+    harness.Column("far", "far_ms", ".1f"),
+    harness.Column("M", "cell_count", "d"),
+    harness.Column("|Omega|", "neighbors_mean", ".1f"),
+    harness.Column("err B", "err_B", ".2e"),
+    harness.Column("err F", "err_F", ".2e"),
+]
+
+
 def print_speed(rows, args):
     print(f"device {wp.get_device(args.device).name}, plate layer, pitch {args.spacing} m")
-    print(f"{'N':>6} {'block':>5} {'h':>5} {'method':16} {'ms/eval':>8} {'near':>7} {'far':>8} {'M':>6} {'|Omega|':>7} {'err B':>8} {'err F':>8}")
-    for r in rows:
-        m_count = r["cell_count"]
-        print(
-            f"{r['n']:>6} {r['near_block']:>5} {r['cell']:>5.2g} {r['method']:16} {r['total_ms']:8.1f} {r['near_ms']:7.1f} {r['far_ms']:8.1f} "
-            f"{'' if m_count is None else m_count:>6} {r['neighbors_mean']:7.1f} {r['err_B']:8.2e} {r['err_F']:8.2e}"
-        )
+    harness.print_table(rows, SPEED_COLUMNS)
 
 
 # ------------------------------------------------------------------ far_every in a run
@@ -168,9 +156,9 @@ def bench_every(k, args):
     last = max(record) + 1
     sim.step(1)  # module load and allocation stay out of the timing
     spent[0] = 0.0
-    t0 = time.perf_counter()
-    sim.step(last - 1)
-    wall = time.perf_counter() - t0 - spent[0]
+    with harness.timer(args.device) as t:
+        sim.step(last - 1)
+    wall = t.seconds - spent[0]
     rows = []
     for w in args.windows:
         s = [r for r in samples if w <= r["step"] < w + args.width]
@@ -199,13 +187,13 @@ def print_every(rows, args):
         f"far_order {args.order}; staleness of the reused far part against a fresh evaluation"
     )
     print("(mean over the window's steps; 'age k-1': mean over its steps k-1 after a recomputation; max over its steps)")
-    print(f"{'k':>4} {'window':>11} {'B mean':>9} {'B age k-1':>9} {'B max':>9} {'F mean':>9} {'F age k-1':>9} {'F max':>9} {'ms/step':>8}")
-    for r in rows:
-        w = f"{r['window']}-{r['window'] + args.width - 1}"
-        print(
-            f"{r['k']:>4} {w:>11} {r['err_B_mean']:9.1e} {r['err_B_oldest']:9.1e} {r['err_B_max']:9.1e} "
-            f"{r['err_F_mean']:9.1e} {r['err_F_oldest']:9.1e} {r['err_F_max']:9.1e} {r['ms_per_step']:8.1f}"
-        )
+    cols = [
+        harness.Column("k", "k", "d"),
+        harness.Column("window", lambda r: f"{r['window']}-{r['window'] + args.width - 1}", align="right"),
+        *(harness.Column(title, key, ".1e") for title, key in (("B mean", "err_B_mean"), ("B age k-1", "err_B_oldest"), ("B max", "err_B_max"), ("F mean", "err_F_mean"), ("F age k-1", "err_F_oldest"), ("F max", "err_F_max"))),
+        harness.Column("ms/step", "ms_per_step", ".1f"),
+    ]
+    harness.print_table(rows, cols)
 
 
 # ------------------------------------------------------------------ error decomposition (float64)
@@ -404,12 +392,10 @@ def main(argv=None):
     dg.add_argument("--cell", type=float, default=2.0)
     dg.add_argument("--sample", type=int, default=400)
     for q in (sp, ev, dg):
-        q.add_argument("--device", default="cpu")
+        harness.add_arguments(q)
         q.add_argument("--seed", type=int, default=42)
-        q.add_argument("--json", default=None, help="write results to this file")
     args = p.parse_args(argv)
-    wp.config.quiet = True
-    wp.init()
+    args.device = harness.setup(args)
     if args.part == "speed":
         # the same layer and sample for every block and cell size at one N
         rows = [
@@ -423,9 +409,7 @@ def main(argv=None):
     elif args.part == "diagnose":
         rows, ncell = diagnose(args.n, args.spacing, args.cell, args.sample, args.seed)
         print(f"float64, plate layer N = {args.n}, h = {args.cell} pitches, {ncell} cells, {args.sample} sampled particles")
-        print(f"{'variant':44} {'err B':>8} {'err F':>8}")
-        for r in rows:
-            print(f"{r['variant']:44} {r['err_B']:8.2e} {r['err_F']:8.2e}")
+        harness.print_table(rows, [harness.Column("variant", "variant"), harness.Column("err B", "err_B", ".2e"), harness.Column("err F", "err_F", ".2e")])
     else:
         rows = []
         for k in args.k:
@@ -434,16 +418,7 @@ def main(argv=None):
                 row["ms_per_step"] = 1e3 * per_step
             rows += r
         print_every(rows, args)
-    if args.json:
-        meta = dict(
-            warp=wp.config.version,
-            device=wp.get_device(args.device).name,
-            commit=_git_commit(),
-            precision="float32 pairs, float64 sums; FFT float32 on the device",
-            args=vars(args),
-        )
-        with open(args.json, "w") as fh:
-            json.dump(dict(meta=meta, rows=rows), fh, indent=1)
+    harness.write_json(args.json, rows, harness.provenance(args.device, args, precision="float32 pairs, float64 sums; FFT float32 on the device"))
 
 
 if __name__ == "__main__":

@@ -13,14 +13,15 @@ and |G - G_ref|_F/|G_ref|_F over the points (models: angle of m and relative |m|
 
 from __future__ import annotations
 
-import argparse
-import json
-import platform
-import time
+import sys
+from pathlib import Path
 
 import numpy as np
 import warp as wp
 
+if not __package__:  # run as a file (python benchmarks/<name>.py): the repository root on the path
+    sys.path.append(str(Path(__file__).resolve().parents[1]))
+from benchmarks import harness  # noqa: E402
 from warpmag.fields import CuboidMagnet, CurrentLoop, CylinderMagnet, Dipole, Solenoid, Superposition, UniformField, Wire
 from warpmag.kernels.fields import eval_field_points
 from warpmag.kernels.magnetize import compute_moments
@@ -41,13 +42,7 @@ def _sources():
 
 
 def _time_launch(fn, repeats, device):
-    fn()  # warm-up (compile/load)
-    wp.synchronize_device(device)
-    t0 = time.perf_counter()
-    for _ in range(repeats):
-        fn()
-    wp.synchronize_device(device)
-    return (time.perf_counter() - t0) / repeats
+    return harness.time_call(fn, device, repeat=repeats, warmup=1)  # warm-up: compile/load
 
 
 def bench_sources(n, repeats, device, rng):
@@ -104,31 +99,31 @@ def bench_models(n, repeats, device, rng, n_check=2000):
     return rows
 
 
+COLUMNS = [
+    harness.Column("case", "case"),
+    harness.Column("ms", "time_ms", ".3f"),
+    harness.Column("ns/item", "ns_per_item", ".1f"),
+    harness.Column("all kinds", "ns_per_item_all_kinds", ".1f"),
+    harness.Column("err med", "err_med", ".1e"),
+    harness.Column("err max", "err_max", ".1e"),
+    harness.Column("gerr med", "grad_err_med", ".1e"),
+    harness.Column("gerr max", "grad_err_max", ".1e"),
+]
+
+
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--device", default="cpu")
+    parser = harness.parser(__doc__)
     parser.add_argument("--n", type=int, default=10_000, help="points / particles")
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--json", default=None, help="write the rows and provenance to this file")
     args = parser.parse_args(argv)
-    wp.config.quiet = True
-    wp.init()
-    device = wp.get_device(args.device)
+    device = wp.get_device(harness.setup(args))
     rng = np.random.default_rng(42)
     rows = bench_sources(args.n, args.repeats, device, rng) + bench_models(args.n, args.repeats, device, rng)
     print(f"device {device.name} ({device.alias}), N = {args.n}, warp {wp.__version__}")
-    print(f"{'case':18s} {'ms':>9s} {'ns/item':>9s} {'all kinds':>9s} {'err med':>9s} {'err max':>9s} {'gerr med':>9s} {'gerr max':>9s}")
-    for r in rows:
-        all_k = f"{r['ns_per_item_all_kinds']:9.1f}" if "ns_per_item_all_kinds" in r else f"{'':9s}"
-        print(f"{r['case']:18s} {r['time_ms']:9.3f} {r['ns_per_item']:9.1f} {all_k} {r['err_med']:9.1e} {r['err_max']:9.1e} "
-              f"{r['grad_err_med']:9.1e} {r['grad_err_max']:9.1e}")  # fmt: skip
+    harness.print_table(rows, COLUMNS)
     print("ns/item: the field kernel of the source's own kind (what a scene launches); all kinds: the kernel of every kind")
     print("errors: fields |dB|/|B| and |dG|/max(|G|, |B|/size); moments: angle [rad] vs float64 reference")
-    if args.json:
-        meta = {"device": device.name, "alias": device.alias, "warp": wp.__version__, "python": platform.python_version(),
-                "precision": "float32 device vs float64 host", "n": args.n, "repeats": args.repeats}  # fmt: skip
-        with open(args.json, "w") as f:
-            json.dump({"meta": meta, "rows": rows}, f, indent=2)
+    harness.write_json(args.json, rows, harness.provenance(device, args, precision="float32 device vs float64 host", n=args.n, repeats=args.repeats))
 
 
 if __name__ == "__main__":

@@ -21,15 +21,17 @@ so both are point-dipole sums).
 
 from __future__ import annotations
 
-import argparse
-import json
-import subprocess
-import time
+import sys
+from pathlib import Path
 
 import numpy as np
 import warp as wp
 
-import warpmag
+if not __package__:  # run as a file (python benchmarks/<name>.py): the repository root on the path
+    sys.path.append(str(Path(__file__).resolve().parents[1]))
+import warpmag  # noqa: E402
+from benchmarks import harness  # noqa: E402
+from benchmarks.harness import rel_rms as _rel_rms  # noqa: E402
 from warpmag.dipole import dipole_fields_direct, sample_plate_layer
 from warpmag.kernels import magnetic_forces as kmag
 from warpmag.scene import parse_scene
@@ -68,24 +70,8 @@ polarization = [0.38, 0.0, 0.0]
 """
 
 
-def _rel_rms(a, b):
-    return float(np.sqrt(np.sum((a - b) ** 2) / np.sum(b**2)))
-
-
-def _git_commit():
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None
-
-
 def _timed(device, fn, repeat):
-    wp.synchronize_device(device)
-    t0 = time.perf_counter()
-    for _ in range(repeat):
-        fn()
-    wp.synchronize_device(device)
-    return 1e3 * (time.perf_counter() - t0) / repeat
+    return 1e3 * harness.time_call(fn, device, repeat=repeat)
 
 
 def bench_one(n, far, sweeps, spacing, cell, repeat, sample, device, rng, order=1, every=1, block=1):
@@ -153,8 +139,7 @@ def bench_one(n, far, sweeps, spacing, cell, repeat, sample, device, rng, order=
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--device", default="cpu")
+    p = harness.parser(__doc__)
     p.add_argument("--n", type=int, nargs="+", default=[2000, 5000, 10000])
     p.add_argument("--far", nargs="+", default=["none", "cells", "fft"])
     p.add_argument("--sweeps", type=int, default=2)
@@ -166,10 +151,8 @@ def main(argv=None):
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--sample", type=int, default=1000)
     p.add_argument("--seed", type=int, default=42)
-    p.add_argument("--json", default=None)
     args = p.parse_args(argv)
-    wp.config.quiet = True
-    wp.init()
+    args.device = harness.setup(args)
     rng = np.random.default_rng(args.seed)
     rows = [
         bench_one(n, far, args.sweeps, args.spacing, args.cell, args.repeat, args.sample, args.device, rng, order=args.order, every=args.every, block=args.block)
@@ -181,17 +164,11 @@ def main(argv=None):
         f"far_order {args.order}, far_every {args.every}, near_block {args.block}"
     )
     keys = ("ext_ms", "bind_ms", "sweeps_ms", "final_ms", "forces_ms", "stage_ms")
-    print(f"{'N':>6} {'far':>6} {'graph':>5} " + " ".join(f"{k[:-3]:>8}" for k in keys) + f" {'|Omega|':>7} {'err B':>8} {'err F':>8}")
-    for r in rows:
-        print(
-            f"{r['n']:>6} {r['far_field']:>6} {str(r['capturable'])[0]:>5} "
-            + " ".join(f"{r[k]:8.2f}" for k in keys)
-            + f" {r['neighbors_mean']:7.1f} {r['err_B']:8.4f} {r['err_F']:8.4f}"
-        )
-    if args.json:
-        meta = dict(commit=_git_commit(), warp=wp.config.version, device=wp.get_device(args.device).name, precision="float32 pairs, float64 sums")
-        with open(args.json, "w") as fh:
-            json.dump(dict(meta=meta, rows=rows), fh, indent=1)
+    cols = [harness.Column("N", "n", "d"), harness.Column("far", "far_field", align="right"), harness.Column("graph", lambda r: str(r["capturable"])[0], align="right")]
+    cols += [harness.Column(k[:-3], k, ".2f") for k in keys]
+    cols += [harness.Column("|Omega|", "neighbors_mean", ".1f"), harness.Column("err B", "err_B", ".4f"), harness.Column("err F", "err_F", ".4f")]
+    harness.print_table(rows, cols)
+    harness.write_json(args.json, rows, harness.provenance(args.device, args, precision="float32 pairs, float64 sums"))
 
 
 if __name__ == "__main__":

@@ -17,17 +17,17 @@ Usage:
 
 from __future__ import annotations
 
-import argparse
-import json
-import platform
-import subprocess
-import time
+import sys
+from pathlib import Path
 
 import numpy as np
 import warp as wp
 from scipy.spatial.transform import Rotation
 
-from warpmag.kernels import ellipsoid as ke
+if not __package__:  # run as a file (python benchmarks/<name>.py): the repository root on the path
+    sys.path.append(str(Path(__file__).resolve().parents[1]))
+from benchmarks import harness  # noqa: E402
+from warpmag.kernels import ellipsoid as ke  # noqa: E402
 
 wp.set_module_options({"enable_backward": False})
 
@@ -106,17 +106,9 @@ def to_wp(pairs, device):
     return [wp.array(a, dtype=d, device=device) for a, d in zip(pairs, dt)]
 
 
-def timed(fn, repeat):
+def timed(fn, repeat, device=None):
     """Best wall time of ``repeat`` calls of fn() [s], after one untimed warm-up call."""
-    fn()
-    best = np.inf
-    for _ in range(repeat):
-        wp.synchronize_device()
-        t0 = time.perf_counter()
-        fn()
-        wp.synchronize_device()
-        best = min(best, time.perf_counter() - t0)
-    return best
+    return harness.time_call(fn, device, repeat=repeat, warmup=1, stat="min")
 
 
 def run_overlap(wpairs, n, device, method, pw_it, de_it, nt_it):
@@ -171,13 +163,13 @@ def speed_vs_error(args, device, rng):
                 def launch(out=out, prefilter=lim):
                     wp.launch(ke.eval_ellipsoid_separation, dim=n, inputs=[*wpairs, prefilter], outputs=[out], device=device)
 
-                t = timed(launch, args.repeat)
+                t = timed(launch, args.repeat, device)
                 rows.append(dict(case=f"{sa}-{sb}", measure=name, limits="-", ns_per_pair=1e9 * t / n,
                                  depth_err_median=None, depth_err_p95=None, normal_err_p95_deg=None,
                                  iters_mean=None))
                 continue
             launch, outs = run_overlap(wpairs, n, device, method_id[name], *lim)
-            t = timed(launch, args.repeat)
+            t = timed(launch, args.repeat, device)
             depth, normal = outs[1].numpy(), outs[2].numpy()
             if name == "descent_proj":
                 depth = np.sum((outs[3].numpy() - outs[4].numpy()) * normal, axis=1)
@@ -214,49 +206,51 @@ def separation_precision(args, device, rng):
     return rows
 
 
+SPEED_COLUMNS = [
+    harness.Column("case", "case"),
+    harness.Column("measure", "measure"),
+    harness.Column("limits", "limits"),
+    harness.Column("ns/pair", "ns_per_pair", ".0f"),
+    harness.Column("err med", "depth_err_median", ".1e", missing="-"),
+    harness.Column("err p95", "depth_err_p95", ".1e", missing="-"),
+    harness.Column("n p95°", "normal_err_p95_deg", ".3f", missing="-"),
+    harness.Column("iters", "iters_mean", ".1f", missing="-"),
+]
+PRECISION_COLUMNS = [
+    harness.Column("case", "case"),
+    harness.Column("gap/sigma", "gap", ".0e"),
+    harness.Column("pairs", "pairs", "d"),
+    harness.Column("float32", "float32", ".3f"),
+    harness.Column("mixed", "mixed", ".3f"),
+    harness.Column("float64", "float64", ".3f"),
+]
+
+
 def print_speed(rows):
-    print(f"{'case':16s} {'measure':16s} {'limits':26s} {'ns/pair':>9s} {'err med':>9s} {'err p95':>9s} {'n p95°':>8s} {'iters':>6s}")
-    for r in rows:
-        f = lambda v, fmt: (fmt % v) if v is not None else "-"  # noqa: E731
-        print(f"{r['case']:16s} {r['measure']:16s} {r['limits']:26s} {r['ns_per_pair']:9.0f} "
-              f"{f(r['depth_err_median'], '%9.1e'):>9s} {f(r['depth_err_p95'], '%9.1e'):>9s} "
-              f"{f(r['normal_err_p95_deg'], '%8.3f'):>8s} {f(r['iters_mean'], '%6.1f'):>6s}")
+    harness.print_table(rows, SPEED_COLUMNS)
 
 
 def print_precision(rows):
-    print(f"{'case':16s} {'gap/sigma':>9s} {'pairs':>6s} {'float32':>8s} {'mixed':>8s} {'float64':>8s}")
-    for r in rows:
-        print(f"{r['case']:16s} {r['gap']:9.0e} {r['pairs']:6d} {r['float32']:8.3f} {r['mixed']:8.3f} {r['float64']:8.3f}")
+    harness.print_table(rows, PRECISION_COLUMNS)
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
+def main(argv=None):
+    parser = harness.parser(__doc__, device=None)
     parser.add_argument("--n", type=int, default=500, help="pairs per shape case (speed/error part)")
     parser.add_argument("--n-sep", type=int, default=400, help="pairs per shape case and gap (precision part)")
     parser.add_argument("--repeat", type=int, default=3, help="timed repetitions (best is reported)")
     parser.add_argument("--seed", type=int, default=42)
     parser.add_argument("--skip-speed", action="store_true", help="run only the precision part")
-    parser.add_argument("--json", default=None, help="write the results to this JSON file")
-    args = parser.parse_args()
-    wp.config.quiet = True
-    wp.init()
-    device = wp.get_device(args.device)
+    args = parser.parse_args(argv)
+    device = wp.get_device(harness.setup(args))
     rng = np.random.default_rng(args.seed)
     speed = [] if args.skip_speed else speed_vs_error(args, device, rng)
     print_speed(speed)
     print()
     prec = separation_precision(args, device, rng)
     print_precision(prec)
-    if args.json:
-        try:
-            commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=False).stdout.strip()
-        except OSError:
-            commit = ""
-        meta = dict(commit=commit, warp=wp.config.version, device=device.name, host=platform.node(), n=args.n, n_sep=args.n_sep,
-                    precision="float32 iterations, float64 separation test and final phi")
-        with open(args.json, "w") as fh:
-            json.dump(dict(meta=meta, speed_vs_error=speed, separation_precision=prec), fh, indent=1)
+    meta = harness.provenance(device, args, precision="float32 iterations, float64 separation test and final phi")
+    harness.write_json(args.json, speed, meta, separation_precision=prec)
 
 
 if __name__ == "__main__":

@@ -16,12 +16,15 @@ largest particle, so small ones see more candidates: this is the cost of the siz
 
 from __future__ import annotations
 
-import argparse
-import json
-import time
+import sys
+from pathlib import Path
 
 import numpy as np
 import warp as wp
+
+if not __package__:  # run as a file (python benchmarks/<name>.py): the repository root on the path
+    sys.path.append(str(Path(__file__).resolve().parents[1]))
+from benchmarks import harness  # noqa: E402
 
 SCENE = """
 [simulation]
@@ -80,13 +83,7 @@ def run_case(kind: str, n: int, steps: int, repeat: int, device: str) -> dict:
         outputs=[cand, caps, wp.zeros(n, dtype=wp.int32, device=device)],
         device=device,
     )
-    times = []
-    for _ in range(repeat):
-        wp.synchronize_device(device)
-        t0 = time.perf_counter()
-        stage.eval(model, state)
-        wp.synchronize_device(device)
-        times.append(time.perf_counter() - t0)
+    t_stage = harness.time_call(lambda: stage.eval(model, state), device, repeat=repeat, stat="median")
     axes = sim.model.semi_axes_np
     z = sim.state.positions[:, 2]
     return {
@@ -97,29 +94,33 @@ def run_case(kind: str, n: int, steps: int, repeat: int, device: str) -> dict:
         "candidates_per_particle": float(cand.numpy().mean()),
         "capsule_pass_per_particle": float(caps.numpy().mean()),
         "touching_per_particle": float(stage.contact_count.numpy().mean()),
-        "stage_us": 1e6 * float(np.median(times)),
-        "stage_us_per_particle": 1e6 * float(np.median(times)) / n,
+        "stage_us": 1e6 * t_stage,
+        "stage_us_per_particle": 1e6 * t_stage / n,
     }
 
 
+COLUMNS = [
+    harness.Column("case", "case"),
+    harness.Column("95% height [minor diameters]", "layers", ".1f"),
+    harness.Column("candidates/p", "candidates_per_particle", ".1f"),
+    harness.Column("past capsule/p", "capsule_pass_per_particle", ".1f"),
+    harness.Column("touching/p", "touching_per_particle", ".2f"),
+    harness.Column("stage us", "stage_us", ".0f"),
+    harness.Column("us/particle", "stage_us_per_particle", ".2f"),
+]
+
+
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--device", default="cpu")
+    p = harness.parser(__doc__)
     p.add_argument("--n", type=int, default=1000)
     p.add_argument("--steps", type=int, default=12000)
     p.add_argument("--repeat", type=int, default=5)
-    p.add_argument("--json")
     a = p.parse_args(argv)
-    wp.config.quiet = True
-    wp.init()
+    a.device = harness.setup(a)
     rows = [run_case(k, a.n, a.steps, a.repeat, a.device) for k in SHAPES]
     print(f"device {wp.get_device(a.device).name}, N = {a.n}, settled {a.steps} steps")
-    print("case     | 95% height [minor diameters] | candidates/p | past capsule/p | touching/p | stage us | us/particle")
-    for r in rows:
-        print(f"{r['case']:8s} | {r['layers']:28.1f} | {r['candidates_per_particle']:12.1f} | {r['capsule_pass_per_particle']:14.1f} | {r['touching_per_particle']:10.2f} | {r['stage_us']:8.0f} | {r['stage_us_per_particle']:.2f}")
-    if a.json:
-        with open(a.json, "w") as f:
-            json.dump(rows, f, indent=2)
+    harness.print_table(rows, COLUMNS)
+    harness.write_json(a.json, rows, harness.provenance(a.device, a))
     return 0
 
 

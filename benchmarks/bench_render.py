@@ -1,6 +1,6 @@
 """Benchmark the splat renderer: ms per frame and fragments per frame.
 
-Command: python benchmarks/bench_render.py --device cpu --particles 2000 20000 --width 640
+Command: python benchmarks/bench_render.py --device cpu --particles 2000 20000 --width 640 [--json out.json]
 
 A settled-looking monolayer: N needles lying on the plate of the bar-magnet scene, turned along
 the field lines of two poles at x = +-0.03 m with some scatter, seen by the top-down camera.
@@ -16,16 +16,16 @@ Cases (each timed over --frames frames after one untimed warm-up frame):
 
 from __future__ import annotations
 
-import argparse
-import json
-import platform
-import subprocess
-import time
+import sys
+from pathlib import Path
 
 import numpy as np
 import warp as wp
 
-from warpmag.render import Camera, Renderer, RenderScene
+if not __package__:  # run as a file (python benchmarks/<name>.py): the repository root on the path
+    sys.path.append(str(Path(__file__).resolve().parents[1]))
+from benchmarks import harness  # noqa: E402
+from warpmag.render import Camera, Renderer, RenderScene  # noqa: E402
 
 
 def monolayer(n: int, rng: np.random.Generator):
@@ -47,13 +47,7 @@ def monolayer(n: int, rng: np.random.Generator):
 
 
 def _time(fn, frames: int, device) -> float:
-    fn()  # warm-up: JIT and buffer allocation
-    wp.synchronize_device(device)
-    t0 = time.perf_counter()
-    for _ in range(frames):
-        fn()
-    wp.synchronize_device(device)
-    return 1e3 * (time.perf_counter() - t0) / frames
+    return 1e3 * harness.time_call(fn, device, repeat=frames, warmup=1)  # warm-up: JIT and buffer allocation
 
 
 def run(device: str, counts: list[int], width: int, frames: int, aa: int, height: int | None = None) -> list[dict]:
@@ -95,42 +89,30 @@ def run(device: str, counts: list[int], width: int, frames: int, aa: int, height
     return rows
 
 
+COLUMNS = [
+    harness.Column("N", "particles", "d"),
+    harness.Column("case", "case"),
+    harness.Column("ms/frame", "ms", ".2f"),
+    harness.Column("fragments", "fragments", "d"),
+    harness.Column("hits", "fragment_hits", "d"),
+]
+
+
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--device", default="cpu")
+    parser = harness.parser(__doc__, output_alias=True)
     parser.add_argument("--particles", type=int, nargs="+", default=[2000, 20000])
     parser.add_argument("--width", type=int, default=640, help="image width [px]")
     parser.add_argument("--height", type=int, default=None, help="image height [px]; default: the plate's aspect")
     parser.add_argument("--aa", type=int, default=2, help="supersampling factor of the AA cases")
     parser.add_argument("--frames", type=int, default=3, help="timed frames per case")
-    parser.add_argument("--output", default=None, help="write the rows and provenance as JSON")
     args = parser.parse_args(argv)
-    wp.config.quiet = True
-    wp.init()
+    args.device = harness.setup(args)
     device = wp.get_device(args.device)
     rows = run(args.device, args.particles, args.width, args.frames, args.aa, args.height)
     camera = Camera.top_down(RenderScene(plate_size=(0.12, 0.08)).bounds(), width=args.width, height=args.height)
     print(f"device {device.name} ({device.alias}), image {camera.width}x{camera.height}, aa {args.aa} for vis_* cases")
-    print(f"{'N':>8} {'case':<24} {'ms/frame':>10} {'fragments':>12} {'hits':>10}")
-    for r in rows:
-        print(f"{r['particles']:>8} {r['case']:<24} {r['ms']:>10.2f} {r.get('fragments', ''):>12} {r.get('fragment_hits', ''):>10}")
-    if args.output:
-        try:
-            commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=False).stdout.strip()
-        except OSError:
-            commit = ""
-        meta = {
-            "warp": wp.__version__,
-            "device": device.name,
-            "alias": device.alias,
-            "host": platform.node(),
-            "commit": commit,
-            "image": [camera.width, camera.height],
-            "aa": args.aa,
-            "frames": args.frames,
-        }
-        with open(args.output, "w") as f:
-            json.dump({"meta": meta, "rows": rows}, f, indent=1)
+    harness.print_table(rows, COLUMNS)
+    harness.write_json(args.json, rows, harness.provenance(device, args, image=[camera.width, camera.height], aa=args.aa, frames=args.frames))
 
 
 if __name__ == "__main__":

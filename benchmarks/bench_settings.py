@@ -8,24 +8,21 @@ fidelity of the last frame and the wall time. Usage:
 
 With mass scaling the last column is the share of filings scaled at the end and their median scale.
 "ovl p90" is the 90th percentile of the touching filings' overlaps at the end, in minor semi-axes
-(``benchmarks/pile_overlaps.py``): what a step too long for the contacts shows first.
+(``tools/pile_overlaps.py``): what a step too long for the contacts shows first.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
-import warp as wp
 
-import warpmag
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from pile_overlaps import touching_overlaps  # noqa: E402
+if not __package__:  # run as a file (python benchmarks/<name>.py): the repository root on the path
+    sys.path.append(str(Path(__file__).resolve().parents[1]))
+import warpmag  # noqa: E402
+from benchmarks import harness  # noqa: E402
+from tools.analysis import touching_overlaps  # noqa: E402
 
 ROWS = [
     ("default", {}),
@@ -49,18 +46,32 @@ ROWS = [
 ]
 
 
+COLUMNS = [
+    harness.Column("setting", "setting", width=32),
+    harness.Column("steps", "steps", "d", width=7),
+    harness.Column("wall s", "wall_s", ".2f", width=8),
+    harness.Column("ms/step", "ms_per_step", ".3f", width=8),
+    harness.Column("median", "median_angle_deg", ".2f", width=7),
+    harness.Column("p90", "p90_angle_deg", ".2f", width=6),
+    harness.Column("chains", "chain_contacts", ".2f", width=6),
+    harness.Column("off", "off_plate", "d", width=4),
+    harness.Column("above", "above_plate", "d", width=6),
+    harness.Column("ovl p90", "overlap_p90_c", ".3f", width=7),
+    harness.Column("scaled", lambda r: f"{r['scaled_share']:.2f}/{r['scaled_median']:.1f}" if "scaled_share" in r else "", width=7, align="right"),
+]
+
+
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--device")
+    p = harness.parser(__doc__, device=None)
     p.add_argument("--scene", default="bar_magnet")
     p.add_argument("--particles", type=int, default=1500)
     p.add_argument("--time", type=float, default=0.015, help="simulated time of every row [s]")
     p.add_argument("-f", "--filter", default="", help="only rows whose name contains this")
-    p.add_argument("--json")
     a = p.parse_args(argv)
+    harness.setup(a)
     device = warpmag.resolve_device(a.device)
     out = []
-    print(f"{'setting':32s} {'steps':>7s} {'wall s':>8s} {'ms/step':>8s} {'median':>7s} {'p90':>6s} {'chains':>6s} {'off':>4s} {'above':>6s} {'ovl p90':>7s} {'scaled':>7s}")
+    table = harness.Table(COLUMNS)  # each row printed as it is measured
     dt0 = warpmag.load_scene(a.scene).simulation.dt  # "x2" and "x0.5" rows scale the scene's step
     for name, ov in ROWS:
         if a.filter not in name:
@@ -70,28 +81,22 @@ def main(argv=None) -> int:
         steps = int(round(a.time / scene.simulation.dt))
         sim = warpmag.Simulation(scene, particles=a.particles, device=device, seed=0)
         sim.step(5)
-        wp.synchronize_device(device)
-        t0 = time.perf_counter()
-        sim.step(steps - 5)
-        wp.synchronize_device(device)
-        wall = time.perf_counter() - t0
+        with harness.timer(device) as t:
+            sim.step(steps - 5)
+        wall = t.seconds
         fid = sim.fidelity()
         st = sim.state
         _, _, rel = touching_overlaps(st.positions.astype(np.float64), st.orientations.astype(np.float64), st.semi_axes.astype(np.float64))
         ovl = float(np.percentile(rel, 90)) if len(rel) else 0.0
         row = {"setting": name, "overrides": ov, "steps": steps, "wall_s": wall, "ms_per_step": wall / (steps - 5) * 1e3, "overlap_p90_c": ovl, **fid.as_dict()}
-        scaled = ""  # with mass scaling: the share of filings scaled at the end, and their median scale
-        if sim.solver.scaling is not None:
+        if sim.solver.scaling is not None:  # with mass scaling: the share of filings scaled at the end, and their median scale
             sc = sim.solver.scaling.scale.numpy()
             up = sc > 1.01
             row["scaled_share"] = float(up.mean())
             row["scaled_median"] = float(np.median(sc[up])) if up.any() else 1.0
-            scaled = f"{row['scaled_share']:.2f}/{row['scaled_median']:.1f}"
         out.append(row)
-        print(f"{name:32s} {steps:7d} {wall:8.2f} {row['ms_per_step']:8.3f} {fid.median_angle_deg:7.2f} {fid.p90_angle_deg:6.2f} {fid.chain_contacts:6.2f} {fid.off_plate:4d} {fid.above_plate:6d} {ovl:7.3f} {scaled:>7s}", flush=True)
-    if a.json:
-        with open(a.json, "w") as f:
-            json.dump({"device": wp.get_device(device).name, "scene": a.scene, "particles": a.particles, "time": a.time, "rows": out}, f, indent=1)
+        table.row(row)
+    harness.write_json(a.json, out, harness.provenance(device, a, scene=a.scene, particles=a.particles, time=a.time))
     return 0
 
 

@@ -1,6 +1,6 @@
 """How far a scene's applied field leaves the plate: |B| and its elevation over the strewn area.
 
-    python benchmarks/field_elevation.py bar_magnet [my_scene.toml ...] [--points 20000]
+    python tools/field_elevation.py bar_magnet [my_scene.toml ...] [--points 20000] [--json out.json]
 
 Filings lying on the plate can follow only the field's part in the plate's plane; where B rises
 out of the plate by an angle e, a flat filing's 3-D angle to B is at least e. Samples the strew
@@ -12,20 +12,25 @@ least 5 % of its median (the fidelity metric's floor), and the same in the weak 
 
 from __future__ import annotations
 
-import argparse
+import sys
+from pathlib import Path
 
 import numpy as np
 
+if not __package__:  # run as a file: the repository root on the path, for benchmarks.harness
+    sys.path.append(str(Path(__file__).resolve().parents[1]))
+from benchmarks import harness  # noqa: E402
+
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = harness.parser(__doc__, device=False)
     ap.add_argument("scenes", nargs="+", help="built-in scene names or scene files")
     ap.add_argument("--points", type=int, default=20000)
     ap.add_argument("--height", type=float, default=0.1e-3, help="height above the plate [m]")
     args = ap.parse_args(argv)
     from warpmag.scene import load_scene
 
-    print(f"{'scene':28s} {'|B| med [mT]':>12s} {'p10':>6s} {'elev med [deg]':>14s} {'p90':>6s} {'weak share':>10s} {'weak elev med':>13s}")
+    rows = []
     for name in args.scenes:
         sc = load_scene(name)
         rng = np.random.default_rng(0)
@@ -36,11 +41,19 @@ def main(argv=None):
         keep = bn >= 0.05 * np.median(bn)
         el = np.degrees(np.arcsin(np.clip(np.abs(b[keep, 2]) / bn[keep], 0.0, 1.0)))
         weak = (bn < 10e-3)[keep]
-        weak_el = f"{np.median(el[weak]):13.1f}" if weak.any() else f"{'-':>13s}"
-        print(
-            f"{name[-28:]:28s} {np.median(bn) * 1e3:12.1f} {np.percentile(bn, 10) * 1e3:6.1f} {np.median(el):14.1f} "
-            f"{np.percentile(el, 90):6.1f} {weak.mean():10.2f} {weak_el}"
-        )
+        rows.append({"scene": name, "B_median_mT": float(np.median(bn) * 1e3), "B_p10_mT": float(np.percentile(bn, 10) * 1e3), "elevation_median_deg": float(np.median(el)),
+                     "elevation_p90_deg": float(np.percentile(el, 90)), "weak_share": float(weak.mean()), "weak_elevation_median_deg": float(np.median(el[weak])) if weak.any() else None})  # fmt: skip
+    cols = [
+        harness.Column("scene", lambda r: r["scene"][-28:]),
+        harness.Column("|B| med [mT]", "B_median_mT", ".1f"),
+        harness.Column("p10", "B_p10_mT", ".1f"),
+        harness.Column("elev med [deg]", "elevation_median_deg", ".1f"),
+        harness.Column("p90", "elevation_p90_deg", ".1f"),
+        harness.Column("weak share", "weak_share", ".2f"),
+        harness.Column("weak elev med", "weak_elevation_median_deg", ".1f", missing="-"),
+    ]
+    harness.print_table(rows, cols)
+    harness.write_json(args.json, rows, harness.provenance(None, args))
 
 
 if __name__ == "__main__":

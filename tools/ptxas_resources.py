@@ -26,7 +26,7 @@ Needs ptxas from NVIDIA's ``nvidia-cuda-nvcc`` wheel, which is NOT a project dep
 version of the NVRTC inside warp-lang (warp-lang 1.19.0 ships CUDA 13.4, so nvidia-cuda-nvcc==13.4.92):
 
     python3 -m venv /tmp/nvcc && /tmp/nvcc/bin/pip install nvidia-cuda-nvcc==13.4.92
-    python benchmarks/ptxas_resources.py --ptxas /tmp/nvcc/lib/python3.11/site-packages/nvidia/cu13/bin/ptxas \\
+    python tools/ptxas_resources.py --ptxas /tmp/nvcc/lib/python3.11/site-packages/nvidia/cu13/bin/ptxas \\
         [--arch 90] [--modules contact dipole ...] [--json out.json] [--work-dir DIR]
 
 An older ptxas (e.g. 12.9 from nvidia-cuda-nvcc-cu12) rejects the newer PTX ISA version; the
@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import re
 import subprocess
 import sys
@@ -49,6 +48,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import warp as wp
+
+if not __package__:  # run as a file: the repository root on the path, for benchmarks.harness
+    sys.path.append(str(Path(__file__).resolve().parents[1]))
+from benchmarks import harness  # noqa: E402
 
 # short name -> Python module; the default list is every module with kernels that a run launches
 MODULES = {
@@ -259,28 +262,27 @@ def measure(name: str, ptxas: str, arch: int, work: Path, backward: bool, fft_si
 
 def format_table(rows: list[Row]) -> str:
     """The rows as an aligned text table."""
-    head = ["module", "kernel", "regs", "spill st", "spill ld", "stack", "smem", "warps/SM", "calls", "bounds"]
-    body = [
-        [r.module, r.kernel, str(r.registers), str(r.spill_stores), str(r.spill_loads), str(r.stack_frame), str(r.smem), str(r.warps_per_sm), str(len(r.callees)), r.bounds or "-"]
-        for r in rows
+    cols = [
+        harness.Column("module", "module"),
+        harness.Column("kernel", "kernel"),
+        harness.Column("regs", "registers", "d"),
+        harness.Column("spill st", "spill_stores", "d"),
+        harness.Column("spill ld", "spill_loads", "d"),
+        harness.Column("stack", "stack_frame", "d"),
+        harness.Column("smem", "smem", "d"),
+        harness.Column("warps/SM", "warps_per_sm", "d"),
+        harness.Column("calls", lambda r: len(r["callees"]), "d"),
+        harness.Column("bounds", lambda r: r["bounds"] or "-"),
     ]
-    widths = [max(len(x[c]) for x in [head, *body]) for c in range(len(head))]
-
-    def fmt(cells):
-        return "  ".join(c.ljust(w) if j in (0, 1, 9) else c.rjust(w) for j, (c, w) in enumerate(zip(cells, widths)))
-
-    return "\n".join([fmt(head), fmt(["-" * w for w in widths]), *map(fmt, body)])
+    return harness.format_table([asdict(r) for r in rows], cols)
 
 
 def _git_state() -> str:
     """HEAD of the repository, with "+dirty" when kernel sources differ from it."""
-    root = Path(__file__).resolve().parent.parent
-    try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "kernels", "render"], cwd=root, capture_output=True, text=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
+    head = harness.git_commit(short=True)
+    if head is None:
         return "unknown"
-    return head + ("+dirty" if dirty else "")
+    return head + ("+dirty" if harness.git_dirty("kernels", "render", untracked=True) else "")
 
 
 def main(argv=None) -> int:
@@ -290,13 +292,11 @@ def main(argv=None) -> int:
     p.add_argument("--modules", nargs="+", choices=sorted(MODULES), default=list(MODULES), metavar="NAME", help=f"modules to measure (default: all of {', '.join(MODULES)})")
     p.add_argument("--fft-sizes", type=int, nargs="+", default=[32, 64, 128], help="tile FFT row lengths (powers of two > 16)")
     p.add_argument("--backward", action="store_true", help="also list backward (adjoint) kernels (never launched by warpmag)")
-    p.add_argument("--json", type=Path, help="write the rows and notes to this JSON file")
+    harness.add_arguments(p, device=False, json_help="write the rows and notes to this JSON file")
     p.add_argument("--work-dir", type=Path, help="keep the .cu / .ptx / .cubin here (default: a temporary directory)")
     args = p.parse_args(argv)
 
-    wp.config.quiet = True
-    wp.config.log_level = wp.LOG_WARNING
-    wp.init()
+    harness.setup()
     ver = subprocess.run([args.ptxas, "--version"], capture_output=True, text=True).stdout.strip().splitlines()
     ptxas_version = next((line for line in ver if "release" in line), " ".join(ver))
     toolkit = ".".join(map(str, wp._src.context.runtime.toolkit_version or ()))
@@ -313,9 +313,8 @@ def main(argv=None) -> int:
     notes = list(dict.fromkeys(notes))  # once each
     for n in notes:
         print("note:", n)
-    if args.json:
-        meta = {"warpmag": git, "warp": wp.config.version, "nvrtc_cuda": toolkit, "ptxas": ptxas_version, "arch": args.arch, "block": BLOCK}
-        args.json.write_text(json.dumps({"meta": meta, "rows": [asdict(r) for r in rows], "notes": notes}, indent=1) + "\n")
+    meta = harness.provenance(None, args, warpmag=git, nvrtc_cuda=toolkit, ptxas=ptxas_version, arch=args.arch, block=BLOCK)
+    harness.write_json(args.json, [asdict(r) for r in rows], meta, notes=notes)
     return 0
 
 

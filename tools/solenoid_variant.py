@@ -1,6 +1,6 @@
 """Write a variant of the two_solenoids scene with other coils or another card (the tuning runs of docs/performance.md).
 
-    python benchmarks/solenoid_variant.py --radius 0.015 --length 0.06 --gap 0.03 --turns 600 \\
+    python tools/solenoid_variant.py --radius 0.015 --length 0.06 --gap 0.03 --turns 600 \\
         --current 6 --plate 0.24 0.12 --out ts_variant.toml
 
 Takes scenes/two_solenoids.toml (or ``--base``), keeps everything before its first ``[[sources]]``
@@ -73,7 +73,7 @@ def main(argv=None):
     xc = 0.5 * (args.gap + args.length)
     plate = f", card {args.plate[0]} x {args.plate[1]} m" if args.plate else ""
     blocks = [
-        f"# Variant written by benchmarks/solenoid_variant.py: coils of radius {args.radius} m, length {args.length} m,\n"
+        f"# Variant written by tools/solenoid_variant.py: coils of radius {args.radius} m, length {args.length} m,\n"
         f"# {args.gap} m apart, {args.turns} turns at {args.current} A{plate}.\n"
     ]
     for sign in (-1.0, 1.0):

@@ -4,7 +4,7 @@ Command:
 
     python benchmarks/bench_far_field.py speed --device cpu --n 20000 --cell 2 4 6 --block 1 2 \\
         --methods "near only" "fft, order 1" "fft, order 2" "fft, order 3" --json ff.json
-    python benchmarks/plot_speed_error.py ff.json --out docs/images/far_field_speed_error.png
+    python tools/plot_speed_error.py ff.json --out docs/images/far_field_speed_error.png
 
 Two panels, the relative RMS error of the particle fields B and of the forces F against the
 float64 O(N^2) sum, over the time of one evaluation (near + far part); one marker per far-field

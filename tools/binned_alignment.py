@@ -1,6 +1,6 @@
 """Where a frame's alignment comes from: the run's fidelity metric binned by |B| and by solenoid bore.
 
-    python benchmarks/binned_alignment.py out/two_solenoids/trajectory.h5 [--frame K]
+    python tools/binned_alignment.py out/two_solenoids/trajectory.h5 [--frame K] [--json out.json]
 
 Takes the filings the metric counts (``warpmag.metrics.fidelity``: on the plate, over it, where
 |B| is not negligible) and splits them into those over the plate inside a solenoid's bore (within
@@ -15,43 +15,28 @@ size") come from it.
 
 from __future__ import annotations
 
-import argparse
+import sys
+from pathlib import Path
 
 import numpy as np
+
+if not __package__:  # run as a file: the repository root on the path, for benchmarks.harness and tools.analysis
+    sys.path.append(str(Path(__file__).resolve().parents[1]))
+from benchmarks import harness  # noqa: E402
+from tools.analysis import bore_mask, read_frame  # noqa: E402
 
 BINS_MT = (0.0, 0.5, 1.0, 2.0, 5.0, 20.0, np.inf)
 
 
-def bore_mask(pos: np.ndarray, sources) -> np.ndarray:
-    """True where a point lies within a solenoid's cylinder (radius, length)."""
-    from warpmag.fields import Solenoid
-
-    inside = np.zeros(len(pos), bool)
-    for s in sources:
-        if isinstance(s, Solenoid):
-            rel = pos - s.center
-            z = rel @ s.axis
-            rho = np.linalg.norm(rel - z[:, None] * s.axis[None, :], axis=1)
-            inside |= (np.abs(z) <= 0.5 * s.length) & (rho <= s.radius)
-    return inside
-
-
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = harness.parser(__doc__, device=False)
     ap.add_argument("trajectory")
     ap.add_argument("--frame", type=int, default=-1, help="frame index (default: the last)")
     args = ap.parse_args(argv)
 
-    import warp as wp
-
-    wp.config.quiet = True
-    from warpmag.io_h5md import read_scene
-    from warpmag.io_usd import read_h5md_frame
     from warpmag.metrics import alignment_angles, counted_filings, fidelity
 
-    scene = read_scene(args.trajectory)
-    pos, quat, axes, step, _ = read_h5md_frame(args.trajectory, args.frame)
-    pos, quat, axes = pos.astype(np.float64), quat.astype(np.float64), axes.astype(np.float64)
+    scene, pos, quat, axes, step = read_frame(args.trajectory, args.frame)
     fi = fidelity(pos, quat, axes, scene)
     print(f"step {step}: {fi.summary()}")
 
@@ -72,22 +57,29 @@ def main(argv=None):
     rows.append(("all outside", ~in_bore))
     rows.append(("all counted", np.ones(len(idx), bool)))
     print("| where | filings | median [deg] | p90 [deg] | over 15 deg (share of all counted) |\n| --- | ---: | ---: | ---: | ---: |")
+    out = []
     for label, sel in rows:
         if sel.any():
             bad = int((ang[sel] > 15.0).sum())
             print(f"| {label} | {int(sel.sum()):,} | {np.median(ang[sel]):.1f} | {np.percentile(ang[sel], 90):.1f} | {bad:,} ({bad / len(ang):.1%}) |")
+            out.append({"where": label, "filings": int(sel.sum()), "median_deg": float(np.median(ang[sel])), "p90_deg": float(np.percentile(ang[sel], 90)), "over_15_deg": bad, "over_15_share": bad / len(ang)})
     # bare glass: the share of 3 mm squares of the strewn area with no filing lying on the plate
     # (the poles' and windings' pull clears the ground around them)
     ex = np.arange(scene.strew.x[0], scene.strew.x[1] + 1e-9, 3e-3)
     ey = np.arange(scene.strew.y[0], scene.strew.y[1] + 1e-9, 3e-3)
     cells, _, _ = np.histogram2d(pos[on, 0], pos[on, 1], bins=[ex, ey])
     print(f"empty 3 mm cells of the strewn area: {(cells == 0).mean():.1%}")
+    bores = {}
     if bore.any():
         zb = pos[over & bore, 2] - z0
         print(
             f"over the plate inside the bores: {int((over & bore).sum()):,} filings, {int((over & bore & ~on).sum()):,} above the"
             f" plate (height median {np.median(zb) * 1e3 if zb.size else float('nan'):.2f} mm, max {zb.max() * 1e3 if zb.size else float('nan'):.2f} mm)"
         )
+        bores = {"over_plate": int((over & bore).sum()), "above_plate": int((over & bore & ~on).sum()),
+                 "height_median_mm": float(np.median(zb) * 1e3) if zb.size else None, "height_max_mm": float(zb.max() * 1e3) if zb.size else None}  # fmt: skip
+    meta = harness.provenance(None, args, trajectory=str(args.trajectory), step=int(step))
+    harness.write_json(args.json, out, meta, fidelity=fi.as_dict(), empty_cell_share=float((cells == 0).mean()), bores=bores)
 
 
 if __name__ == "__main__":

@@ -4,8 +4,8 @@ Reads the driver's function attributes (cuFuncGetAttribute) of kernels already l
 device: a kernel whose registers exceed 255 or that uses local memory runs latency-bound, which
 is what to look at first when a kernel is far slower than its arithmetic.
 
-Usage (after the kernels have been launched once on the device):
-    from kernel_resources import kernel_resources
+Usage (after the kernels have been launched once on the device; benchmarks/bench_contacts.py does):
+    from tools.kernel_resources import kernel_resources
     print(kernel_resources([kcontact.find_contact_candidates], "cuda:0"))
 """
 

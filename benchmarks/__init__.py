@@ -1,0 +1,1 @@
+"""Benchmarks of warpmag: each script runs as ``python benchmarks/<name>.py`` (see harness.py)."""
