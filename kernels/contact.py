@@ -11,7 +11,7 @@ cross products. Evaluating (i, j) in each thread's own order instead leaves the 
 iteration tolerance in the balance (measured in benchmarks/bench_contacts.py).
 
 The pair is evaluated by ``warpmag.kernels.ellipsoid.ellipsoid_contact`` (bounding spheres, then
-its capsule prefilter, float64 separation test and the chosen overlap measure), whose normal
+its capsule prefilter, separation test (a float32 filter, float64 Sturm chain for the pairs it cannot decide) and the chosen overlap measure), whose normal
 ``n`` points from A to B; A is pushed along -n. The contact point is the midpoint of the two
 contact points (for "depth" the lever arms then give exactly the torques of the potential
 U(depth): the midpoint differs from each support point only along n). The law is
@@ -249,7 +249,7 @@ def count_contact_candidates(
 ):
     """Broad phase only (benchmark): neighbours within the bounding spheres, and those the capsule
     prefilter keeps, per particle. Same loop as ``eval_contact_ellipsoid`` without the narrow phase.
-    With ``separation_test`` = 1 the float64 separation test also runs, once per pair (j > i),
+    With ``separation_test`` = 1 the separation test (float32 filter, float64 chain when undecided) also runs, once per pair (j > i),
     and ``overlap_count`` counts the overlapping pairs i owns."""
     tid = wp.tid()
     i = wp.hash_grid_point_id(grid, tid)

@@ -17,14 +17,32 @@ Conventions (see also ``warpmag.kernels``):
 * Iterative parts work in the body frame of A with lengths divided by
   ``sigma = min(c_A, c_B)`` (the smaller minor axis), so that tolerances are relative to it.
 
-Precision: per-pair iterations run in float32. Two parts run in float64 because measurement
-(``docs/design/contacts.md``) shows float32 fails there: the algebraic separation test (in float32
-it misclassifies 20 % of needle pairs 1e-2 minor axes from touching, 3 % of disc pairs at 1e-3;
-float64 none down to 1e-7) and the final
-evaluation of ``phi`` and of the contact points (``phi`` is a difference of lengths of order
-``|r|``, so float32 leaves an absolute error ~6e-8 |r|, i.e. 2 % of a depth of 1e-4 minor axes
-for needles touching tip to tip). The float32 Newton iterate is accurate enough to feed the
-float64 evaluation because ``phi`` is stationary at its minimum.
+Precision: per-pair iterations run in float32, in the pair's relative coordinates (r = c_b - c_a;
+absolute positions, 1e3 minor axes from the origin in a scene, never enter a float32 difference).
+The capsule prefilter subtracts a bound on its float32 rounding (CAPSULE_GAP_ULPS eps32 L, L = |r|
++ a_A + a_B; measured max 2.6 eps32 L) so that ``gap > 0`` still proves separation. The separation
+test (Wang, Wang & Kim) is a float32 filter with a float64 fallback: the filter certifies overlap
+by a point inside both bodies or separation by a separating plane, each trusted beyond a rounding
+margin FILTER_ULPS eps32 L (measured max 7.1 eps32 L against an a-priori operation count of ~30);
+the trial point and normal come from the Perram-Wertheim solve that seeds the contact measure
+anyway (or from the contact's stored normal), and only the pairs it cannot decide, those within
+1e-5 to 1e-3 minor axes of touching (the margin scales with the pair's size: long needles tip to
+tip defer the most), run the float64 Sturm chain (the chain alone in float32 misclassifies 20 % of
+needle pairs 1e-2 minor axes from touching, 3 % of disc pairs at 1e-3; float64 none down to 1e-7).
+The filter's verdicts equal the float64 test's on random, settled-layer and near-touching pairs
+(``tests/test_geometry.py``); it defers 0.16 % of the capsule-passing pairs of a settled needle
+layer, 0.24 % of random pairs and 85 % of a near-touching set (depths 1e-4 to -1e-4 minor axes;
+``python benchmarks/bench_precision.py``). On one CPU thread, where float64 costs what float32
+does, the filter is slower than the chain it replaces (the test alone 270-390 ns per pair against
+130-150; the whole narrow phase 3-8 % slower on random and settled-layer pairs, since touching
+pairs reuse the Perram-Wertheim solve); it is built for GPUs, whose float64 rate is 1/2 (H100) to
+1/64 (consumer cards) of float32. The final evaluation of ``phi`` and of the contact points is
+float64 (``phi`` is a difference of lengths of order ``|r|``, so float32 leaves an absolute error
+~6e-8 |r|, i.e. 2 % of a depth of 1e-4 minor axes for needles touching tip to tip); the float32
+Newton iterate is accurate enough to feed it because ``phi`` is stationary at its minimum. Depth
+error of the default measure (Perram-Wertheim 8 + Newton 4) on held-out near-touching pairs: <=
+4.7e-5 relative at 1e-5 minor axes and deeper, 3.3e-4 at 1e-6, never more than 2e-10 minor axes
+absolute; no pair farther than 1e-7 minor axes from touching misclassified.
 """
 
 from typing import Any
@@ -50,6 +68,10 @@ DEPTH_TOL = wp.constant(1.0e-6)  # [rad] stop when the Newton step on the normal
 PARALLEL_EPS = wp.constant(1.0e-6)  # [-] sin^2 of the angle below which two segments are parallel
 DEEP_OVERLAP = wp.constant(0.25)  # [sigma] depth above which the depth Newton tries a second seed
 COS_10_DEG = wp.constant(0.9848078)  # [-] cos(10 deg): second seed must differ from the first result
+F32_EPS = wp.constant(5.9604645e-8)  # [-] float32 unit roundoff 2^-24
+CAPSULE_GAP_ULPS = wp.constant(16.0)  # [-] rounding bound of the float32 capsule gap, in eps32 (|r| + a_a + a_b)
+FILTER_PW_ITERS = 4  # Perram-Wertheim iterations of the separation filter (runtime trip count)
+FILTER_ULPS = wp.constant(32.0)  # [-] rounding bound of the float32 separation filter's certificates, in eps32 L (measured max 7.1; a-priori count ~30)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -93,13 +115,24 @@ def segment_closest_points(p1: wp.vec3, q1: wp.vec3, p2: wp.vec3, q2: wp.vec3):
             if denom > PARALLEL_EPS * a * e:
                 s = wp.clamp((b * f - c * e) / denom, 0.0, 1.0)
             else:
-                # parallel: middle of the overlap of segment 2's projection with [0, 1]
+                # (nearly) parallel: on the overlap [lo, hi] of segment 2's projection with [0, 1]
+                # the distance is that to line 2, |w0 + s w1| with w the parts normal to d2; its
+                # minimiser there (well conditioned in value: the function is as flat as s* is
+                # uncertain), or the middle of the overlap for parallel segments. The middle alone
+                # overestimated the distance of segments 1e-3 rad apart by up to half their
+                # divergence (0.015 minor axes for 20:1 needles), so that the capsule test
+                # rejected needle pairs up to ~1e-4 minor axes deep
                 s0 = -c / a
                 s1 = (b - c) / a
                 lo = wp.max(0.0, wp.min(s0, s1))
                 hi = wp.min(1.0, wp.max(s0, s1))
                 if lo <= hi:
                     s = 0.5 * (lo + hi)
+                    w0 = r - (f / e) * d2
+                    w1 = d1 - (b / e) * d2
+                    ww = wp.dot(w1, w1)
+                    if ww > 1.0e-14 * a:  # sin^2 of the angle > 1e-14: below, the middle is within 1e-7 |d1| of it
+                        s = wp.clamp(-wp.dot(w0, w1) / ww, lo, hi)
                 else:
                     s = wp.clamp(0.5 * (s0 + s1), 0.0, 1.0)
             t = (b * s + f) / e
@@ -113,23 +146,42 @@ def segment_closest_points(p1: wp.vec3, q1: wp.vec3, p2: wp.vec3, q2: wp.vec3):
 
 
 @wp.func
-def capsule_gap(ca: wp.vec3, qa: wp.quat, ha: wp.vec3, cb: wp.vec3, qb: wp.quat, hb: wp.vec3):
-    """Gap between the capsules that contain two ellipsoids, and the closest points of their axes.
+def capsule_gap_local(r: wp.vec3, qa: wp.quat, ha: wp.vec3, qb: wp.quat, hb: wp.vec3):
+    """Lower bound on the gap between the capsules that contain two ellipsoids, from c_a.
 
     An ellipsoid with a >= b >= c lies in the capsule of radius b around the segment
     c +- (a - b) e_x: at x = a - b + t (0 <= t <= b) its cross-section radius is at most
     b sqrt(1 - x^2/a^2) <= sqrt(b^2 - t^2), the radius of the capsule's end cap there (and at most
     b for |x| <= a - b). So ``gap > 0`` proves separation.
 
+    Float32 with the pair's relative coordinates (``r = c_b - c_a``: the absolute positions, which
+    may be 1e3 minor axes from the origin in a scene, never enter), and the returned gap is the
+    computed one less CAPSULE_GAP_ULPS * eps32 * (|r| + a_a + a_b), a bound on its rounding error
+    (the largest error measured on random, aligned and offset pairs is 2.6 eps32 times that
+    length, ``tests/test_geometry.py::test_capsule_gap_bound_holds``). Without the bound the
+    float32 gap of capsules that are tight to their ellipsoids (parallel needles side by side,
+    spheres) came out positive for pairs 1e-6 minor axes deep at the origin and 4e-5 deep
+    1,000 minor axes from it, and those pairs were rejected as separated.
+
     Returns:
-        (gap, sa, sb): capsule gap [m] (negative when the capsules overlap) and the closest points
-        of the two axis segments [m].
+        (gap, sa, sb): capsule gap lower bound [m] (negative when the capsules may overlap) and
+        the closest points of the two axis segments relative to c_a [m].
     """
-    ua = wp.quat_rotate(qa, wp.vec3(ha[0] - ha[1], 0.0, 0.0))
-    ub = wp.quat_rotate(qb, wp.vec3(hb[0] - hb[1], 0.0, 0.0))
-    sa, sb = segment_closest_points(ca - ua, ca + ua, cb - ub, cb + ub)
-    gap = wp.length(sb - sa) - (ha[1] + hb[1])
+    qan = wp.normalize(qa)
+    qbn = wp.normalize(qb)
+    ua = wp.quat_rotate(qan, wp.vec3(ha[0] - ha[1], 0.0, 0.0))
+    ub = wp.quat_rotate(qbn, wp.vec3(hb[0] - hb[1], 0.0, 0.0))
+    sa, sb = segment_closest_points(-ua, ua, r - ub, r + ub)
+    bound = CAPSULE_GAP_ULPS * F32_EPS * (wp.length(r) + ha[0] + hb[0])
+    gap = wp.length(sb - sa) - (ha[1] + hb[1]) - bound
     return gap, sa, sb
+
+
+@wp.func
+def capsule_gap(ca: wp.vec3, qa: wp.quat, ha: wp.vec3, cb: wp.vec3, qb: wp.quat, hb: wp.vec3):
+    """:func:`capsule_gap_local` for world centres: (gap lower bound [m], closest axis points [m], world)."""
+    gap, sa, sb = capsule_gap_local(cb - ca, qa, ha, qb, hb)
+    return gap, ca + sa, ca + sb
 
 
 # ---------------------------------------------------------------------------------------------
@@ -275,9 +327,114 @@ def ellipsoid_separation_root_count(
 
 
 @wp.func
-def ellipsoids_separated(ca: wp.vec3, qa: wp.quat, ha: wp.vec3, cb: wp.vec3, qb: wp.quat, hb: wp.vec3):
-    """True when the two ellipsoids are disjoint (exact algebraic test, float64); touching counts as not separated."""
+def ellipsoids_separated_f64(ca: wp.vec3, qa: wp.quat, ha: wp.vec3, cb: wp.vec3, qb: wp.quat, hb: wp.vec3):
+    """True when the two ellipsoids are disjoint (algebraic test, float64 throughout); touching counts as not separated."""
     return ellipsoid_separation_root_count(ca, qa, ha, cb, qb, hb) >= 2
+
+
+# ---------------------------------------------------------------------------------------------
+# Float32 filter in front of the float64 test: certificates with a rounding margin
+# ---------------------------------------------------------------------------------------------
+
+
+@wp.func
+def separation_certificate(rab: wp.mat33, r: wp.vec3, da: wp.vec3, db: wp.vec3, p: wp.vec3, m: wp.vec3):
+    """Decide separation in float32 from a trial point and a trial direction, with a rounding margin.
+
+    Works in the pair's local frame (``pair_local_frame``: A's body frame, c_a at the origin,
+    lengths in sigma), so absolute positions never enter. Two certificates, each valid for any
+    choice of its point or direction, trusted only beyond a bound on their float32 rounding
+    error, tol = FILTER_ULPS * eps32 * L with L = |r| + a_A + a_B:
+
+    * overlap: ``p`` inside both, G_A(p) < 1 - 2 tol / c_A and G_B(p) < 1 - 2 tol / c_B, with
+      G = |diag(h)^-1 R^T (p - c)|^2 (an error in p - c of tol moves G by at most 2 sqrt(G) tol / c);
+    * separation: phi(m) = h_A(m) + h_B(m) - m.r < -tol: a separating plane (depth = min phi <= phi(m)).
+
+    A decided pair is then at least ~tol from touching, far outside the ~1e-7 minor axes within
+    which the float64 Sturm chain can err, so the filter and the float64 test agree
+    (``tests/test_geometry.py``: random, aligned and near-touching pairs, the margins checked
+    against float64 evaluations of G and phi).
+
+    Returns:
+        1: separated, 0: overlapping, -1: undecided (run the float64 test).
+    """
+    tol = FILTER_ULPS * F32_EPS * (wp.length(r) + wp.max(wp.max(da[0], da[1]), da[2]) + wp.max(wp.max(db[0], db[1]), db[2]))
+    za = wp.cw_div(p, da)
+    zb = wp.cw_div(wp.transpose(rab) * (p - r), db)
+    ca_min = wp.min(wp.min(da[0], da[1]), da[2])
+    cb_min = wp.min(wp.min(db[0], db[1]), db[2])
+    if wp.dot(za, za) < 1.0 - 2.0 * tol / ca_min and wp.dot(zb, zb) < 1.0 - 2.0 * tol / cb_min:
+        return 0
+    ml = wp.length(m)
+    if ml > 1.0e-20:
+        mu = m / ml
+        ea = wp.length(wp.cw_mul(da, mu))
+        eb = wp.length(wp.cw_mul(db, wp.transpose(rab) * mu))
+        if ea + eb - wp.dot(mu, r) < -tol:
+            return 1
+    return -1
+
+
+@wp.func
+def pw_certificate(rab: wp.mat33, r: wp.vec3, da: wp.vec3, db: wp.vec3, lam: float, y: wp.vec3):
+    """:func:`separation_certificate` at the Perram-Wertheim point and normal of ``lam`` (local frame).
+
+    For any lambda, y = C(lambda)^-1 r with C = (1 - lambda) A^-1 + lambda B^-1 gives the
+    minimiser p = (1 - lambda) A^-1 y of lambda G_A + (1 - lambda) G_B, where the two surfaces'
+    normals are both along y; at the maximising lambda G_A(p) = G_B(p) = F, so p is inside both
+    exactly when the bodies overlap and y is their separating direction when they do not.
+    ``y`` is ``perram_wertheim_local``'s (any rounding in it only moves the trial point).
+    """
+    return separation_certificate(rab, r, da, db, (1.0 - lam) * wp.cw_mul(wp.cw_mul(da, da), y), y)
+
+
+@wp.func
+def normal_certificate(rab: wp.mat33, r: wp.vec3, da: wp.vec3, db: wp.vec3, m: wp.vec3):
+    """:func:`separation_certificate` from a trial normal ``m`` (local frame, e.g. last step's):
+    the direction itself, and the midpoint of the two support points along it (inside both
+    when the bodies overlap along m by more than the margin)."""
+    ea, pa = _support_local(m, wp.identity(n=3, dtype=float), da)
+    eb, pb = _support_local(-m, rab, db)
+    return separation_certificate(rab, r, da, db, 0.5 * (pa + r + pb), m)
+
+
+@wp.func
+def separation_filter(ca: wp.vec3, qa: wp.quat, ha: wp.vec3, cb: wp.vec3, qb: wp.quat, hb: wp.vec3, pw_iter: int):
+    """Float32 filter of the separation test: up to ``pw_iter`` Perram-Wertheim iterations from
+    the sphere start, stopping at an iterate whose normal separates, then :func:`pw_certificate`. Returns (verdict 1 / 0 / -1, F, lambda, normal
+    A -> B (world), iterations) so that a caller can reuse the Perram-Wertheim solve."""
+    rab, r, da, db, sigma = pair_local_frame(ca, qa, ha, cb, qb, hb)
+    f, lam, y, iters, sep = perram_wertheim_filtered(rab, r, da, db, -1.0, pw_iter, True)
+    verdict = int(1)
+    if not sep:
+        verdict = pw_certificate(rab, r, da, db, lam, y)
+    return verdict, f, lam, wp.quat_rotate(wp.normalize(qa), wp.normalize(y)), iters
+
+
+@wp.func
+def separation_decide(ca: wp.vec3, qa: wp.quat, ha: wp.vec3, cb: wp.vec3, qb: wp.quat, hb: wp.vec3):
+    """Separation test after the capsule prefilter: the float32 filter (FILTER_PW_ITERS
+    Perram-Wertheim iterations and its certificates), the float64 Sturm chain only for the
+    pairs it defers.
+
+    Returns:
+        (separated, deferred): the test's verdict and whether the float64 chain gave it.
+    """
+    verdict, f, lam, n, iters = separation_filter(ca, qa, ha, cb, qb, hb, int(FILTER_PW_ITERS))
+    if verdict < 0:
+        return ellipsoids_separated_f64(ca, qa, ha, cb, qb, hb), True
+    return verdict == 1, False
+
+
+@wp.func
+def ellipsoids_separated(ca: wp.vec3, qa: wp.quat, ha: wp.vec3, cb: wp.vec3, qb: wp.quat, hb: wp.vec3):
+    """True when the two ellipsoids are disjoint; touching counts as not separated.
+
+    The float32 filter decides the clear cases and the float64 algebraic test the rest
+    (:func:`separation_decide`); the verdict is the float64 test's (tested).
+    """
+    sep, deferred = separation_decide(ca, qa, ha, cb, qb, hb)
+    return sep
 
 
 # ---------------------------------------------------------------------------------------------
@@ -386,14 +543,40 @@ def perram_wertheim(
         (F, lam, n, iters): F [-], the maximising lambda [-], unit normal A -> B (world), iterations.
     """
     rab, r, da, db, sigma = pair_local_frame(ca, qa, ha, cb, qb, hb)
-    qan = wp.normalize(qa)
+    f, lam, y, iters = perram_wertheim_local(rab, r, da, db, lam0, max_iter)
+    return f, lam, wp.quat_rotate(wp.normalize(qa), wp.normalize(y)), iters
+
+
+@wp.func
+def perram_wertheim_local(rab: wp.mat33, r: wp.vec3, da: wp.vec3, db: wp.vec3, lam0: float, max_iter: int):
+    """:func:`perram_wertheim` in the pair's local frame (``pair_local_frame``).
+
+    Returns:
+        (F, lam, y, iters): y = C(lam)^-1 r (local frame, along the normal A -> B).
+    """
+    f, lam, y, iters, sep = perram_wertheim_filtered(rab, r, da, db, lam0, max_iter, False)
+    return f, lam, y, iters
+
+
+@wp.func
+def perram_wertheim_filtered(rab: wp.mat33, r: wp.vec3, da: wp.vec3, db: wp.vec3, lam0: float, max_iter: int, sep_exit: bool):
+    """:func:`perram_wertheim_local`; with ``sep_exit`` each iterate's normal y is also tried as a
+    separating plane (:func:`separation_certificate`'s phi test, float32 with its margin) and the
+    iteration stops at the first that proves separation: most separated candidates then cost one
+    iteration, and an iteration that does not stop is unchanged (same F, lambda, y).
+
+    Returns:
+        (F, lam, y, iters, separated): ``separated`` True when an iterate proved separation
+        (F, lam, y are then that iterate's).
+    """
+    tol = FILTER_ULPS * F32_EPS * (wp.length(r) + wp.max(wp.max(da[0], da[1]), da[2]) + wp.max(wp.max(db[0], db[1]), db[2]))
     sa = wp.diag(wp.cw_mul(da, da))
     sb = rab * wp.diag(wp.cw_mul(db, db)) * wp.transpose(rab)
     cdiff = sb - sa
     rr = wp.dot(r, r)
     if rr < 1.0e-24:
         # concentric: F = 0 for every lambda; the normal is arbitrary, take A's minor axis
-        return 0.0, 0.5, wp.quat_rotate(qan, wp.vec3(0.0, 0.0, 1.0)), 0
+        return 0.0, 0.5, wp.vec3(0.0, 0.0, 1.0), 0, False
     lam = lam0
     if not (lam0 > 0.0 and lam0 < 1.0):
         rh = r / wp.sqrt(rr)
@@ -408,6 +591,12 @@ def perram_wertheim(
         iters += 1
         ci = wp.inverse((1.0 - lam) * sa + lam * sb)
         x = ci * r
+        if sep_exit:
+            xl = wp.length(x)
+            if xl > 1.0e-20:
+                mu = x / xl
+                if wp.length(wp.cw_mul(da, mu)) + wp.length(wp.cw_mul(db, wp.transpose(rab) * mu)) - wp.dot(mu, r) < -tol:
+                    return lam * (1.0 - lam) * wp.dot(r, x), lam, x, iters, True
         y = cdiff * x
         u = wp.dot(r, x)
         u1 = -wp.dot(x, y)
@@ -433,8 +622,7 @@ def perram_wertheim(
             break
     x = wp.inverse((1.0 - lam) * sa + lam * sb) * r
     f = lam * (1.0 - lam) * wp.dot(r, x)
-    n = wp.quat_rotate(qan, wp.normalize(x))
-    return f, lam, n, iters
+    return f, lam, x, iters, False
 
 
 # ---------------------------------------------------------------------------------------------
@@ -774,11 +962,11 @@ def ellipsoid_contact(
         for separated pairs), distance [m] (separated pairs, else 0), PW lambda, iterations
         (PW, descent, Newton), whether "depth" found the overlap deep (the multi-start's case).
     """
-    gap, sa, sb = capsule_gap(ca, qa, ha, cb, qb, hb)
+    gap, sa_rel, sb_rel = capsule_gap_local(cb - ca, qa, ha, qb, hb)
+    sa = ca + sa_rel
+    sb = ca + sb_rel
     n0 = contact_seed_normal(ca, qa, ha, cb, qb, sa, sb)
     separated = bool(gap > 0.0)
-    if not separated:
-        separated = ellipsoids_separated(ca, qa, ha, cb, qb, hb)
     depth = float(0.0)
     distance = float(0.0)
     n = n0
@@ -787,6 +975,31 @@ def ellipsoid_contact(
     lam = lam0
     iters = wp.vec3i(0, 0, 0)
     deep = bool(False)
+    # the normal that seeds "depth": the contact's stored one, else Perram-Wertheim's (one call
+    # site of the Newton refinement, so that a kernel inlines it once)
+    seed = n_warm
+    if not separated:
+        # separation test: a float32 certificate where one is at hand (the Perram-Wertheim solve
+        # that seeds the contact measure, or the stored normal), the float64 chain where it is not
+        rab, r, da, db, sigma = pair_local_frame(ca, qa, ha, cb, qb, hb)
+        qan = wp.normalize(qa)
+        verdict = int(-1)
+        if method == CONTACT_METHOD_DEPTH and wp.dot(n_warm, n_warm) > 0.25:
+            verdict = normal_certificate(rab, r, da, db, wp.quat_rotate_inv(qan, n_warm))
+        else:
+            pw_it = pw_iter_max
+            if method == CONTACT_METHOD_DESCENT:
+                pw_it = int(FILTER_PW_ITERS)
+            f, lam, y, k, sep_early = perram_wertheim_filtered(rab, r, da, db, lam0, pw_it, True)
+            iters[0] = k
+            seed = wp.quat_rotate(qan, wp.normalize(y))
+            verdict = 1
+            if not sep_early:
+                verdict = pw_certificate(rab, r, da, db, lam, y)
+        if verdict < 0:
+            separated = ellipsoids_separated_f64(ca, qa, ha, cb, qb, hb)
+        else:
+            separated = verdict == 1
     if separated:
         if closest_points:
             d, n, pa, pb, k, far = penetration_depth(ca, qa, ha, cb, qb, hb, n0, newton_iter_max, True)
@@ -797,12 +1010,6 @@ def ellipsoid_contact(
         depth = d
         iters[1] = k
     else:
-        # the normal that seeds "depth": the contact's stored one, else Perram-Wertheim's (one call
-        # site of the Newton refinement, so that a kernel inlines it once)
-        seed = n_warm
-        if method != CONTACT_METHOD_DEPTH or wp.dot(n_warm, n_warm) <= 0.25:
-            f, lam, seed, k = perram_wertheim(ca, qa, ha, cb, qb, hb, lam0, pw_iter_max)
-            iters[0] = k
         if method == CONTACT_METHOD_PW:
             n = seed
             depth, pa, pb = support_gap_f64(ca, qa, ha, cb, qb, hb, seed)
@@ -895,11 +1102,63 @@ def eval_ellipsoid_separation(
     qb = quat_b[i]
     hb = axes_b[i]
     sep = int(0)
-    if use_prefilter != 0:
-        gap, sa, sb = capsule_gap(ca, qa, ha, cb, qb, hb)
-        if gap > 0.0:
-            sep = 1
+    gap, sa, sb = capsule_gap_local(cb - ca, qa, ha, qb, hb)
+    if use_prefilter != 0 and gap > 0.0:
+        sep = 1
     if sep == 0:
-        if ellipsoids_separated(ca, qa, ha, cb, qb, hb):
+        s, deferred = separation_decide(ca, qa, ha, cb, qb, hb)
+        if s:
             sep = 1
     separated_out[i] = sep
+
+
+SEPARATION_MODE_F64 = wp.constant(0)  # the float64 Sturm chain on every pair
+SEPARATION_MODE_FILTERED = wp.constant(1)  # float32 filter, float64 chain for the deferred pairs
+SEPARATION_MODE_FILTER_ONLY = wp.constant(2)  # the filter's verdict alone (-1: deferred)
+
+
+@wp.kernel
+def eval_ellipsoid_separation_mode(
+    # Pairs:
+    pos_a: wp.array[wp.vec3],
+    quat_a: wp.array[wp.quat],
+    axes_a: wp.array[wp.vec3],
+    pos_b: wp.array[wp.vec3],
+    quat_b: wp.array[wp.quat],
+    axes_b: wp.array[wp.vec3],
+    # Options:
+    use_prefilter: int,
+    mode: int,
+    # Outputs:
+    separated_out: wp.array[wp.int32],
+    deferred_out: wp.array[wp.int32],
+):
+    """Separation flag by ``mode`` (SEPARATION_MODE_*), after the capsule prefilter if ``use_prefilter``.
+
+    ``separated_out``: 1 separated, 0 not (-1 for a pair the filter defers in FILTER_ONLY mode);
+    ``deferred_out``: 1 where the float64 chain ran (FILTERED) or would run (FILTER_ONLY).
+    """
+    i = wp.tid()
+    ca = pos_a[i]
+    qa = quat_a[i]
+    ha = axes_a[i]
+    cb = pos_b[i]
+    qb = quat_b[i]
+    hb = axes_b[i]
+    sep = int(0)
+    deferred = int(0)
+    gap, sa, sb = capsule_gap_local(cb - ca, qa, ha, qb, hb)
+    if use_prefilter != 0 and gap > 0.0:
+        sep = 1
+    elif mode == SEPARATION_MODE_F64:
+        sep = wp.where(ellipsoids_separated_f64(ca, qa, ha, cb, qb, hb), 1, 0)
+    elif mode == SEPARATION_MODE_FILTERED:
+        s, d = separation_decide(ca, qa, ha, cb, qb, hb)
+        sep = wp.where(s, 1, 0)
+        deferred = wp.where(d, 1, 0)
+    else:
+        verdict, f, lam, n, iters = separation_filter(ca, qa, ha, cb, qb, hb, int(FILTER_PW_ITERS))
+        sep = verdict
+        deferred = wp.where(sep < 0, 1, 0)
+    separated_out[i] = sep
+    deferred_out[i] = deferred

@@ -12,6 +12,13 @@ Omega_i (the 27 cells around particle i, the same set as the point-dipole near f
   magnetized ellipsoids where the point dipole is 10-165 times off (docs/design/close_range.md).
 
 The external field and the far field act on the moment at the centre (F = G^T m, tau = m x B).
+
+Precision: float32 throughout, in the pair's relative coordinates r = x_i - x_j, except the
+pair force of pairs farther apart than CHARGE_F32_REACH = 25 times the shorter charge half-length
+(and the rare charge pairs straddling a smearing ball), which ``charge_pair_interaction`` sums in
+float64 (``kernels/dipole_charges.py``, module docstring: the measured errors and why). The field
+and gradient sums over the neighbours are float32 (each pair term is accurate to a few ulps, so
+the sum of ~50 terms keeps ~1e-5 of the terms' magnitudes).
 """
 
 import warp as wp
@@ -44,8 +51,8 @@ def eval_charge_near(
     i = wp.tid()
     x_i = particle_pos[i]
     c_i = dipole_cell_coord(x_i, inv_h)
-    b = wp.vec3d(0.0)
-    g = wp.mat33d(0.0)
+    b = wp.vec3(0.0)
+    g = wp.mat33(0.0)
     count = int(0)
     query = wp.hash_grid_query(grid, x_i, query_radius)
     j = int(0)
@@ -61,11 +68,11 @@ def eval_charge_near(
             continue
         r = x_i - x_j
         rs = particle_smear[i] + particle_smear[j]
-        b += wp.vec3d(charge_pair_field(m_j, particle_offset[j], r, rs))
+        b += charge_pair_field(m_j, particle_offset[j], r, rs)
         if want_grad != 0:
-            g += wp.mat33d(charge_pair_field_gradient(m_j, particle_offset[j], r, rs))
-    field_out[i] = wp.vec3(b)
-    field_grad_out[i] = wp.mat33(g)
+            g += charge_pair_field_gradient(m_j, particle_offset[j], r, rs)
+    field_out[i] = b
+    field_grad_out[i] = g
     neighbor_count_out[i] = count
 
 

@@ -30,9 +30,17 @@ REFERENCE_RTOL = 1.0e-9
 # Double surface quadrature (64x64 nodes on j) at 1.5x contact distance vs the closed-form
 # field: measured 4e-11 (degrades quickly closer in).
 DOUBLE_QUAD_RTOL = 1.0e-6
-# Warp float32 in/out (charge-pair sums float64 inside) vs float64 numpy: a few float32
-# roundings of inputs and outputs, amplified at most ~10x by the pair geometry.
+# Warp float32 (cancellation-free differences; the pair force in float64 beyond 25 charge
+# half-lengths, kernels/dipole_charges.py) vs float64 numpy on the same float32 inputs: measured
+# max 1.0e-5 (force), 2.2e-6 (field) over 0.1-60 a (python benchmarks/bench_precision.py).
 FLOAT32_RTOL = 2.0e-5
+# The torque relative to its natural scale |m_i| (|B_j(x_i + d_i)| + |B_j(x_i - d_i)|) / 2 (m x B
+# at i's charges): measured max 2.2e-5 relative to |tau| itself, where m_i is nearly along B_j
+# (a cross product of nearly parallel vectors loses 1/sin of their angle in any precision), so
+# that scale is what float32 is held to (measured max 1.3e-6 there).
+# The gradient: its terms partially cancel to make it traceless; measured max 2.5e-5 relative
+# to its norm at overlapping distances, 2e-6 beyond contact.
+CHARGE_GRAD_RTOL = 1.0e-4
 # Energy finite differences (float64, central, step 1e-6 |r|): truncation ~1e-10.
 FD_RTOL = 1.0e-6
 # Charge pair against the reference at r = 20 lengths (40 a), random orientations: measured max
@@ -518,3 +526,77 @@ def test_smeared_charges_bound_the_force_and_stay_a_potential(device):
     np.testing.assert_allclose(-grad, f_s, rtol=1e-5, atol=1e-5 * np.abs(f_s).max())
     np.testing.assert_allclose(e_w, mr.charge_pair_energy_np(r, mi, d_i, mj, d_j, r_soft), rtol=FLOAT32_RTOL, atol=1e-6 * np.abs(e_w).max())
     np.testing.assert_allclose(b_w, mr.charge_pair_field_np(mj, d_j, r, r_soft), rtol=FLOAT32_RTOL, atol=1e-6 * np.abs(b_w).max())
+
+
+@wp.kernel
+def _eval_charge_precision(
+    r: wp.array[wp.vec3],
+    m_i: wp.array[wp.vec3],
+    d_i: wp.array[wp.vec3],
+    m_j: wp.array[wp.vec3],
+    d_j: wp.array[wp.vec3],
+    r_soft: float,
+    force_out: wp.array[wp.vec3],
+    torque_out: wp.array[wp.vec3],
+    field_out: wp.array[wp.vec3],
+    grad_out: wp.array[wp.mat33],
+    grad64_out: wp.array[wp.mat33],
+):
+    k = wp.tid()
+    f, t = kc.charge_pair_interaction(r[k], m_i[k], d_i[k], m_j[k], d_j[k], r_soft)
+    force_out[k] = f
+    torque_out[k] = t
+    field_out[k] = kc.charge_pair_field(m_j[k], d_j[k], r[k], r_soft)
+    grad_out[k] = kc.charge_pair_field_gradient(m_j[k], d_j[k], r[k], r_soft)
+    grad64_out[k] = kc.charge_pair_field_gradient_f64(m_j[k], d_j[k], r[k], r_soft)
+
+
+@pytest.mark.parametrize(
+    "axes_i, axes_j, tilt",
+    [
+        (_needle(5), _needle(5), 0.3),
+        (_needle(10), np.array([6e-4, 1.5e-4, 1e-4]), 0.3),
+        (_needle(5), _needle(5), 3.0),  # moments far off the long axes: l near or at its floor
+        (np.array([1e-4] * 3), np.array([1e-4] * 3), 1.0),  # spheres: l at the floor
+        (np.array([3e-4, 2e-4, 1e-4]), np.array([3e-4, 2e-4, 1e-4]), 1.0),
+    ],
+    ids=["needles-5", "needles-10-6", "off-axis", "spheres", "triaxial"],
+)
+def test_charge_pair_float32_matches_float64(device, axes_i, axes_j, tilt):
+    """Field, gradient, force and torque of the float32 charge pair match float64 from overlap to 60 a."""
+    rng = np.random.default_rng(17)
+    n = 600
+    qi, qj = mr.random_quaternions(rng, n), mr.random_quaternions(rng, n)
+    mi = 1e-6 * (mr.quat_to_matrix(qi)[:, :, 0] + tilt * rng.normal(size=(n, 3)))
+    mj = 1e-6 * (mr.quat_to_matrix(qj)[:, :, 0] + tilt * rng.normal(size=(n, 3)))
+    u = rng.normal(size=(n, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    r = u * (2 * axes_i[0] * np.exp(rng.uniform(np.log(0.05), np.log(30.0), n)))[:, None]
+    d_i, d_j = mr.charge_pair_offset_np(mi, qi, axes_i), mr.charge_pair_offset_np(mj, qj, axes_j)
+    r_soft = float(np.float32(0.5 * (axes_i.min() + axes_j.min())))
+    f32 = [np.ascontiguousarray(v, dtype=np.float32) for v in (r, mi, d_i, mj, d_j)]
+    ins = [wp.array(v, dtype=wp.vec3, device=device) for v in f32]
+    outs = [wp.zeros(n, dtype=wp.vec3, device=device) for _ in range(3)] + [wp.zeros(n, dtype=wp.mat33, device=device) for _ in range(2)]
+    wp.launch(_eval_charge_precision, dim=n, inputs=[*ins, r_soft], outputs=outs, device=device)
+    f_w, t_w, b_w, g_w, g64 = (o.numpy().astype(np.float64) for o in outs)
+    r, mi, d_i, mj, d_j = (v.astype(np.float64) for v in f32)
+    f_np, t_np = mr.charge_pair_force_torque_np(r, mi, d_i, mj, d_j, r_soft)
+    b_np = mr.charge_pair_field_np(mj, d_j, r, r_soft)
+    ok = np.linalg.norm(f_np, axis=1) > 1e-9 * np.linalg.norm(f_np, axis=1).max()  # skip exact zeros (smeared, coincident)
+    assert np.max(_rel(f_w[ok], f_np[ok])) < FLOAT32_RTOL
+    assert np.max(_rel(b_w, b_np)) < FLOAT32_RTOL
+    b_at_charges = [np.linalg.norm(mr.charge_pair_field_np(mj, d_j, r + s * d_i, r_soft), axis=1) for s in (1.0, -1.0)]
+    t_scale = 0.5 * np.linalg.norm(mi, axis=1) * (b_at_charges[0] + b_at_charges[1])
+    assert np.max(np.linalg.norm(t_w - t_np, axis=1)[ok] / t_scale[ok]) < FLOAT32_RTOL
+    g_scale = np.linalg.norm(g64, axis=(1, 2))
+    inside = g_scale == 0.0  # both of j's charges inside the smearing ball around x_i: exactly zero
+    np.testing.assert_array_equal(g_w[inside], 0.0)
+    assert np.max(np.linalg.norm(g_w - g64, axis=(1, 2))[~inside] / g_scale[~inside]) < CHARGE_GRAD_RTOL
+    # which pairs the float32 force took: needles with moments along their axes nearly all
+    # within reach, spheres none (their l sits at the floor, 1e-3 a)
+    l_min = np.minimum(np.linalg.norm(d_i, axis=1), np.linalg.norm(d_j, axis=1))
+    share = np.mean(np.linalg.norm(r, axis=1) <= float(kc.CHARGE_F32_REACH) * l_min)
+    if tilt < 1.0:
+        assert share > 0.5
+    if axes_i[0] == axes_i[2]:
+        assert share == 0.0

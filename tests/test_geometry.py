@@ -18,7 +18,7 @@ import warp as wp
 from scipy.optimize import minimize, minimize_scalar
 from scipy.spatial.transform import Rotation
 
-from warpmag.geometry import ellipsoid_overlap, ellipsoid_separated
+from warpmag.geometry import ellipsoid_overlap, ellipsoid_separated, ellipsoid_separation_filter
 from warpmag.kernels import ellipsoid as ke
 
 # Depth: the brief's accuracy target, 1e-3 relative wherever depth > 1e-4 of the minor axis
@@ -604,3 +604,341 @@ def test_invalid_input_rejected():
         ellipsoid_overlap([[0, 0]], q, [1, 1, 1], [1, 0, 0], q, [1, 1, 1], device="cpu")
     with pytest.raises(ValueError):
         ellipsoid_overlap([0, 0, 0], q, [1, 1, 1], [1, 0, 0], q, [1, 1, 1], device="cpu", method="x")
+
+
+# ----------------------------------------------------------------------------- near-touching pairs
+#
+# A held-out set of near-touching pairs: random shapes (needles up to 20:1, discs, spheres,
+# triaxial blobs, sizes over 10:1), random orientations, plus aligned and slightly tilted pairs
+# (parallel needles side by side, stacked discs, tips on faces, contact normals along body axes:
+# the capsule prefilter is tight to the ellipsoid there), centres near the origin and 1,000 minor
+# axes from it (a scene's positions). Each pair is placed at a prescribed signed depth by
+# bisection on its separation along the contact normal, with a float64 reference depth
+# (Riemannian Newton on phi in float64, independent of the code under test; checked against the
+# multi-start scipy reference above), then rounded to float32 and measured again: the reference
+# depth is that of the float32 pair the kernels see.
+
+# Classification must agree with the reference beyond this signed depth [minor axes]: the float64
+# Sturm chain is measured exact down to 1e-7 (docs/design/contacts.md); every pair of the set
+# farther than this from touching is checked.
+NEAR_EXCLUSION = 1.0e-7
+# Below 1e-5 minor axes the depth is held to an absolute bound [minor axes]: measured max 3.8e-10
+# (the float32 Newton normal's error enters phi to second order); a 2e-9 error at a depth of
+# 1e-5 changes the Hertz force (~depth^1.5) by 3e-4 of itself and by < 1e-8 of the force of a
+# typical contact (median depth 0.018 minor axes in a settled pile).
+NEAR_DEPTH_ATOL = 2.0e-9
+EPS32 = 2.0**-24
+
+
+def _ref64_mats(q, h):
+    return Rotation.from_quat(np.asarray(q, np.float64)).as_matrix() * np.asarray(h, np.float64)[:, None, :]
+
+
+def _ref64_support(m, n):
+    w = np.einsum("kji,kj->ki", m, n)
+    e = np.linalg.norm(w, axis=1)
+    return e, np.einsum("kij,kj->ki", m, w) / e[:, None]
+
+
+def ref64_local_depth(ma, mb, r, n0, iters=30):
+    """Float64 local minimum of phi(n) = h_A(n) + h_B(n) - n.r from n0 (Riemannian Newton), batched.
+
+    Near touching the minimum next to the contact normal is the global one (the depth is far
+    below the curvature radii). Returns (phi_min, n).
+    """
+    n = n0 / np.linalg.norm(n0, axis=1, keepdims=True)
+    sa_full = np.einsum("kij,klj->kil", ma, ma)
+    sb_full = np.einsum("kij,klj->kil", mb, mb)
+    for _ in range(iters):
+        ea, sa = _ref64_support(ma, n)
+        eb, sb = _ref64_support(mb, n)
+        g = sa + sb - r
+        hess = (sa_full - np.einsum("ki,kj->kij", sa, sa)) / ea[:, None, None] + (sb_full - np.einsum("ki,kj->kij", sb, sb)) / eb[:, None, None]
+        t1 = np.cross(n, np.where(np.abs(n[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]]))
+        t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+        basis = np.stack([t1, np.cross(n, t1)], axis=2)
+        gt = np.einsum("kia,ki->ka", basis, g)
+        ht = np.einsum("kia,kij,kjb->kab", basis, hess, basis) - np.sum(n * g, axis=1)[:, None, None] * np.eye(2)
+        step = np.einsum("kia,ka->ki", basis, -np.linalg.solve(ht, gt[:, :, None])[:, :, 0])
+        sl = np.linalg.norm(step, axis=1, keepdims=True)
+        n = n + step * np.minimum(1.0, 0.3 / np.maximum(sl, 1e-300))
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+    ea, _ = _ref64_support(ma, n)
+    eb, _ = _ref64_support(mb, n)
+    return ea + eb - np.sum(n * r, axis=1), n
+
+
+def _random_shapes(rng, k):
+    kind = rng.integers(5, size=k)
+    a = np.ones(k)
+    b = np.ones(k)
+    sel = kind == 0  # needles 5:1 to 20:1
+    a[sel], b[sel] = rng.uniform(5, 20, sel.sum()), rng.uniform(1, 1.5, sel.sum())
+    sel = kind == 1  # discs
+    a[sel] = rng.uniform(5, 10, sel.sum())
+    b[sel] = a[sel] * rng.uniform(0.8, 1.0, sel.sum())
+    sel = kind >= 3  # triaxial
+    b[sel] = rng.uniform(1, 3, sel.sum())
+    a[sel] = b[sel] * rng.uniform(1, 3, sel.sum())
+    scale = np.where(rng.uniform(size=k) < 0.3, rng.uniform(0.3, 3.0, k), 1.0)  # kind 2: spheres
+    return np.stack([a, b, np.ones(k)], axis=1) * scale[:, None]
+
+
+def near_touching_set(rng, depths, offset=1.0, aligned=False):
+    """Float32 pairs placed at signed depths ``depths`` [minor axes] (negative: gap), their float64
+    reference depths [length] and normals, sigma (the smaller minor semi-axis)."""
+    k = len(depths)
+    if aligned:
+        table = [((20, 1, 1), (20, 1, 1)), ((10, 10, 1), (10, 10, 1)), ((1, 1, 1), (10, 10, 1)), ((10, 10, 1), (20, 1, 1)), ((5, 1, 1), (1, 1, 1))]
+        pick = rng.integers(len(table), size=k)
+        ha = np.array([table[p][0] for p in pick], np.float64)
+        hb = np.array([table[p][1] for p in pick], np.float64)
+        base = Rotation.random(k, random_state=rng.integers(1 << 31))
+        tilt = Rotation.from_rotvec(rng.normal(size=(k, 3)) * 10 ** rng.uniform(-6, -1, (k, 1)))
+        qa, qb = base.as_quat(), (base * tilt).as_quat()
+        axis = rng.integers(3, size=k)
+        n = base.as_matrix()[np.arange(k), :, axis] * rng.choice([-1.0, 1.0], (k, 1))
+    else:
+        ha, hb = _random_shapes(rng, k), _random_shapes(rng, k)
+        qa, qb = random_quat(rng, k), random_quat(rng, k)
+        n = rng.normal(size=(k, 3))
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+    ha, qa, hb, qb = (x.astype(np.float32) for x in (ha, qa, hb, qb))
+    ca = rng.uniform(-offset, offset, (k, 3)).astype(np.float32)
+    sigma = np.minimum(ha.min(axis=1), hb.min(axis=1)).astype(np.float64)
+    ma, mb = _ref64_mats(qa, ha), _ref64_mats(qb, hb)
+    touch = _ref64_support(ma, n)[1] + _ref64_support(mb, n)[1]
+    target = np.asarray(depths, np.float64) * sigma
+    # bisection on t (c_b = c_a + touch + t n): the reference depth falls as t grows
+    lo = -np.abs(target) * 2.0 - 1e-9 * sigma
+    hi = np.abs(target) * 2.0 + 1e-9 * sigma
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        d, _ = ref64_local_depth(ma, mb, touch + mid[:, None] * n, n, iters=8)
+        deeper = d > target
+        lo, hi = np.where(deeper, mid, lo), np.where(deeper, hi, mid)
+    cb = (ca.astype(np.float64) + touch + (0.5 * (lo + hi))[:, None] * n).astype(np.float32)
+    ref, n_ref = ref64_local_depth(ma, mb, cb.astype(np.float64) - ca, n)
+    return [ca, qa, ha, cb, qb, hb], ref, n_ref, sigma
+
+
+def _held_out(seed, depths, n_per=40):
+    """The held-out set at each signed depth: random and aligned pairs, near the origin and 1e3 minor axes from it."""
+    rng = np.random.default_rng(seed)
+    parts = [near_touching_set(rng, np.full(n_per, d), offset=off, aligned=al) for d in depths for off in (1.0, 1000.0) for al in (False, True)]
+    pairs = [np.concatenate([p[0][k] for p in parts]) for k in range(6)]
+    return pairs, np.concatenate([p[1] for p in parts]), np.concatenate([p[3] for p in parts]), np.concatenate([np.full(len(p[1]), d) for p, d in zip(parts, np.repeat(depths, 4))])
+
+
+@wp.kernel
+def _raw_depth_kernel(
+    ca: wp.array[wp.vec3],
+    qa: wp.array[wp.quat],
+    ha: wp.array[wp.vec3],
+    cb: wp.array[wp.vec3],
+    qb: wp.array[wp.quat],
+    hb: wp.array[wp.vec3],
+    out: wp.array[float],
+):
+    """Signed depth of the default measure before the clamp at 0 (Perram-Wertheim 8 + Newton 4)."""
+    i = wp.tid()
+    f, lam, seed, k = ke.perram_wertheim(ca[i], qa[i], ha[i], cb[i], qb[i], hb[i], -1.0, 8)
+    d, n, pa, pb, it, deep = ke.penetration_depth(ca[i], qa[i], ha[i], cb[i], qb[i], hb[i], seed, 4, True)
+    out[i] = d
+
+
+def test_near_touching_reference_agrees_with_multistart_reference():
+    """The batched float64 Newton reference equals the multi-start scipy reference on near-touching pairs."""
+    pairs, ref, n_ref, sigma = near_touching_set(np.random.default_rng(3), np.array([1e-4, 1e-5, -1e-5, 1e-3] * 2))
+    for k in range(len(ref)):
+        d_scipy, _ = ref_signed_depth(*(p[k] for p in pairs), n_random=2, seed=k)
+        assert abs(d_scipy - ref[k]) <= 1e-10 * sigma[k], (k, d_scipy, ref[k])
+    # the placement hit the prescribed depths up to the float32 rounding of c_b (~6e-8 |c_b|)
+    np.testing.assert_allclose(ref / sigma, [1e-4, 1e-5, -1e-5, 1e-3] * 2, atol=1e-5)
+
+
+@pytest.mark.parametrize("limits", [(8, 4), (30, 20)], ids=["simulation", "host"])
+def test_near_touching_depth_relative_error(device, limits):
+    """Hold the depth to 1e-3 relative at 1e-4 and 1e-5 minor axes deep and to NEAR_DEPTH_ATOL below, on the held-out set."""
+    pairs, ref, sigma, target = _held_out(19, [1e-4, 1e-5, 3e-6, 1e-6])
+    pw, nt = limits
+    res = ellipsoid_overlap(*pairs, device=device, pw_iter_max=pw, newton_iter_max=nt, closest_points=False)
+    rel_depth = ref / sigma
+    deep = rel_depth >= 0.5e-5
+    assert deep.sum() > 200 and (target <= 3e-6).sum() > 200
+    rel = np.abs(res.depth[deep] - ref[deep]) / ref[deep]
+    assert rel.max() <= DEPTH_RTOL, f"max relative depth error {rel.max():.2e}"
+    shallow = (rel_depth > NEAR_EXCLUSION) & ~deep
+    err = np.abs(res.depth[shallow] - ref[shallow]) / sigma[shallow]
+    assert err.max() <= NEAR_DEPTH_ATOL, f"max absolute depth error {err.max():.2e} minor axes"
+
+
+def test_near_touching_classification_matches_reference_and_depth(device):
+    """Classify the held-out set like the float64 reference beyond NEAR_EXCLUSION, with every
+    test (prefilter, filter, float64 chain, full narrow phase), and keep depth and verdict consistent."""
+    pairs, ref, sigma, target = _held_out(23, [1e-4, 1e-5, 1e-6, -1e-6, -1e-5, -1e-4])
+    checked = np.abs(ref) > NEAR_EXCLUSION * sigma
+    assert checked.sum() > 0.9 * len(ref)
+    truth = ref < 0.0
+    verdicts = {
+        "mixed": ellipsoid_separated(*pairs, device=device),
+        "float64": ellipsoid_separated(*pairs, device=device, precision="float64"),
+        "mixed, no prefilter": ellipsoid_separated(*pairs, device=device, prefilter=False),
+        "narrow phase": ellipsoid_overlap(*pairs, device=device, pw_iter_max=8, newton_iter_max=4).separated,
+    }
+    for name, sep in verdicts.items():
+        wrong = checked & (sep != truth)
+        assert not wrong.any(), f"{name}: {wrong.sum()} misclassified, depths/sigma {ref[wrong] / sigma[wrong]}"
+    # the verdict and the signed depth the measure computes agree to NEAR_EXCLUSION on every pair
+    raw = wp.zeros(len(ref), dtype=float, device=device)
+    wp.launch(_raw_depth_kernel, dim=len(ref), inputs=_wp(device, *pairs), outputs=[raw], device=device)
+    raw = raw.numpy() / sigma
+    sep = verdicts["mixed"]
+    assert np.all(raw[sep] < NEAR_EXCLUSION) and np.all(raw[~sep] > -NEAR_EXCLUSION)
+
+
+def _capsule_gap64(pairs):
+    """Float64 gap of the enclosing capsules (segment distance by golden section, exact inner step)."""
+    ca, qa, ha, cb, qb, hb = (np.asarray(x, np.float64) for x in pairs)
+    ua = Rotation.from_quat(qa).as_matrix()[:, :, 0] * (ha[:, 0] - ha[:, 1])[:, None]
+    ub = Rotation.from_quat(qb).as_matrix()[:, :, 0] * (hb[:, 0] - hb[:, 1])[:, None]
+    p1, d1, p2, d2 = ca - ua, 2 * ua, cb - ub, 2 * ub
+
+    def dist(s):
+        a = p1 + s[:, None] * d1
+        t = np.clip(np.sum((a - p2) * d2, 1) / np.maximum(np.sum(d2 * d2, 1), 1e-300), 0.0, 1.0)
+        return np.linalg.norm(a - p2 - t[:, None] * d2, axis=1)
+
+    lo, hi = np.zeros(len(ca)), np.ones(len(ca))
+    g = (np.sqrt(5.0) - 1.0) / 2.0
+    for _ in range(120):  # the distance is convex in s
+        m1, m2 = hi - g * (hi - lo), lo + g * (hi - lo)
+        left = dist(m1) < dist(m2)
+        hi, lo = np.where(left, m2, hi), np.where(left, lo, m1)
+    d = np.minimum.reduce([dist(0.5 * (lo + hi)), dist(np.zeros(len(ca))), dist(np.ones(len(ca)))])
+    return d - ha[:, 1] - hb[:, 1]
+
+
+def test_capsule_gap_bound_holds(device):
+    """The capsule gap is a lower bound on the float64 capsule gap (rounding bound included) on the
+    held-out set, random pairs and nearly parallel needles; the rounding it covers is measured."""
+    pairs, ref, sigma, target = _held_out(29, [1e-4, 1e-5, -1e-5, -1e-4], n_per=30)
+    # nearly parallel needles side by side, tilted 1e-5..1e-2 rad, 1e-5..1e-4 minor axes deep: the
+    # parallel branch of the segment distance once overestimated their gap by half the divergence
+    rng = np.random.default_rng(31)
+    k = 200
+    base = Rotation.random(k, random_state=5)
+    qa = base.as_quat()
+    qb = (base * Rotation.from_rotvec(rng.normal(size=(k, 3)) * 10 ** rng.uniform(-5, -2, (k, 1)))).as_quat()
+    side = base.as_matrix()[:, :, 1]
+    ca = rng.uniform(-1, 1, (k, 3))
+    needle = np.tile(SHAPES["needle"], (k, 1))
+    cb = ca + side * (2.0 - 10 ** rng.uniform(-5, -4, k))[:, None]
+    par = _f32(ca, qa, needle, cb, qb, needle)
+    par_ref, _ = ref64_local_depth(_ref64_mats(par[1], par[2]), _ref64_mats(par[4], par[5]), par[3].astype(np.float64) - par[0], side)
+    allp = [np.concatenate([a, b]) for a, b in zip(pairs, par)]
+    out = wp.zeros(len(allp[0]), dtype=float, device=device)
+    wp.launch(_capsule_kernel, dim=len(out), inputs=_wp(device, *allp), outputs=[out], device=device)
+    gap = out.numpy().astype(np.float64)
+    g64 = _capsule_gap64(allp)
+    scale = EPS32 * (np.linalg.norm(allp[3].astype(np.float64) - allp[0], axis=1) + allp[2][:, 0] + allp[5][:, 0])
+    assert np.all(gap <= g64), f"gap above the float64 gap by {np.max((gap - g64) / scale):.1f} eps32 L"
+    # the float32 gap before the bound is within 4 eps32 L of float64 (measured 2.6): the bound of
+    # 16 holds with a margin, and is not so loose that it passes separated pairs on for nothing
+    raw = gap + float(ke.CAPSULE_GAP_ULPS) * scale
+    assert np.max(np.abs(raw - g64) / scale) < 4.0
+    # the nearly parallel pairs overlap by 1e-5 to ~1e-2 minor axes, and none is rejected
+    assert np.all(par_ref > 0.9e-5) and np.median(par_ref) < 1e-3
+    assert not ellipsoid_separated(*par, device=device).any()
+
+
+@wp.kernel
+def _certificate_parts(
+    ca: wp.array[wp.vec3],
+    qa: wp.array[wp.quat],
+    ha: wp.array[wp.vec3],
+    cb: wp.array[wp.vec3],
+    qb: wp.array[wp.quat],
+    hb: wp.array[wp.vec3],
+    p_out: wp.array[wp.vec3],
+    m_out: wp.array[wp.vec3],
+    values_out: wp.array[wp.vec3],
+    sigma_out: wp.array[float],
+):
+    """The filter's trial point and normal (local frame) and its float32 G_A, G_B and phi there."""
+    i = wp.tid()
+    rab, r, da, db, sigma = ke.pair_local_frame(ca[i], qa[i], ha[i], cb[i], qb[i], hb[i])
+    f, lam, y, k = ke.perram_wertheim_local(rab, r, da, db, -1.0, ke.FILTER_PW_ITERS)
+    p = (1.0 - lam) * wp.cw_mul(wp.cw_mul(da, da), y)
+    m = wp.normalize(y)
+    za = wp.cw_div(p, da)
+    zb = wp.cw_div(wp.transpose(rab) * (p - r), db)
+    phi = wp.length(wp.cw_mul(da, m)) + wp.length(wp.cw_mul(db, wp.transpose(rab) * m)) - wp.dot(m, r)
+    p_out[i] = p
+    m_out[i] = m
+    values_out[i] = wp.vec3(wp.dot(za, za), wp.dot(zb, zb), phi)
+    sigma_out[i] = sigma
+
+
+def test_separation_filter_margins_hold(device):
+    """The filter's float32 G_A, G_B and phi stay within a quarter of their margin of float64 on the held-out set."""
+    pairs, ref, sigma, target = _held_out(37, [1e-3, 1e-5, -1e-5, -1e-3], n_per=30)
+    n = len(ref)
+    outs = [wp.zeros(n, dtype=wp.vec3, device=device) for _ in range(3)] + [wp.zeros(n, dtype=float, device=device)]
+    wp.launch(_certificate_parts, dim=n, inputs=_wp(device, *pairs), outputs=outs, device=device)
+    p, m, vals, sg = (o.numpy().astype(np.float64) for o in outs)
+    ca, qa, ha, cb, qb, hb = (x.astype(np.float64) for x in pairs)
+    ra, rb = Rotation.from_quat(qa).as_matrix(), Rotation.from_quat(qb).as_matrix()
+    rab = np.einsum("kji,kjl->kil", ra, rb)
+    r = np.einsum("kji,kj->ki", ra, cb - ca) / sg[:, None]
+    da, db = ha / sg[:, None], hb / sg[:, None]
+    ga = np.sum((p / da) ** 2, axis=1)
+    gb = np.sum((np.einsum("kji,kj->ki", rab, p - r) / db) ** 2, axis=1)
+    phi = np.linalg.norm(da * m, axis=1) + np.linalg.norm(db * np.einsum("kji,kj->ki", rab, m), axis=1) - np.sum(m * r, axis=1)
+    tol = float(ke.FILTER_ULPS) * EPS32 * (np.linalg.norm(r, axis=1) + da.max(1) + db.max(1))
+    # margins as the filter applies them: 2 tol / c on G (|G| ~ 1 where it decides), tol on phi
+    assert np.max(np.abs(vals[:, 0] - ga) * np.sqrt(np.minimum(ga, 1.0)) / (2 * tol / da.min(1))) < 0.25
+    assert np.max(np.abs(vals[:, 1] - gb) * np.sqrt(np.minimum(gb, 1.0)) / (2 * tol / db.min(1))) < 0.25
+    assert np.max(np.abs(vals[:, 2] - phi) / tol) < 0.25
+
+
+def test_separation_filter_matches_float64(device):
+    """The float32 filter decides only as the float64 test does, on random pairs, a settled layer's
+    candidates and the held-out near-touching set; deferral counted."""
+    rng = np.random.default_rng(43)
+    names = list(SHAPES)
+    n = 600
+    ha = np.array([SHAPES[names[k % len(names)]] for k in range(n)])
+    hb = np.array([SHAPES[names[(k // len(names)) % len(names)]] for k in range(n)])
+    ca = rng.uniform(-1, 1, size=(n, 3))
+    cb = ca + rng.normal(size=(n, 3)) * (ha[:, :1] + hb[:, :1]) * 0.3
+    random_pairs = _f32(ca, random_quat(rng, n), ha, cb, random_quat(rng, n), hb)
+    # a flat layer of 5:1 needles 0.995 of touching apart, turned +-10 deg (bench_contacts' layer),
+    # 1e3 minor axes from the origin: every pair within the bounding spheres
+    nx, ny = 12, 40
+    ix, iy = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+    pos = np.stack([(ix.ravel() + 0.5 * (iy.ravel() % 2)) * 10 * 0.995, iy.ravel() * 2 * 0.995, np.ones(nx * ny)], 1) + 1000.0
+    ang = np.radians(rng.uniform(-10, 10, nx * ny))
+    quat = np.stack([np.zeros_like(ang), np.zeros_like(ang), np.sin(ang / 2), np.cos(ang / 2)], 1)
+    i, j = np.triu_indices(nx * ny, 1)
+    close = np.linalg.norm(pos[i] - pos[j], axis=1) < 10.0
+    i, j = i[close], j[close]
+    needle = np.tile([5.0, 1.0, 1.0], (len(i), 1))
+    layer = _f32(pos[i], quat[i], needle, pos[j], quat[j], needle)
+    near, ref, sigma, target = _held_out(41, [1e-4, 1e-5, 1e-6, -1e-6, -1e-5, -1e-4], n_per=20)
+    deferred = {}
+    for name, pairs in (("random", random_pairs), ("layer", layer), ("near", near)):
+        verdict = ellipsoid_separation_filter(*pairs, device=device)
+        s64 = ellipsoid_separated(*pairs, device=device, precision="float64")
+        decided = verdict >= 0
+        assert np.all((verdict[decided] == 1) == s64[decided]), name
+        np.testing.assert_array_equal(ellipsoid_separated(*pairs, device=device), s64)
+        # of the pairs past the capsule prefilter, the share the float64 chain still decides
+        gap = wp.zeros(len(s64), dtype=float, device=device)
+        wp.launch(_capsule_kernel, dim=len(s64), inputs=_wp(device, *pairs), outputs=[gap], device=device)
+        deferred[name] = np.count_nonzero(~decided) / np.count_nonzero(gap.numpy() <= 0.0)
+        if name == "layer":
+            assert 0.05 * len(s64) < np.count_nonzero(~s64) < 0.5 * len(s64)  # both classes present
+    # the clear cases are decided in float32, the near-touching deferred (bench_precision.py on
+    # larger sets of the same kinds: 0.24 %, 0.16 % and 85 %)
+    assert deferred["random"] < 0.02 and deferred["layer"] < 0.02 and deferred["near"] > 0.5, deferred

@@ -8,8 +8,9 @@ from warpmag.magnet_reference import charge_pair_field_np, charge_pair_force_tor
 from warpmag.scene import parse_scene
 
 MU0 = 4e-7 * np.pi
-# float32 positions and moments, float64 pair sums: relative agreement with the float64 numpy
-# model to a few float32 ulps of the inputs
+# float32 positions and moments, float32 pair terms formed without cancellation (the pair force in
+# float64 beyond 25 charge half-lengths; kernels/dipole_charges.py, measured max 1.4e-5 per pair):
+# relative agreement with the float64 numpy model to a few float32 ulps of the inputs
 RTOL = 2e-5
 
 TEXT = """

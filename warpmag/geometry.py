@@ -162,25 +162,22 @@ def ellipsoid_overlap(
     )
 
 
-def ellipsoid_separated(ca, qa, ha, cb, qb, hb, device=None, prefilter: bool = True) -> np.ndarray:
-    """Exact separation test of N ellipsoid pairs (capsule prefilter, then Wang-Wang-Kim in float64).
+SEPARATION_PRECISIONS = {"float64": 0, "mixed": 1, "filter": 2}
+"""Separation test variants: the float64 Sturm chain on every pair; the float32 filter with the
+float64 chain for the pairs it defers (the default, what the simulation runs); the filter alone."""
 
-    Args:
-        ca, qa, ha, cb, qb, hb: as for :func:`ellipsoid_overlap`.
-        device: Warp device.
-        prefilter: reject with the bounding capsules first (exact; off only to time the
-            algebraic test alone).
 
-    Returns:
-        Shape (N,) bool, True where the ellipsoids are disjoint (touching counts as not separated).
-    """
+def _separation(ca, qa, ha, cb, qb, hb, device, prefilter, precision):
+    if precision not in SEPARATION_PRECISIONS:
+        raise ValueError(f"precision must be one of {sorted(SEPARATION_PRECISIONS)}, got {precision!r}")
     ca, qa, ha, cb, qb, hb = _pairs(ca, qa, ha, cb, qb, hb)
     n = ca.shape[0]
     device = wp.get_device(device)
     out = wp.zeros(n, dtype=wp.int32, device=device)
+    deferred = wp.zeros(n, dtype=wp.int32, device=device)
     if n > 0:
         wp.launch(
-            _k.eval_ellipsoid_separation,
+            _k.eval_ellipsoid_separation_mode,
             dim=n,
             inputs=[
                 wp.array(ca, dtype=wp.vec3, device=device),
@@ -190,8 +187,40 @@ def ellipsoid_separated(ca, qa, ha, cb, qb, hb, device=None, prefilter: bool = T
                 wp.array(qb, dtype=wp.quat, device=device),
                 wp.array(hb, dtype=wp.vec3, device=device),
                 int(bool(prefilter)),
+                SEPARATION_PRECISIONS[precision],
             ],
-            outputs=[out],
+            outputs=[out, deferred],
             device=device,
         )
-    return out.numpy().astype(bool)
+    return out.numpy(), deferred.numpy().astype(bool)
+
+
+def ellipsoid_separated(ca, qa, ha, cb, qb, hb, device=None, prefilter: bool = True, precision: str = "mixed") -> np.ndarray:
+    """Exact separation test of N ellipsoid pairs: capsule prefilter, float32 filter, Wang-Wang-Kim in float64.
+
+    Args:
+        ca, qa, ha, cb, qb, hb: as for :func:`ellipsoid_overlap`.
+        device: Warp device.
+        prefilter: reject with the bounding capsules first (exact, with a rounding margin; off
+            only to time the tests behind it).
+        precision: "mixed" (default, as in the simulation): the float32 filter decides the clear
+            cases and the float64 algebraic test the pairs it defers; "float64": the float64
+            test on every pair. Both give the same verdicts (tested).
+
+    Returns:
+        Shape (N,) bool, True where the ellipsoids are disjoint (touching counts as not separated).
+    """
+    if precision == "filter":
+        raise ValueError("precision='filter' leaves pairs undecided: use ellipsoid_separation_filter")
+    sep, _ = _separation(ca, qa, ha, cb, qb, hb, device, prefilter, precision)
+    return sep.astype(bool)
+
+
+def ellipsoid_separation_filter(ca, qa, ha, cb, qb, hb, device=None, prefilter: bool = True) -> np.ndarray:
+    """The float32 filter's verdict alone (after the capsule prefilter if ``prefilter``).
+
+    Returns:
+        Shape (N,) int32: 1 separated, 0 overlapping, -1 deferred to the float64 test.
+    """
+    sep, _ = _separation(ca, qa, ha, cb, qb, hb, device, prefilter, "filter")
+    return sep
