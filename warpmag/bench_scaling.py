@@ -20,6 +20,12 @@ integration). Per case it reports:
   time, a lower bound of the fraction of bandwidth the kernel reaches.
 
 JSON out, and a short table at the end. Timings are from ``wp.synchronize_device`` brackets.
+
+Not yet a settled layer: the laid chains relax within tens of steps (at 1e4 filings on the CPU,
+2026-12-22: touching partners per filing 1.97 after 10 steps, 0.15 after 70; pairs past the
+capsule test 1.0 and 0.39), with or without a 5 mT holding field along the chains and with
+overlaps from 2 % down to 0.01 % of c; the report gives both counts (``*_start`` and at the
+end). A layer taken from a settled run is the fix, left open.
 """
 
 from __future__ import annotations
@@ -172,10 +178,14 @@ def run_scaling_case(n: int, device: str, steps: int = 50, seed: int = 0, densit
     wp.synchronize_device(device)
     build_s = time.perf_counter() - t0
     out = {"n": sim.particle_count, "scene": scene_name, "density": density, "order": order, "sort_every": int(sort_every), "device": dev.name, "build_s": build_s}
+    contacts = next((s for s in sim.solver.stages if s.name == "contacts"), None)
     t0 = time.perf_counter()
     sim.step(min(10, steps))
     wp.synchronize_device(device)
     out["jit_s"] = time.perf_counter() - t0
+    if contacts is not None:  # the laid layer relaxes over the steps (see the module docstring)
+        out["touching_per_particle_start"] = float(contacts.contact_count.numpy().mean())
+        out["pairs_per_particle_start"] = float(contacts._pair_total.numpy()[0]) / n
     t0 = time.perf_counter()
     sim.step(steps)
     wp.synchronize_device(device)
@@ -195,9 +205,9 @@ def run_scaling_case(n: int, device: str, steps: int = 50, seed: int = 0, densit
     out["array_bytes_per_particle"] = array_bytes(sim) / n
     if dev.is_cuda:
         out["device_bytes_per_particle"] = (free0 - dev.free_memory) / n
-    contacts = next((s for s in sim.solver.stages if s.name == "contacts"), None)
     if contacts is not None:
         out["touching_per_particle"] = float(contacts.contact_count.numpy().mean())
+        out["pairs_per_particle"] = float(contacts._pair_total.numpy()[0]) / n  # past the capsule test: the narrow phase's work
         out["contact_lists_grown"] = list(contacts.growth_log)
     mag = next((s for s in sim.solver.stages if s.name == "magnetics"), None)
     if mag is not None and mag.dipoles is not None and mag.dipoles.neighbor_count is not None:
