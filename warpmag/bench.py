@@ -67,6 +67,20 @@ def scaled_scene(name: str, particles: int, overrides: dict | None = None):
     return load_scene(name, overrides=ov)
 
 
+def stage_times(sim, reps: int) -> dict[str, float]:
+    """ms per call of each stage run alone ``reps`` times on the simulation's current state."""
+    device = sim.device
+    out = {}
+    for stage in sim.solver.stages:
+        wp.synchronize_device(device)
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            stage.eval(sim.model, sim.wp_state)
+        wp.synchronize_device(device)
+        out[stage.name] = (time.perf_counter() - t0) / reps * 1e3
+    return out
+
+
 def run_case(case: str, scene_name: str, particles: int, steps: int, device: str, seed: int = 0, overrides: dict | None = None) -> BenchResult:
     """Time one case; ``scene_name`` may carry a suffix (``bar_magnet_1e6``) that only renames the case."""
     from .scene import load_scene
@@ -83,15 +97,7 @@ def run_case(case: str, scene_name: str, particles: int, steps: int, device: str
     sim.step(steps)
     wp.synchronize_device(device)
     wall = time.perf_counter() - t0
-    stages = {}
-    reps = max(1, min(steps, 20))
-    for stage in sim.solver.stages:
-        wp.synchronize_device(device)
-        t0 = time.perf_counter()
-        for _ in range(reps):
-            stage.eval(sim.model, sim.wp_state)
-        wp.synchronize_device(device)
-        stages[stage.name] = (time.perf_counter() - t0) / reps * 1e3
+    stages = stage_times(sim, max(1, min(steps, 20)))
     n = sim.particle_count
     return BenchResult(case, base, n, steps, device, wp.get_device(device).name, jit, wall / steps * 1e3, steps / wall, steps / wall * n, stages, _provenance(device))
 

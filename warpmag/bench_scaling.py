@@ -166,7 +166,7 @@ def kernel_times(sim, reps: int) -> dict[str, float]:
 
 def run_scaling_case(n: int, device: str, steps: int = 50, seed: int = 0, density: float = 1.0, scene_name: str = "bar_magnet", order: str = "shuffled", sort_every: int = 0) -> dict:
     """Build the layer of ``n`` filings, time the step, its stages and kernels, account bytes."""
-    from .bench import _provenance, scaled_scene
+    from .bench import _provenance, scaled_scene, stage_times
     from .simulation import Simulation
 
     scene = scaled_scene(scene_name, n, {"simulation.sort_every": int(sort_every)})
@@ -193,15 +193,7 @@ def run_scaling_case(n: int, device: str, steps: int = 50, seed: int = 0, densit
     out["step_ms"] = wall / steps * 1e3
     out["particle_steps_per_s"] = steps / wall * n
     reps = max(1, min(steps, 10))
-    stages = {}
-    for stage in sim.solver.stages:
-        wp.synchronize_device(device)
-        t0 = time.perf_counter()
-        for _ in range(reps):
-            stage.eval(sim.model, sim.wp_state)
-        wp.synchronize_device(device)
-        stages[stage.name] = (time.perf_counter() - t0) / reps * 1e3
-    out["stages_ms"] = stages
+    out["stages_ms"] = stage_times(sim, reps)
     out["array_bytes_per_particle"] = array_bytes(sim) / n
     if dev.is_cuda:
         out["device_bytes_per_particle"] = (free0 - dev.free_memory) / n
