@@ -260,6 +260,25 @@ def test_gsd_export_reads_back_in_gsd_and_mdanalysis(tmp_path, capsys):
         np.testing.assert_array_equal(u.atoms.positions, ref["position"][k])
 
 
+def test_gsd_export_reads_back_in_ovito(tmp_path):
+    """OVITO's GSD reader (the ``ovito`` module; not a test dependency: it installs 600 MB with
+    its Qt libraries, so the test runs where it is installed) reads every frame: positions,
+    orientations (its order x, y, z, w), and each filing's semi-axes as its Aspherical Shape."""
+    import_file = pytest.importorskip("ovito.io").import_file
+    from warpmag.cli import main
+
+    traj, ref = _export_run(tmp_path)
+    out = tmp_path / "t.gsd"
+    assert main(["export", str(traj), "--format", "gsd", "--out", str(out), "--quiet"]) == 0
+    pipeline = import_file(str(out))
+    assert pipeline.source.num_frames == 3
+    for k in range(3):
+        d = pipeline.compute(k)
+        np.testing.assert_array_equal(np.asarray(d.particles.positions), ref["position"][k])
+        np.testing.assert_allclose(np.asarray(d.particles["Orientation"]), ref["orientation"][k], rtol=0, atol=1e-7)
+        np.testing.assert_allclose(np.asarray(d.particles["Aspherical Shape"]), ref["semi_axes"], rtol=1e-7)
+
+
 def test_vtk_export_reads_back_in_meshio(tmp_path):
     """warpmag export --format vtk: a .pvd of .vtu frames that meshio reads; the points,
     orientations and semi-axes equal the H5MD frames and the shape tensor's eigenvalues are the

@@ -8,7 +8,9 @@ semi-axes and moments compare one to one with ``trajectory.h5``.
   ``configuration/step``, a box around the plate, ``particles/position``, ``particles/orientation``
   in HOOMD's order (w, x, y, z; warpmag stores x, y, z, w), one particle type ``filing`` whose
   ``type_shapes`` entry is the ellipsoid of the mean semi-axes, and per particle
-  ``log/particles/semi_axes`` (a, b, c) [m] and ``log/particles/moment`` [A m^2].
+  ``log/particles/semi_axes`` (a, b, c) [m], the same as ``log/particles/Aspherical Shape``
+  (OVITO reads a log entry of that name as its per-particle shape, so each filing is drawn at
+  its own size), and ``log/particles/moment`` [A m^2].
 * **VTK** (``export_vtk``): ``OUT.pvd`` (a ParaView collection, one time step per frame) and
   ``OUT_frames/frame_NNNNN.vtu``, each an unstructured grid of vertex cells with point data
   ``orientation`` (x, y, z, w), ``semi_axes``, ``moment`` and ``shape_tensor``
@@ -115,6 +117,8 @@ def export_gsd(h5_path, out_path, progress: bool = False) -> Path:
             fr.particles.position = np.asarray(pos, dtype=np.float32)
             fr.particles.orientation = quat_xyzw_to_wxyz(quat).astype(np.float32)
             fr.log["particles/semi_axes"] = np.asarray(axes, dtype=np.float32)
+            # the same under OVITO's name: its GSD reader then draws each filing at its own size
+            fr.log["particles/Aspherical Shape"] = fr.log["particles/semi_axes"]
             fr.log["particles/moment"] = np.asarray(mom, dtype=np.float32)
             traj.append(fr)
     return out_path
