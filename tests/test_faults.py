@@ -111,6 +111,36 @@ def test_a_truncated_trajectory_on_resume_is_one_clear_error(tmp_path, capsys):
     assert (out / "checkpoint.h5").read_bytes() == before
 
 
+def test_bit_flipped_trajectories_never_reach_the_user_as_a_traceback(tmp_path, capsys):
+    """trajectory.h5 with bytes flipped at spread offsets (headers, metadata, frame data): the
+    readers (``render``, ``export``, ``figure``) either succeed (a flip inside frame data is not
+    detectable: H5MD frames carry no checksum) or exit 2 with one message; never a traceback,
+    never a half-written output."""
+    from warpmag.cli import main
+
+    out = tmp_path / "run"
+    _run(out)
+    clean = (out / "trajectory.h5").read_bytes()
+    rng = np.random.default_rng(5)
+    offsets = sorted({int(v) for v in np.linspace(0, len(clean) - 1, 12)} | {int(v) for v in rng.integers(0, len(clean), 12)})
+    codes = []
+    for k, off in enumerate(offsets):
+        bad = bytearray(clean)
+        bad[off] ^= 0xFF
+        traj = tmp_path / f"flip{k}.h5"
+        traj.write_bytes(bytes(bad))
+        for cmd in (["render", str(traj), "--out", str(tmp_path / f"f{k}.png"), "--width", "64"], ["export", str(traj), "--format", "vtk", "--out", str(tmp_path / f"f{k}.pvd"), "--quiet"]):
+            code = main(cmd)
+            err = capsys.readouterr().err
+            assert code in (0, 2), (off, cmd[0], code, err)
+            assert "Traceback" not in err
+            if code == 2:
+                assert err.strip().count("\n") == 0 and "flip" in err  # one line, naming the file
+                assert not any(p.name.startswith(f"f{k}.") for p in tmp_path.iterdir() if p.suffix in (".png", ".pvd"))
+            codes.append(code)
+    assert 2 in codes  # some flips hit the file's structure and were reported
+
+
 _CHILD = textwrap.dedent(
     """
     import sys, signal, resource

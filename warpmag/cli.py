@@ -470,6 +470,8 @@ def cmd_render(args) -> int:
         if getattr(exc, "filename", None) and Path(exc.filename).resolve() != traj.resolve():
             return _error(f"--out '{out}': writing '{exc.filename}' failed: {exc.strerror or _first_line(exc)}")
         return _error(f"trajectory '{traj}': a frame cannot be read (damaged: {_first_line(exc)})")
+    except (KeyError, ValueError, RuntimeError, TypeError, IndexError) as exc:  # HDF5 data or metadata of a damaged file
+        return _error(f"trajectory '{traj}': damaged ({_first_line(exc)})")
     print(f"rendered frame {frames[0]} to {out}")
     return 0
 

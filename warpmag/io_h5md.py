@@ -214,7 +214,12 @@ def _scene_text(f: h5py.File) -> str | None:
     raw = f["parameters/scene"][()]
     if isinstance(raw, np.ndarray):
         raw = raw.item()
-    return raw.decode("utf-8") if isinstance(raw, bytes) else str(raw)
+    if not isinstance(raw, bytes):
+        return str(raw)
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:  # a damaged file: the text's bytes changed
+        raise ValueError(f"/parameters/scene is not UTF-8 text (damaged at byte {exc.start})") from None
 
 
 def read_scene_text(path) -> str | None:
