@@ -159,9 +159,11 @@ def speed_vs_error(args, device, rng):
         for name, lim in configs:
             if name.startswith("separation"):
                 out = wp.zeros(n, dtype=wp.int32, device=device)
+                deferred = wp.zeros(n, dtype=wp.int32, device=device)
 
-                def launch(out=out, prefilter=lim):
-                    wp.launch(ke.eval_ellipsoid_separation, dim=n, inputs=[*wpairs, prefilter], outputs=[out], device=device)
+                def launch(out=out, deferred=deferred, prefilter=lim):
+                    mode = ke.SEPARATION_MODE_FILTERED  # the simulation's test: float32 filter, float64 chain when undecided
+                    wp.launch(ke.eval_ellipsoid_separation_mode, dim=n, inputs=[*wpairs, prefilter, mode], outputs=[out, deferred], device=device)
 
                 t = timed(launch, args.repeat, device)
                 rows.append(dict(case=f"{sa}-{sb}", measure=name, limits="-", ns_per_pair=1e9 * t / n,

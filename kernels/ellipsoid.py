@@ -1079,39 +1079,6 @@ def eval_ellipsoid_overlap(
     iters_out[i] = iters
 
 
-@wp.kernel
-def eval_ellipsoid_separation(
-    # Pairs:
-    pos_a: wp.array[wp.vec3],
-    quat_a: wp.array[wp.quat],
-    axes_a: wp.array[wp.vec3],
-    pos_b: wp.array[wp.vec3],
-    quat_b: wp.array[wp.quat],
-    axes_b: wp.array[wp.vec3],
-    # Options:
-    use_prefilter: int,
-    # Outputs:
-    separated_out: wp.array[wp.int32],
-):
-    """Separation flag only: capsule prefilter (if ``use_prefilter``) then the algebraic test."""
-    i = wp.tid()
-    ca = pos_a[i]
-    qa = quat_a[i]
-    ha = axes_a[i]
-    cb = pos_b[i]
-    qb = quat_b[i]
-    hb = axes_b[i]
-    sep = int(0)
-    gap, sa, sb = capsule_gap_local(cb - ca, qa, ha, qb, hb)
-    if use_prefilter != 0 and gap > 0.0:
-        sep = 1
-    if sep == 0:
-        s, deferred = separation_decide(ca, qa, ha, cb, qb, hb)
-        if s:
-            sep = 1
-    separated_out[i] = sep
-
-
 SEPARATION_MODE_F64 = wp.constant(0)  # the float64 Sturm chain on every pair
 SEPARATION_MODE_FILTERED = wp.constant(1)  # float32 filter, float64 chain for the deferred pairs
 SEPARATION_MODE_FILTER_ONLY = wp.constant(2)  # the filter's verdict alone (-1: deferred)
