@@ -25,6 +25,7 @@ import warp as wp
 if not __package__:  # run as a file (python benchmarks/<name>.py): the repository root on the path
     sys.path.append(str(Path(__file__).resolve().parents[1]))
 from benchmarks import harness  # noqa: E402
+from warpmag.fields import CuboidMagnet  # noqa: E402
 from warpmag.render import Camera, Renderer, RenderScene  # noqa: E402
 
 
@@ -56,7 +57,7 @@ def run(device: str, counts: list[int], width: int, frames: int, aa: int, height
         plate_z=0.0,
         plate_size=(0.12, 0.08),
         plate_thickness=1e-3,
-        sources=[{"type": "cuboid", "center": [0, 0, -0.008], "dimensions": [0.06, 0.012, 0.01], "polarization": [0.38, 0, 0]}],
+        sources=[CuboidMagnet([0, 0, -0.008], [0.06, 0.012, 0.01], [0.38, 0, 0])],
     )
     camera = Camera.top_down(scene.bounds(), width=width, height=height)
     renderer = Renderer(device)

@@ -62,7 +62,7 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
-MU0_OVER_4PI = wp.constant(1.0e-7)  # mu0 / (4 pi) [T·m/A], with mu0 = 4 pi 1e-7 T·m/A
+from .math import MU_0_OVER_4PI as MU0_OVER_4PI  # noqa: E402  mu0 / (4 pi) [T·m/A]
 DIPOLE_R_MIN = wp.constant(1.0e-12)  # [m] separations below this give zero (self term, coincident points)
 
 NEAR_RULE_BLOCK = wp.constant(0)  # Omega = the 3x3x3 cell block around the particle's cell

@@ -69,7 +69,7 @@ from warpmag.kernels import dipole as kdip
 
 wp.set_module_options({"enable_backward": False})
 
-MU0_OVER_4PI = wp.constant(1.0e-7)  # mu0 / (4 pi) [T·m/A]
+from warpmag.kernels.math import MU_0_OVER_4PI as MU0_OVER_4PI  # noqa: E402  mu0 / (4 pi) [T·m/A]
 CHARGE_PAIR_L_FLOOR = wp.constant(1.0e-3)  # minimum half-length l as a fraction of the long semi-axis a [-]
 CHARGE_R_MIN = wp.constant(1.0e-12)  # [m] charge-charge separations below this contribute nothing
 CHARGE_F32_REACH = wp.constant(25.0)  # [-] pair force in float32 where |r| <= this times the shorter half-length (module docstring)

@@ -7,7 +7,7 @@ A superposition is three kernel parameters, built by ``warpmag.fields.Superposit
 
 * ``source_kind: wp.array[wp.int32]`` one code per source (``KIND_*`` below),
 * ``source_data: wp.array[wp.float32]`` ``SOURCE_STRIDE`` floats per source, laid out as
-  ``warpmag.fields.<Source>._record`` writes them,
+  ``warpmag.fields.<Source>.record_layout`` names them,
 * ``source_count: int`` (0 is fine: the loop does not run and B = 0).
 
 Any kernel can call :func:`eval_field`, :func:`eval_field_gradient` or
@@ -21,6 +21,8 @@ import math
 
 import warp as wp
 
+from .math import MU_0, MU_0_OVER_4PI
+
 wp.set_module_options({"enable_backward": False})
 
 SOURCE_STRIDE = wp.constant(16)  # floats per source record
@@ -30,9 +32,8 @@ KIND_WIRE = wp.constant(2)
 KIND_LOOP = wp.constant(3)
 KIND_SHEET = wp.constant(4)
 KIND_CUBOID = wp.constant(5)
+KIND_SPHERE = wp.constant(6)
 
-MU_0 = wp.constant(4.0e-7 * math.pi)  # [T·m/A]
-MU_0_OVER_4PI = wp.constant(1.0e-7)  # [T·m/A]
 PI = wp.constant(math.pi)
 # Bulirsch/AGM stopping rule: at exit the relative gap is < 2e-4, and the next (quadratic) step
 # would change the result by ~1e-9, below float32 resolution.
@@ -426,7 +427,17 @@ def cuboid_field_gradient(center: wp.vec3, q: wp.quat, half: wp.vec3, pol: wp.ve
     return wp.quat_rotate(q, b), rot * g * wp.transpose(rot)
 
 
-ALL_KINDS = (KIND_UNIFORM, KIND_DIPOLE, KIND_WIRE, KIND_LOOP, KIND_SHEET, KIND_CUBOID)
+@wp.func
+def sphere_field_gradient(center: wp.vec3, pol: wp.vec3, radius: float, x: wp.vec3):
+    """Uniformly magnetised sphere, polarization ``pol`` = mu0 M [T]: B = 2/3 J and G = 0 inside
+    (r < R); outside, the point dipole of moment m = J (4/3 pi R^3) / mu0 = J R^3 / (3 mu0/(4 pi))."""
+    r = x - center
+    if wp.dot(r, r) < radius * radius:
+        return (2.0 / 3.0) * pol, wp.mat33(0.0)
+    return dipole_field_gradient(center, pol * (radius * radius * radius / (3.0 * MU_0_OVER_4PI)), x)
+
+
+ALL_KINDS = (KIND_UNIFORM, KIND_DIPOLE, KIND_WIRE, KIND_LOOP, KIND_SHEET, KIND_CUBOID, KIND_SPHERE)
 """Every ``KIND_*`` code."""
 
 
@@ -467,6 +478,9 @@ def source_dispatch(kinds: tuple):
             if kind == KIND_CUBOID:
                 q = wp.quat(data[base + 3], data[base + 4], data[base + 5], data[base + 6])
                 return cuboid_field_gradient(_rec3(data, base, 0), q, _rec3(data, base, 7), _rec3(data, base, 10), x, want_grad)
+        if wp.static(KIND_SPHERE in has):
+            if kind == KIND_SPHERE:
+                return sphere_field_gradient(_rec3(data, base, 0), _rec3(data, base, 3), data[base + 6], x)
         return wp.vec3(0.0), wp.mat33(0.0)
 
     return source_field_gradient

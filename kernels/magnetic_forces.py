@@ -26,10 +26,10 @@ import math
 import warp as wp
 
 from .magnetize import moment_saturated
+from .math import MU_0
 
 wp.set_module_options({"enable_backward": False})
 
-MU_0 = wp.constant(4.0e-7 * math.pi)  # [T m / A]
 FOUR_THIRDS_PI = wp.constant(4.0 * math.pi / 3.0)
 MODEL_SOFT = wp.constant(0)
 MODEL_SATURATED = wp.constant(1)

@@ -3,9 +3,15 @@
 Quaternions are Warp's ``(x, y, z, w)``, body to world. See ``warpmag.kernels`` for all conventions.
 """
 
+import math
+
 import warp as wp
 
 wp.set_module_options({"enable_backward": False})
+
+# the device's only definition of mu0 (warpmag.constants is the host's; kernels import no host code)
+MU_0_OVER_4PI = wp.constant(1.0e-7)  # mu0 / (4 pi) [T·m/A]
+MU_0 = wp.constant(4.0 * math.pi * MU_0_OVER_4PI)  # [T·m/A], the same float64 as 4.0e-7 * pi
 
 
 @wp.func

@@ -17,12 +17,14 @@ Colours passed in (``colors``, the helpers below) are display (sRGB) values in [
 from __future__ import annotations
 
 import math
-import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import warp as wp
+
+from warpmag.drawing import RenderScene
+from warpmag.rotation import quat_to_matrix
 
 from . import splat
 from .camera import Camera
@@ -34,7 +36,6 @@ PAPER_COLOR = (0.93, 0.91, 0.86)
 """Plate colour (sRGB): off-white paper."""
 
 COPPER_COLOR = (0.98, 0.80, 0.72)
-SOLENOID_DRAWN_TURNS = 10  # a solenoid (a current sheet in the physics) is drawn as this many turns
 """Coil and wire colour (sRGB), as a metallic specular tint."""
 
 # (roughness, metallic, paper grain amplitude)
@@ -84,9 +85,7 @@ def color_by_alignment(orientations, field_dirs, cmap: str = "viridis") -> np.nd
         sRGB colours in [0, 1], shape (N, 3).
     """
     q = np.asarray(orientations, dtype=np.float64).reshape(-1, 4)
-    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    # first column of the rotation matrix: the body x axis in world
-    axis = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)], axis=-1)
+    axis = quat_to_matrix(q)[:, :, 0]  # the body x axis in world
     axis /= np.maximum(np.linalg.norm(axis, axis=-1, keepdims=True), 1e-300)
     f = np.broadcast_to(np.asarray(field_dirs, dtype=np.float64), axis.shape)
     f = f / np.maximum(np.linalg.norm(f, axis=-1, keepdims=True), 1e-300)
@@ -122,94 +121,38 @@ def srgb_to_linear(c) -> np.ndarray:
     return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
 
 
-@dataclass
-class RenderScene:
-    """What the renderer draws besides the particles.
-
-    Attributes:
-        plate_z: Height of the plate's top surface [m].
-        plate_size: Full (x, y) extent of the plate [m], centred on the origin.
-        plate_thickness: Plate thickness [m]; the plate occupies [plate_z - thickness, plate_z].
-        sources: Field sources as dicts with a ``"type"`` key, in the scene-file schema:
-            ``cuboid`` {center, dimensions, polarization (local frame, T), rotation (x, y, z, w)?},
-            ``cylinder`` {center, axis, diameter, height, polarization (T, along axis)},
-            ``loop`` {center, normal, radius, current}, ``solenoid`` {center, axis, radius,
-            length, turns, current}, ``wire`` {start, end, current, radius?}, ``dipole``
-            {center, moment}, ``uniform`` {B} (not drawn).
-    """
-
-    plate_z: float = 0.0
-    plate_size: tuple[float, float] = (0.1, 0.1)
-    plate_thickness: float = 1.0e-3
-    sources: list[dict] = field(default_factory=list)
-
-    @classmethod
-    def from_toml(cls, text: str) -> "RenderScene":
-        """Build from a scene TOML text (its ``[plate]`` table and ``[[sources]]`` array)."""
-        return cls.from_dict(tomllib.loads(text))
-
-    @classmethod
-    def from_dict(cls, data: dict) -> "RenderScene":
-        """Build from a scene's parsed TOML tables (``plate`` and ``sources``)."""
-        plate = data.get("plate", {})
-        return cls(
-            plate_z=float(plate.get("z", 0.0)),
-            plate_size=tuple(float(v) for v in plate.get("size", (0.1, 0.1))),
-            plate_thickness=float(plate.get("thickness", 1.0e-3)),
-            sources=[dict(s) for s in data.get("sources", [])],
-        )
-
-    def bounds(self, include_sources: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """Axis-aligned (lo, hi) [m] of the plate (and optionally of the drawn sources)."""
-        hx, hy = 0.5 * self.plate_size[0], 0.5 * self.plate_size[1]
-        lo = np.array([-hx, -hy, self.plate_z - self.plate_thickness])
-        hi = np.array([hx, hy, self.plate_z + self.plate_thickness])
-        if include_sources:
-            prims = scene_primitives(self)
-            for kind, c, q, size in zip(prims["kind"], prims["center"], prims["quat"], prims["size"]):
-                lo = np.minimum(lo, np.asarray(c) - _prim_half_extent(kind, q, size))
-                hi = np.maximum(hi, np.asarray(c) + _prim_half_extent(kind, q, size))
-        return lo, hi
-
-
 # --------------------------------------------------------------------------------------------
 # Scene -> analytic primitives
 # --------------------------------------------------------------------------------------------
 
-
-def _quat_z_to(axis) -> np.ndarray:
-    """Quaternion (x, y, z, w) rotating +z onto the unit vector along ``axis``."""
-    a = np.asarray(axis, dtype=np.float64)
-    a = a / np.linalg.norm(a)
-    z = np.array([0.0, 0.0, 1.0])
-    c = float(np.dot(z, a))
-    if c < -1.0 + 1e-12:
-        return np.array([1.0, 0.0, 0.0, 0.0])
-    v = np.cross(z, a)
-    q = np.array([v[0], v[1], v[2], 1.0 + c])
-    return q / np.linalg.norm(q)
+_MATERIALS = {
+    # Primitive.material: (colour (sRGB), (roughness, metallic, grain))
+    "magnet": ((0.8, 0.8, 0.8), MAGNET_MATERIAL),
+    "copper": (COPPER_COLOR, COPPER_MATERIAL),
+}
 
 
-def _quat_rotate(q, v) -> np.ndarray:
-    x, y, z, w = (float(t) for t in q)
-    u = np.array([x, y, z])
-    v = np.asarray(v, dtype=np.float64)
-    return v + 2.0 * np.cross(u, np.cross(u, v) + w * v)
-
-
-def _prim_half_extent(kind, quat, size) -> np.ndarray:
-    """World axis-aligned half extent [m] of one primitive from ``scene_primitives``."""
-    rot = np.stack([_quat_rotate(quat, e) for e in np.eye(3)], axis=1)
-    if kind == splat.PRIM_BOX:
-        return np.abs(rot) @ np.asarray(size, dtype=np.float64)
-    if kind == splat.PRIM_TUBE:
-        axis = rot[:, 2]
-        return size[2] * np.abs(axis) + size[0] * np.sqrt(np.maximum(1.0 - axis * axis, 0.0))
-    return np.full(3, float(size[0]))
+def _lower(p) -> tuple[int, tuple]:
+    """A ``warpmag.drawing.Primitive`` as the renderer's (kind, size): a box, a sphere, or a
+    tube (outer radius, inner radius, half height) for cylinders (inner radius 0), tubes and tori
+    (the torus's bounding tube)."""
+    s = p.size
+    if p.shape == "box":
+        return splat.PRIM_BOX, s
+    if p.shape == "sphere":
+        return splat.PRIM_SPHERE, (s[0], 0.0, 0.0)
+    if p.shape == "cylinder":
+        return splat.PRIM_TUBE, (s[0], 0.0, s[1])
+    if p.shape == "tube":
+        return splat.PRIM_TUBE, s
+    if p.shape == "torus":
+        return splat.PRIM_TUBE, (s[0] + s[1], s[0] - s[1], s[1])
+    raise ValueError(f"unknown primitive shape {p.shape!r}")
 
 
 def scene_primitives(scene: RenderScene | None) -> dict[str, list]:
-    """Lower a ``RenderScene`` to the renderer's box / tube / sphere primitives (host lists).
+    """Lower a ``RenderScene`` (the plate and each source's ``primitives``) to the renderer's
+    box / tube / sphere primitives (host lists).
 
     Returns a dict of equal-length lists: kind, center, quat (x, y, z, w), size, pole (world
     direction of the north pole or zero), color (sRGB), material.
@@ -228,57 +171,17 @@ def scene_primitives(scene: RenderScene | None) -> dict[str, list]:
 
     if scene is None:
         return out
-    ident = (0.0, 0.0, 0.0, 1.0)
     t = scene.plate_thickness
     add(
         splat.PRIM_BOX,
         (0.0, 0.0, scene.plate_z - 0.5 * t),
-        ident,
+        (0.0, 0.0, 0.0, 1.0),
         (0.5 * scene.plate_size[0], 0.5 * scene.plate_size[1], 0.5 * t),
     )
-    for src in scene.sources:
-        kind = src["type"]
-        if kind == "cuboid":
-            q = src.get("rotation") or ident
-            pol = np.asarray(src["polarization"], dtype=np.float64)
-            pole = _quat_rotate(q, pol / np.linalg.norm(pol)) if np.linalg.norm(pol) > 0 else np.zeros(3)
-            half = 0.5 * np.asarray(src["dimensions"], dtype=np.float64)
-            add(splat.PRIM_BOX, src["center"], q, half, pole, (0.8, 0.8, 0.8), MAGNET_MATERIAL)
-        elif kind == "cylinder":
-            axis = np.asarray(src["axis"], dtype=np.float64)
-            axis = axis / np.linalg.norm(axis)
-            pole = axis * np.sign(float(src["polarization"]))
-            size = (0.5 * float(src["diameter"]), 0.0, 0.5 * float(src["height"]))
-            add(splat.PRIM_TUBE, src["center"], _quat_z_to(axis), size, pole, (0.8, 0.8, 0.8), MAGNET_MATERIAL)
-        elif kind == "loop":
-            r = float(src["radius"])
-            w = 0.05 * r  # drawn wire half thickness: the loop has no physical wire radius
-            add(splat.PRIM_TUBE, src["center"], _quat_z_to(src["normal"]), (r + w, r - w, w), color=COPPER_COLOR, material=COPPER_MATERIAL)
-        elif kind == "solenoid":
-            # drawn as spaced turns, so a plate through the coil stays visible inside it
-            r = float(src["radius"])
-            length = float(src["length"])
-            axis = np.asarray(src["axis"], dtype=np.float64)
-            axis = axis / np.linalg.norm(axis)
-            turns = SOLENOID_DRAWN_TURNS
-            w = min(0.06 * r, 0.25 * length / turns)  # drawn wire half thickness
-            q = _quat_z_to(axis)
-            for k in range(turns):
-                c = np.asarray(src["center"], dtype=np.float64) + axis * length * ((k + 0.5) / turns - 0.5)
-                add(splat.PRIM_TUBE, c, q, (r + w, r - w, w), color=COPPER_COLOR, material=COPPER_MATERIAL)
-        elif kind == "wire":
-            a, b = np.asarray(src["start"], float), np.asarray(src["end"], float)
-            size = (float(src.get("radius", 1.0e-3)), 0.0, 0.5 * float(np.linalg.norm(b - a)))
-            add(splat.PRIM_TUBE, 0.5 * (a + b), _quat_z_to(b - a), size, color=COPPER_COLOR, material=COPPER_MATERIAL)
-        elif kind == "dipole":
-            m = np.asarray(src["moment"], dtype=np.float64)
-            r = 0.025 * min(scene.plate_size)
-            pole = m / np.linalg.norm(m) if np.linalg.norm(m) > 0 else np.zeros(3)
-            add(splat.PRIM_SPHERE, src["center"], ident, (r, 0.0, 0.0), pole, (0.8, 0.8, 0.8), MAGNET_MATERIAL)
-        elif kind == "uniform":
-            continue
-        else:
-            raise ValueError(f"unknown source type {kind!r}")
+    for _, p in scene.primitives():
+        kind, size = _lower(p)
+        color, material = _MATERIALS[p.material]
+        add(kind, p.center, p.rotation, size, p.pole, color, material)
     return out
 
 
@@ -666,7 +569,8 @@ def render_h5md_frame(h5_path, frame: int, camera: Camera | None = None, scene: 
 
     ``camera`` defaults to ``Camera.top_down`` of the plate at 1024 px wide.
     """
-    from warpmag.io_usd import read_h5md_frame, read_h5md_scene
+    from warpmag.drawing import read_h5md_scene
+    from warpmag.io_h5md import read_h5md_frame
 
     pos, quat, axes, _, _ = read_h5md_frame(h5_path, frame)
     if scene is None:

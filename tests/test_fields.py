@@ -5,6 +5,7 @@ the Frobenius norm |G - G_ref| / |G_ref|. Points exactly on a singular set (magn
 wire, loop) are never used; points near them are.
 """
 
+import magpylib as magpy
 import magpylib.func as mpf
 import numpy as np
 import pytest
@@ -16,6 +17,7 @@ from warpmag.fields import (
     CurrentLoop,
     CylinderMagnet,
     Dipole,
+    MagnetizedSphere,
     Solenoid,
     Superposition,
     UniformField,
@@ -79,6 +81,11 @@ def _pairs():
             lambda p: mpf.dipole_field("B", p, [0.1, 0.2, -0.3], positions=CENTER),
             0.01,
         ),
+        "sphere": (
+            MagnetizedSphere(CENTER, 0.02, [0.3, -0.5, 1.1]),
+            lambda p: magpy.magnet.Sphere(polarization=[0.3, -0.5, 1.1], diameter=0.02, position=CENTER).getB(p),
+            0.008,  # random points within 2.5 x 0.008 of the centre: 6 % of them inside
+        ),
     }
 
 
@@ -122,10 +129,15 @@ def _near_singular_points():
         [0.5 * (s + e) + 1e-7 * n1, 0.5 * (s + e) + 1e-5 * n1, e + 1e-6 * n1 + 1e-6 * u, s + 1e-4 * n1]
     )
     pts["dipole"] = CENTER + np.array([[1e-6, 0, 0], [0, 0, 1e-3], [1e-4, -2e-4, 3e-4]])
+    # sphere (radius 0.01): just inside and just outside its surface, and at its centre
+    d = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.3, -0.4, 0.5], [-0.6, 0.2, 0.1]])
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    shell = [0.01 * (1 - 1e-6), 0.01 * (1 + 1e-6), 0.01 * (1 - 1e-4), 0.01 * (1 + 1e-4)]
+    pts["sphere"] = np.vstack([CENTER + r * d for r in shell] + [CENTER[None]])
     return pts
 
 
-@pytest.mark.parametrize("name", ["cuboid", "cylinder", "loop", "wire", "dipole"])
+@pytest.mark.parametrize("name", ["cuboid", "cylinder", "loop", "wire", "dipole", "sphere"])
 def test_field_matches_magpylib_random_points(name):
     """Match magpylib's B at random points around each source."""
     rng = np.random.default_rng(42)
@@ -134,7 +146,7 @@ def test_field_matches_magpylib_random_points(name):
     assert _rel(src.field(p), ref_fn(p)) < REF_TOL
 
 
-@pytest.mark.parametrize("name", ["cuboid", "cylinder", "loop", "wire", "dipole"])
+@pytest.mark.parametrize("name", ["cuboid", "cylinder", "loop", "wire", "dipole", "sphere"])
 def test_field_matches_magpylib_near_singular_sets(name):
     """Match magpylib on loop axes, close to wires, in cuboid edge planes and near cylinder rims."""
     src, ref_fn, _ = _pairs()[name]
@@ -234,6 +246,31 @@ def test_gradient_matches_finite_difference_of_magpylib(name):
     p = _points_away_from_singular_sets(src, rng, 200, size)
     g_ref = _fd_gradient(ref_fn, p, 1.0e-6 * size)
     assert _rel_g(src.gradient(p), g_ref) < FD_TOL
+
+
+def test_sphere_field_inside_outside_and_gradient():
+    """Check the magnetised sphere against magpylib on random points inside and outside (both
+    present), its uniform interior 2/3 J, and its gradient against central differences of
+    magpylib's field: zero inside, the dipole's outside."""
+    rng = np.random.default_rng(42)
+    src, ref_fn, size = _pairs()["sphere"]
+    p = _random_points(rng, 400, size)
+    r = np.linalg.norm(p - CENTER, axis=1)
+    inside = r < src.radius
+    assert 10 < inside.sum() < 390  # both sides are sampled
+    assert _rel(src.field(p), ref_fn(p)) < REF_TOL
+    np.testing.assert_allclose(src.field(p[inside]), np.broadcast_to(2.0 / 3.0 * src.polarization, (inside.sum(), 3)), rtol=1e-14)
+    q = _points_away_from_singular_sets(src, rng, 300, size)
+    qin = np.linalg.norm(q - CENTER, axis=1) < src.radius
+    assert qin.sum() > 5 and (~qin).sum() > 100
+    g = src.gradient(q)
+    g_ref = _fd_gradient(ref_fn, q, 1.0e-6 * size)
+    assert np.all(g[qin] == 0.0)
+    assert np.abs(g_ref[qin]).max() < FD_TOL * np.linalg.norm(g_ref[~qin], axis=(1, 2)).min()
+    assert _rel_g(g[~qin], g_ref[~qin]) < FD_TOL
+    # outside, exactly a point dipole of moment J V / mu0
+    dip = Dipole(CENTER, np.asarray(src.polarization) * (4.0 / 3.0 * np.pi * src.radius**3) / MU_0)
+    np.testing.assert_allclose(src.gradient(q[~qin]), dip.gradient(q[~qin]), rtol=1e-12, atol=1e-12 * np.abs(g[~qin]).max())
 
 
 def test_solenoid_gradient_matches_finite_difference():
@@ -367,7 +404,7 @@ def _float32_resolvable(src, p, size):
     return keep
 
 
-@pytest.mark.parametrize("name", ["cuboid", "cylinder", "loop", "solenoid", "wire", "dipole", "uniform"])
+@pytest.mark.parametrize("name", ["cuboid", "cylinder", "loop", "solenoid", "wire", "dipole", "uniform", "sphere"])
 def test_device_matches_float64_reference(device, name):
     """Match the float64 host B and G with the float32 device superposition, near and far."""
     rng = np.random.default_rng(42)
@@ -448,6 +485,7 @@ def test_source_from_config_builds_each_kind():
         "wire": (Wire, {"start": [0, 0, -1], "end": [0, 0, 1], "current": 5.0}),
         "dipole": (Dipole, {"center": [0, 0, 0.1], "moment": [0, 0, 1.0]}),
         "uniform": (UniformField, {"B": [0, 0, 0.01]}),
+        "sphere": (MagnetizedSphere, {"center": [0, 0, -0.01], "diameter": 0.01, "polarization": [0, 0, 1.2]}),
     }  # fmt: skip
     for kind, (cls, params) in cases.items():
         src = source_from_config(kind, params)
@@ -456,6 +494,63 @@ def test_source_from_config_builds_each_kind():
     with pytest.raises(ValueError):
         source_from_config("loop", {"center": [0, 0, 0], "normal": [0, 0, 1], "radius": 0.01})
     with pytest.raises(ValueError):
-        source_from_config("wire", {"start": [0, 0, 0], "end": [0, 0, 1], "current": 1.0, "radius": 0.1})
+        source_from_config("wire", {"start": [0, 0, 0], "end": [0, 0, 1], "current": 1.0, "diameter": 0.1})
     with pytest.raises(ValueError):
         source_from_config("toroid", {})
+
+
+SPHERE_SCENE = """
+[plate]
+size = [0.02, 0.02]
+
+[particles]
+count = 40
+shapes = [{ a = 0.4e-3, b = 0.1e-3, c = 0.1e-3 }]
+
+[output]
+frames = 1
+
+[[sources]]
+type = "sphere"
+center = [0.0, 0.0, -0.006]
+diameter = 0.008
+polarization = [0.0, 0.0, 1.2]
+"""
+
+
+def test_sphere_scene_validates_runs_renders_and_exports(tmp_path):
+    """A scene with a magnetised sphere: validated (and its bad keys reported), the filings are
+    magnetised by its field, its trajectory renders with the sphere drawn and exports to USD."""
+    from pxr import Usd, UsdGeom
+
+    from warpmag import Simulation
+    from warpmag.drawing import read_h5md_scene
+    from warpmag.io_usd import export_usd
+    from warpmag.render import scene_primitives, splat
+    from warpmag.render.frames import render_trajectory_frame
+    from warpmag.scene import SceneError, parse_scene
+
+    scene = parse_scene(SPHERE_SCENE)
+    (src,) = scene.field.sources()
+    assert isinstance(src, MagnetizedSphere) and src.radius == 0.004
+    for bad, key in (("diameter = 0.008", "diameter = -0.008"), ("diameter = 0.008", "diameter = 0.008\nradius = 0.004")):
+        with pytest.raises(SceneError, match=r"sources\[0\]\.(diameter|radius)"):
+            parse_scene(SPHERE_SCENE.replace(bad, key))
+    sim = Simulation(scene, device="cpu", seed=0)
+    sim.run(steps=3, progress=False, out_dir=tmp_path, frames=1)
+    pos, mom = sim.state.positions.astype(np.float64), sim.state.moments.astype(np.float64)
+    b = src.field(pos)
+    # soft iron in the sphere's field: every moment leans along the local field
+    cos = np.sum(mom * b, axis=1) / (np.linalg.norm(mom, axis=1) * np.linalg.norm(b, axis=1))
+    assert np.all(cos > 0.0)
+    traj = tmp_path / "trajectory.h5"
+    rscene = read_h5md_scene(traj)
+    prims = scene_primitives(rscene)
+    k = prims["kind"].index(splat.PRIM_SPHERE)
+    assert prims["size"][k][0] == pytest.approx(0.004) and prims["pole"][k] == (0.0, 0.0, 1.0)
+    img = render_trajectory_frame(traj, -1, "oblique", 64, None, "alignment", 1, False, "cpu")
+    assert img.shape == (48, 64, 3) and img.std() > 0
+    stage = Usd.Stage.Open(str(export_usd(traj, tmp_path / "t.usda")))
+    body = stage.GetPrimAtPath("/World/Sources/sphere_0/Body")
+    assert body.IsA(UsdGeom.Sphere) and UsdGeom.Sphere(body).GetRadiusAttr().Get() == pytest.approx(0.004)
+    assert stage.GetPrimAtPath("/World/Sources/sphere_0/NorthArrow").IsValid()

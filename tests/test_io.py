@@ -146,7 +146,7 @@ def test_read_scene_returns_the_run_scene_or_names_the_file(device, tmp_path):
     overrides (for the metric, the figures and the renderer's plate); a file without it raises a
     SceneError that names the file."""
     from warpmag.io_h5md import read_scene
-    from warpmag.io_usd import read_h5md_scene
+    from warpmag.drawing import read_h5md_scene
 
     over = {"particles.count": 7, "plate.size": [0.15, 0.09]}
     sim = warpmag.Simulation(warpmag.load_scene("bar_magnet", overrides=over), device=device)

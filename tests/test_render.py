@@ -7,6 +7,7 @@ import pytest
 import warp as wp
 from scipy.spatial.transform import Rotation
 
+from warpmag.fields import CuboidMagnet
 from warpmag.render import Camera, Renderer, RenderScene, color_by_alignment, colormap, save_animation, save_png
 
 # Pixel-centre sampling of a smooth silhouette misclassifies O(perimeter) boundary pixels at
@@ -227,7 +228,7 @@ def test_cuboid_pole_colours(device):
         plate_z=-0.2,
         plate_size=(1.0, 1.0),
         plate_thickness=0.01,
-        sources=[{"type": "cuboid", "center": [0, 0, 0], "dimensions": [0.6, 0.3, 0.2], "polarization": [0.0, 0.4, 0.0], "rotation": [0, 0, math.sin(math.pi / 4), math.cos(math.pi / 4)]}],
+        sources=[CuboidMagnet([0, 0, 0], [0.6, 0.3, 0.2], [0.0, 0.4, 0.0], [0, 0, math.sin(math.pi / 4), math.cos(math.pi / 4)])],
     )
     cam = Camera.top_down(scene.bounds(), width=32, height=32, margin=0.0)
     img = Renderer(device).render(np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((0, 3)), scene, cam, aa=1, shadows=False).astype(int)

@@ -6,8 +6,10 @@ import pytest
 from pxr import Usd, UsdGeom, UsdValidation
 from scipy.spatial.transform import Rotation
 
-from warpmag.io_usd import WriterUSD, export_usd, h5md_frame_count, read_h5md_frame, read_h5md_scene, warp_quats_to_usd
-from warpmag.render import RenderScene
+from warpmag.drawing import RenderScene, read_h5md_scene
+from warpmag.io_h5md import h5md_frame_count, read_h5md_frame
+from warpmag.io_usd import WriterUSD, export_usd, warp_quats_to_usd
+from warpmag.scene import parse_scene
 
 # quath stores half floats: 11-bit significand, so |q_k| <= 1 rounds within 2^-11.
 QUAT_ATOL = 2.0**-11
@@ -98,7 +100,7 @@ def test_read_h5md_frames(trajectory):
         np.testing.assert_array_equal(a, axes)
         assert step == steps[k] and time == times[k]
     scene = read_h5md_scene(path)
-    assert scene.plate_size == (0.12, 0.08) and [s["type"] for s in scene.sources][:2] == ["cuboid", "solenoid"]
+    assert scene.plate_size == (0.12, 0.08) and [s.type_name for s in scene.sources][:2] == ["cuboid", "solenoid"]
 
 
 def test_warp_quaternion_becomes_real_first():
@@ -168,7 +170,7 @@ def test_render_h5md_frame_matches_direct_render(trajectory):
     from warpmag.render import Camera, render_frame, render_h5md_frame
 
     path, pos, quat, axes, _, _ = trajectory
-    scene = RenderScene.from_toml(SCENE_TOML)
+    scene = RenderScene.from_scene(parse_scene(SCENE_TOML))
     cam = Camera.top_down(scene.bounds(), width=48)
     from_file = render_h5md_frame(path, 1, camera=cam, aa=1, device="cpu")
     direct = render_frame(pos[1], quat[1], axes, scene, cam, aa=1, device="cpu")

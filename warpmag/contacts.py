@@ -8,7 +8,8 @@ import warp as wp
 from .kernels import colliders as kcol
 from .kernels import contact as kcontact
 from .kernels import ellipsoid as kell
-from .solver import contact_masses
+from .mass_scaling import contact_masses
+from .rotation import quat_z_to as _quat_z_to
 
 __all__ = ["hash_grid_dims", "ContactStage", "ColliderStage", "CONTACT_METHODS", "collider_arrays", "build_collider_stage"]
 
@@ -80,7 +81,7 @@ class ContactStage:
         self.model = model
         n = model.particle_count
         dev = model.device
-        self.a_max = float(model.semi_axes_np[:, 0].max()) if n else 0.0
+        self.a_max = model.max_semi_axis if n else 0.0
         self.cell = 2.0 * self.a_max
         cfg = model.scene.contact
         self.method = CONTACT_METHODS[cfg.method]
@@ -327,18 +328,6 @@ def collider_arrays(scene) -> dict[str, np.ndarray]:
         "quat": np.asarray(quats, dtype=np.float64).reshape(k, 4),
         "size": np.asarray(sizes, dtype=np.float64).reshape(k, 3),
     }
-
-
-def _quat_z_to(axis: np.ndarray) -> np.ndarray:
-    """Unit quaternion (x, y, z, w) rotating body z onto ``axis``."""
-    d = np.asarray(axis, float) / np.linalg.norm(axis)
-    z = np.array([0.0, 0.0, 1.0])
-    c = float(np.dot(z, d))
-    if c < -1.0 + 1e-12:
-        return np.array([1.0, 0.0, 0.0, 0.0])  # half turn about x
-    v = np.cross(z, d)
-    q = np.array([v[0], v[1], v[2], 1.0 + c])
-    return q / np.linalg.norm(q)
 
 
 class ColliderStage:

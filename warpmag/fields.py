@@ -27,7 +27,10 @@ derives them. In short:
 * finite straight wire: Hanson & Hirshman (2002), with ``R_i + R_f - L`` summed from two
   positive, cancellation-free parts; analytic gradient. An open segment is not a closed
   circuit, so its gradient alone is not symmetric; a closed chain of wires is;
-* point dipole, uniform field: closed forms.
+* point dipole, uniform field, magnetised sphere (a dipole outside, 2/3 J inside): closed forms.
+
+Each source type is one class (kind, scene table, device record, host maths, drawing): see
+:class:`Source`.
 
 Units: SI. Magnets take the polarization ``J = mu0 M`` [T]; coils and wires the current [A];
 dipoles the moment [A·m²]. Inside a magnet ``B = mu0 (H + M)``; outside, ``H = B / mu0``.
@@ -39,21 +42,25 @@ from __future__ import annotations
 import abc
 import math
 from dataclasses import dataclass
+from typing import Annotated, ClassVar, Literal
 
 import numpy as np
+from pydantic import Field, field_validator, model_validator
 
-MU_0 = 4.0e-7 * math.pi
-"""Vacuum permeability [T·m/A] (the classical 4π·1e-7; CODATA differs by 5e-10 relative)."""
+from warpmag.kernels import fields as _kf
 
-SOURCE_STRIDE = 16
+from .constants import MU_0
+from .primitives import Primitive
+from .rotation import quat_rotate, quat_to_matrix, quat_z_to
+from .schema import FiniteFloat, PositiveFloat, Quat, Strict, Vec3, nonzero
+
+SOURCE_STRIDE = _kf.SOURCE_STRIDE
 """Number of float32 slots per source record in :attr:`DeviceField.source_data`."""
 
-KIND_UNIFORM = 0
-KIND_DIPOLE = 1
-KIND_WIRE = 2
-KIND_LOOP = 3
-KIND_SHEET = 4  # finite cylindrical current sheet: solenoid, or axially magnetised cylinder
-KIND_CUBOID = 5
+SOURCE_CLASSES: dict[str, type[Source]] = {}
+"""Every source type by its scene-file name (``type = "..."``), in the order the classes are
+defined; each class registers itself (``Source.__init_subclass__``). The scene schema, the
+scene-format reference and ``source_from_config`` are built from it."""
 
 _CEL_TOL = 1.0e-8  # Bulirsch stopping rule; quadratic convergence gives ~1e-16 at exit
 
@@ -92,18 +99,6 @@ def _positive(x, name: str) -> float:
     if not (x > 0.0 and math.isfinite(x)):
         raise ValueError(f"{name} must be positive and finite, got {x!r}")
     return x
-
-
-def quat_to_matrix(q) -> np.ndarray:
-    """Rotation matrix (body to world) of a Warp-order ``(x, y, z, w)`` quaternion (normalised here)."""
-    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def _cel(kc, p, c, s):
@@ -353,9 +348,45 @@ def _cuboid_core_z(p, half):
 
 
 class Source(abc.ABC):
-    """Base class of a static field source: ``field`` [T] and ``gradient`` [T/m] at points [m]."""
+    """Base class of a static field source: ``field`` [T] and ``gradient`` [T/m] at points [m].
 
-    kind: int = -1
+    A source type is declared once, by one subclass that carries everything about it:
+
+    * ``type_name``: its scene-file name (``[[sources]] type = "..."``); naming it registers the
+      class in :data:`SOURCE_CLASSES`, which the scene schema and its reference are built from;
+    * ``Schema``: its scene table (a :class:`warpmag.schema.Strict` pydantic model whose keys
+      are the constructor's arguments plus ``type``);
+    * ``kind``: its ``KIND_*`` code in ``warpmag.kernels.fields``, where its device function is
+      dispatched on;
+    * ``record_layout``: the attribute names whose values, concatenated, make its device record
+      (at most ``SOURCE_STRIDE`` floats, read in this order by its device function);
+    * ``_eval``: its float64 host field and gradient (the reference for the device);
+    * ``primitives``: how the renderer and the USD exporter draw it.
+
+    docs/user-guide.md ("Adding a field source") walks through adding one.
+    """
+
+    kind: ClassVar[int] = -1
+    type_name: ClassVar[str | None] = None
+    Schema: ClassVar[type[Strict]]
+    record_layout: ClassVar[tuple[str, ...]] = ()
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        name = cls.__dict__.get("type_name")
+        if name is None:
+            return
+        if name in SOURCE_CLASSES:
+            raise TypeError(f"source type {name!r} is declared twice ({SOURCE_CLASSES[name].__name__}, {cls.__name__})")
+        tag = cls.Schema.model_fields["type"].annotation.__args__[0]
+        if tag != name:
+            raise TypeError(f"{cls.__name__}.Schema's type tag {tag!r} differs from type_name {name!r}")
+        SOURCE_CLASSES[name] = cls
+
+    @classmethod
+    def from_schema(cls, spec: Strict) -> Source:
+        """Build from a validated scene table (an instance of ``cls.Schema``)."""
+        return cls(**spec.model_dump(exclude={"type"}))
 
     def field(self, points) -> np.ndarray:
         """Flux density B [T] at ``points`` (N, 3) [m]; returns (N, 3) float64."""
@@ -373,75 +404,297 @@ class Source(abc.ABC):
     def _eval(self, p: np.ndarray, want_grad: bool):
         """Return (B (N, 3), G (N, 3, 3) or None) at world points ``p`` (N, 3) [m]."""
 
-    @abc.abstractmethod
     def _record(self) -> np.ndarray:
-        """The source's float record for the device (at most SOURCE_STRIDE values)."""
+        """The source's float record for the device: the values of ``record_layout``, in order."""
+        if not self.record_layout:
+            raise TypeError(f"{type(self).__name__} has no device record")
+        return np.concatenate([np.atleast_1d(np.asarray(getattr(self, name), dtype=np.float64)) for name in self.record_layout])
+
+    def primitives(self, plate_size) -> list[Primitive]:
+        """The solids this source is drawn as (none by default); ``plate_size`` [m] scales
+        drawings of sources that have no size of their own."""
+        return []
 
     def sources(self) -> list[Source]:
         """The elementary sources this one is made of (itself for a single source)."""
         return [self]
 
 
-@dataclass(init=False)
-class UniformField(Source):
-    """Spatially uniform flux density ``B`` [T]; gradient zero."""
-
-    B: np.ndarray
-    kind = KIND_UNIFORM
-
-    def __init__(self, B):
-        self.B = _vec3(B, "B")
-
-    def _eval(self, p, want_grad):
-        b = np.broadcast_to(self.B, p.shape).copy()
-        return b, (np.zeros((p.shape[0], 3, 3)) if want_grad else None)
-
-    def _record(self):
-        return np.concatenate([self.B])
+def _pole(direction) -> np.ndarray:
+    """Unit vector along ``direction``, or zeros for a zero vector (no pole to draw)."""
+    d = np.asarray(direction, dtype=np.float64)
+    n = np.linalg.norm(d)
+    return d / n if n > 0 else np.zeros(3)
 
 
 @dataclass(init=False)
-class Dipole(Source):
-    """Point dipole of moment ``moment`` [A·m²] at ``center`` [m].
+class CuboidMagnet(Source):
+    """Uniformly magnetised cuboid (as magpylib's ``Cuboid``).
 
-    B = mu0/(4 pi r^3) (3 (m·r̂) r̂ - m); G_ij = 3 mu0/(4 pi r^5) [m_i r_j + m_j r_i + (m·r) δ_ij
-    - 5 (m·r) r_i r_j / r^2]. The singular point r = 0 returns zeros.
+    Args:
+        center: centre [m], (3,).
+        dimensions: full edge lengths [m] along the body x, y, z axes, (3,).
+        polarization: J = mu0 M [T], a 3-vector **in the body frame** (magpylib's convention: it
+            turns with the magnet).
+        rotation: optional Warp ``(x, y, z, w)`` quaternion, body to world.
     """
 
     center: np.ndarray
-    moment: np.ndarray
-    kind = KIND_DIPOLE
+    dimensions: np.ndarray
+    polarization: np.ndarray
+    rotation: np.ndarray
+    kind = _kf.KIND_CUBOID
+    type_name = "cuboid"
+    record_layout = ("center", "rotation", "half_dimensions", "polarization")
 
-    def __init__(self, center, moment):
+    class Schema(Strict):
+        """Uniformly magnetized box (a bar magnet)."""
+
+        type: Literal["cuboid"]
+        """Type tag."""
+        center: Vec3
+        """Centre [m]."""
+        dimensions: tuple[PositiveFloat, PositiveFloat, PositiveFloat]
+        """Full edge lengths along the box's local x, y, z [m]."""
+        polarization: Vec3
+        """Magnetic polarization J = mu0 M in the box's local frame [T]."""
+        rotation: Quat | None = None
+        """Orientation, a unit quaternion (x, y, z, w; norm 1 to 1e-3), local to world; ``None`` is the identity."""
+
+    def __init__(self, center, dimensions, polarization, rotation=None):
         self.center = _vec3(center, "center")
-        self.moment = _vec3(moment, "moment")
+        self.dimensions = _vec3(dimensions, "dimensions")
+        if np.any(self.dimensions <= 0.0):
+            raise ValueError("cuboid dimensions must be positive")
+        self.polarization = _vec3(polarization, "polarization")
+        q = np.array([0.0, 0.0, 0.0, 1.0]) if rotation is None else np.asarray(rotation, dtype=np.float64)
+        if q.shape != (4,) or np.linalg.norm(q) == 0.0:
+            raise ValueError("rotation must be an (x, y, z, w) quaternion")
+        self.rotation = q / np.linalg.norm(q)
+
+    @property
+    def half_dimensions(self) -> np.ndarray:
+        """Half edge lengths [m]."""
+        return 0.5 * self.dimensions
 
     def _eval(self, p, want_grad):
-        r = p - self.center
-        r2 = np.einsum("ni,ni->n", r, r)
-        ok = r2 > 0.0
-        r2s = np.where(ok, r2, 1.0)
-        inv_r = 1.0 / np.sqrt(r2s)
-        inv_r3 = inv_r / r2s
-        mr = r @ self.moment
-        k = MU_0 / (4.0 * np.pi)
-        b = k * (3.0 * (mr / r2s)[:, None] * r - self.moment[None, :]) * inv_r3[:, None]
-        b[~ok] = 0.0
-        if not want_grad:
-            return b, None
-        m = self.moment[None, :, None]
-        c = 3.0 * k * inv_r3 / r2s
-        grad = c[:, None, None] * (
-            m * r[:, None, :]
-            + r[:, :, None] * self.moment[None, None, :]
-            + mr[:, None, None] * np.eye(3)[None]
-            - 5.0 * (mr / r2s)[:, None, None] * r[:, :, None] * r[:, None, :]
-        )
-        grad[~ok] = 0.0
-        return b, grad
+        rot = quat_to_matrix(self.rotation)
+        loc = (p - self.center) @ rot  # R^T (p - c)
+        half = 0.5 * self.dimensions
+        b = np.zeros_like(loc)
+        g = np.zeros((loc.shape[0], 3, 3))
+        for axis, perm in ((0, (1, 2, 0)), (1, (2, 0, 1)), (2, (0, 1, 2))):
+            j = self.polarization[axis]
+            if j == 0.0:
+                continue
+            perm = list(perm)
+            h, gg = _cuboid_core_z(loc[:, perm], half[perm])
+            b[:, perm] += j * h
+            g[np.ix_(np.arange(loc.shape[0]), perm, perm)] += j * gg
+        bw = b @ rot.T
+        gw = rot[None] @ g @ rot.T[None] if want_grad else None
+        return bw, gw
 
-    def _record(self):
-        return np.concatenate([self.center, self.moment])
+    def primitives(self, plate_size):
+        pole = quat_rotate(self.rotation, _pole(self.polarization))
+        return [Primitive("box", self.center, self.rotation, self.half_dimensions, "magnet", pole)]
+
+
+@dataclass(init=False)
+class CylinderMagnet(Source):
+    """Axially magnetised solid cylinder: ``center`` [m], unit ``axis``, ``diameter``, ``height`` [m].
+
+    ``polarization`` J = mu0 M [T] is a scalar along ``axis``. By the Amperian equivalence the
+    B-field (inside and outside) is that of a current sheet with n I = M, so this shares the
+    solenoid's formula with B0 = J.
+    """
+
+    center: np.ndarray
+    axis: np.ndarray
+    diameter: float
+    height: float
+    polarization: float
+    kind = _kf.KIND_SHEET
+    type_name = "cylinder"
+    record_layout = ("center", "axis", "radius", "half_height", "polarization")
+
+    class Schema(Strict):
+        """Axially magnetized cylinder."""
+
+        type: Literal["cylinder"]
+        """Type tag."""
+        center: Vec3
+        """Centre [m]."""
+        axis: Vec3
+        """Cylinder axis (normalised on load)."""
+        diameter: PositiveFloat
+        """Diameter [m]."""
+        height: PositiveFloat
+        """Height along the axis [m]."""
+        polarization: FiniteFloat
+        """Polarization along ``axis`` [T]."""
+
+        _axis = field_validator("axis")(lambda cls, v: nonzero(v, "axis"))
+
+    def __init__(self, center, axis, diameter, height, polarization):
+        self.center = _vec3(center, "center")
+        self.axis = _unit(axis, "axis")
+        self.diameter = _positive(diameter, "diameter")
+        self.height = _positive(height, "height")
+        self.polarization = float(polarization)
+
+    @property
+    def radius(self) -> float:
+        """Radius [m]."""
+        return 0.5 * self.diameter
+
+    @property
+    def half_height(self) -> float:
+        """Half height [m]."""
+        return 0.5 * self.height
+
+    def _eval(self, p, want_grad):
+        rel = p - self.center
+        z = rel @ self.axis
+        rho = np.linalg.norm(rel - z[:, None] * self.axis[None, :], axis=1)
+        comps = _sheet_cyl(0.5 * self.diameter, 0.5 * self.height, self.polarization, rho, z, want_grad)
+        return _axisymmetric_to_world(rel, self.axis, *comps, want_grad)
+
+    def primitives(self, plate_size):
+        pole = self.axis * np.sign(self.polarization)
+        return [Primitive("cylinder", self.center, quat_z_to(self.axis), (self.radius, self.half_height), "magnet", pole)]
+
+
+@dataclass(init=False)
+class CurrentLoop(Source):
+    """Circular current loop: ``center`` [m], unit ``normal``, ``radius`` [m], ``current`` [A].
+
+    Positive current circulates right-handed about ``normal`` (B at the centre is along +normal,
+    magnitude mu0 I / (2 R)). Exact, via complete elliptic integrals (see ``_loop_cyl``).
+    """
+
+    center: np.ndarray
+    normal: np.ndarray
+    radius: float
+    current: float
+    kind = _kf.KIND_LOOP
+    type_name = "loop"
+    record_layout = ("center", "normal", "radius", "current")
+
+    class Schema(Strict):
+        """Circular current loop; positive current circulates right-handed about ``normal``."""
+
+        type: Literal["loop"]
+        """Type tag."""
+        center: Vec3
+        """Centre [m]."""
+        normal: Vec3
+        """Normal of the loop plane (any length)."""
+        radius: PositiveFloat
+        """Radius [m]."""
+        current: FiniteFloat
+        """Current [A]."""
+
+        _normal = field_validator("normal")(lambda cls, v: nonzero(v, "normal"))
+
+    def __init__(self, center, normal, radius, current):
+        self.center = _vec3(center, "center")
+        self.normal = _unit(normal, "normal")
+        self.radius = _positive(radius, "radius")
+        self.current = float(current)
+
+    def _eval(self, p, want_grad):
+        rel = p - self.center
+        z = rel @ self.normal
+        rho = np.linalg.norm(rel - z[:, None] * self.normal[None, :], axis=1)
+        pref = MU_0 * self.current / (np.pi * self.radius)
+        comps = _loop_cyl(self.radius, pref, rho, z)
+        return _axisymmetric_to_world(rel, self.normal, *comps, want_grad)
+
+    def primitives(self, plate_size):
+        # the loop has no physical wire radius: drawn 5 % of its radius thick
+        return [Primitive("torus", self.center, quat_z_to(self.normal), (self.radius, 0.05 * self.radius), "copper")]
+
+
+SOLENOID_DRAWN_TURNS = 10
+"""A solenoid (a current sheet in the physics) is drawn as this many spaced turns, so a plate
+through the coil stays visible inside it."""
+
+
+@dataclass(init=False)
+class Solenoid(Source):
+    """Finite solenoid as the **exact finite current sheet** (not a stack of loops).
+
+    ``center`` [m], unit ``axis``, ``radius`` [m], ``length`` [m], ``turns`` (count) and
+    ``current`` [A] per turn; the sheet carries the surface current n I = turns·current/length
+    [A/m], right-handed about ``axis``. Field: Derby & Olbert (Am. J. Phys. 78, 2010) with
+    Bulirsch's cel; it equals the limit of ``turns`` loops smeared uniformly over the length, and
+    a stack of ``turns`` discrete loops approaches it away from the windings as O(1/turns^2).
+    """
+
+    center: np.ndarray
+    axis: np.ndarray
+    radius: float
+    length: float
+    turns: float
+    current: float
+    kind = _kf.KIND_SHEET
+    type_name = "solenoid"
+    record_layout = ("center", "axis", "radius", "half_length", "sheet_b0")
+
+    class Schema(Strict):
+        """Air-core coil of ``turns`` turns, right-handed about ``axis``."""
+
+        type: Literal["solenoid"]
+        """Type tag."""
+        center: Vec3
+        """Centre [m]."""
+        axis: Vec3
+        """Axis direction (any length; normalised on load)."""
+        radius: PositiveFloat
+        """Radius [m]."""
+        length: PositiveFloat
+        """Length along the axis [m]."""
+        turns: Annotated[int, Field(gt=0)]
+        """Number of turns."""
+        current: FiniteFloat
+        """Current [A]."""
+
+        _axis = field_validator("axis")(lambda cls, v: nonzero(v, "axis"))
+
+    def __init__(self, center, axis, radius, length, turns, current):
+        self.center = _vec3(center, "center")
+        self.axis = _unit(axis, "axis")
+        self.radius = _positive(radius, "radius")
+        self.length = _positive(length, "length")
+        self.turns = _positive(turns, "turns")
+        self.current = float(current)
+
+    @property
+    def sheet_b0(self) -> float:
+        """mu0 n I [T], the field deep inside an infinitely long version of this solenoid."""
+        return MU_0 * self.turns * self.current / self.length
+
+    @property
+    def half_length(self) -> float:
+        """Half length [m]."""
+        return 0.5 * self.length
+
+    def _eval(self, p, want_grad):
+        rel = p - self.center
+        z = rel @ self.axis
+        rho = np.linalg.norm(rel - z[:, None] * self.axis[None, :], axis=1)
+        comps = _sheet_cyl(self.radius, 0.5 * self.length, self.sheet_b0, rho, z, want_grad)
+        return _axisymmetric_to_world(rel, self.axis, *comps, want_grad)
+
+    def primitives(self, plate_size):
+        r, length, turns = self.radius, self.length, SOLENOID_DRAWN_TURNS
+        w = min(0.06 * r, 0.25 * length / turns)  # drawn wire half thickness
+        q = quat_z_to(self.axis)
+        return [
+            Primitive("tube", self.center + self.axis * length * ((k + 0.5) / turns - 0.5), q, (r + w, r - w, w), "copper")
+            for k in range(turns)
+        ]
 
 
 @dataclass(init=False)
@@ -454,17 +707,43 @@ class Wire(Source):
     non-negative parts (s_i, s_f the projections on the wire), each written as d^2/(R + s) when
     s > 0. Points on the segment return zeros. The gradient of an open segment has a
     non-zero antisymmetric part (current is not conserved at its ends); a closed chain does not.
+    ``radius`` [m] is the conductor's, for drawing (and the scene's capsule collider): the field
+    is that of a line current.
     """
 
     start: np.ndarray
     end: np.ndarray
     current: float
-    kind = KIND_WIRE
+    radius: float
+    kind = _kf.KIND_WIRE
+    type_name = "wire"
+    record_layout = ("start", "end", "current")
 
-    def __init__(self, start, end, current):
+    class Schema(Strict):
+        """Straight conductor from ``start`` to ``end`` carrying ``current`` [A] in that direction."""
+
+        type: Literal["wire"]
+        """Type tag."""
+        start: Vec3
+        """Start point [m]."""
+        end: Vec3
+        """End point [m]."""
+        current: FiniteFloat
+        """Current [A]."""
+        radius: PositiveFloat = 1.0e-3
+        """Conductor radius [m]: drawn, and a collider where contacts are on."""
+
+        @model_validator(mode="after")
+        def _length(self):
+            if self.start == self.end:
+                raise ValueError("wire start and end must differ")
+            return self
+
+    def __init__(self, start, end, current, radius=1.0e-3):
         self.start = _vec3(start, "start")
         self.end = _vec3(end, "end")
         self.current = float(current)
+        self.radius = _positive(radius, "radius")
         if np.linalg.norm(self.end - self.start) == 0.0:
             raise ValueError("wire start and end must differ")
 
@@ -504,170 +783,148 @@ class Wire(Source):
         grad[~ok] = 0.0
         return b, grad
 
-    def _record(self):
-        return np.concatenate([self.start, self.end, [self.current]])
+    def primitives(self, plate_size):
+        a, b = self.start, self.end
+        return [Primitive("cylinder", 0.5 * (a + b), quat_z_to(b - a), (self.radius, 0.5 * float(np.linalg.norm(b - a))), "copper")]
 
 
 @dataclass(init=False)
-class CurrentLoop(Source):
-    """Circular current loop: ``center`` [m], unit ``normal``, ``radius`` [m], ``current`` [A].
+class Dipole(Source):
+    """Point dipole of moment ``moment`` [A·m²] at ``center`` [m].
 
-    Positive current circulates right-handed about ``normal`` (B at the centre is along +normal,
-    magnitude mu0 I / (2 R)). Exact, via complete elliptic integrals (see ``_loop_cyl``).
+    B = mu0/(4 pi r^3) (3 (m·r̂) r̂ - m); G_ij = 3 mu0/(4 pi r^5) [m_i r_j + m_j r_i + (m·r) δ_ij
+    - 5 (m·r) r_i r_j / r^2]. The singular point r = 0 returns zeros.
     """
 
     center: np.ndarray
-    normal: np.ndarray
-    radius: float
-    current: float
-    kind = KIND_LOOP
+    moment: np.ndarray
+    kind = _kf.KIND_DIPOLE
+    type_name = "dipole"
+    record_layout = ("center", "moment")
 
-    def __init__(self, center, normal, radius, current):
+    class Schema(Strict):
+        """Point dipole."""
+
+        type: Literal["dipole"]
+        """Type tag."""
+        center: Vec3
+        """Centre [m]."""
+        moment: Vec3
+        """Moment [A m^2]."""
+
+    def __init__(self, center, moment):
         self.center = _vec3(center, "center")
-        self.normal = _unit(normal, "normal")
-        self.radius = _positive(radius, "radius")
-        self.current = float(current)
+        self.moment = _vec3(moment, "moment")
 
     def _eval(self, p, want_grad):
-        rel = p - self.center
-        z = rel @ self.normal
-        rho = np.linalg.norm(rel - z[:, None] * self.normal[None, :], axis=1)
-        pref = MU_0 * self.current / (np.pi * self.radius)
-        comps = _loop_cyl(self.radius, pref, rho, z)
-        return _axisymmetric_to_world(rel, self.normal, *comps, want_grad)
+        r = p - self.center
+        r2 = np.einsum("ni,ni->n", r, r)
+        ok = r2 > 0.0
+        r2s = np.where(ok, r2, 1.0)
+        inv_r = 1.0 / np.sqrt(r2s)
+        inv_r3 = inv_r / r2s
+        mr = r @ self.moment
+        k = MU_0 / (4.0 * np.pi)
+        b = k * (3.0 * (mr / r2s)[:, None] * r - self.moment[None, :]) * inv_r3[:, None]
+        b[~ok] = 0.0
+        if not want_grad:
+            return b, None
+        m = self.moment[None, :, None]
+        c = 3.0 * k * inv_r3 / r2s
+        grad = c[:, None, None] * (
+            m * r[:, None, :]
+            + r[:, :, None] * self.moment[None, None, :]
+            + mr[:, None, None] * np.eye(3)[None]
+            - 5.0 * (mr / r2s)[:, None, None] * r[:, :, None] * r[:, None, :]
+        )
+        grad[~ok] = 0.0
+        return b, grad
 
-    def _record(self):
-        return np.concatenate([self.center, self.normal, [self.radius, self.current]])
+    def primitives(self, plate_size):
+        # a point has no size: drawn as a ball of 2.5 % of the plate
+        return [Primitive("sphere", self.center, (0.0, 0.0, 0.0, 1.0), (0.025 * min(plate_size),), "magnet", _pole(self.moment))]
 
 
 @dataclass(init=False)
-class Solenoid(Source):
-    """Finite solenoid as the **exact finite current sheet** (not a stack of loops).
+class UniformField(Source):
+    """Spatially uniform flux density ``B`` [T]; gradient zero. Not drawn."""
 
-    ``center`` [m], unit ``axis``, ``radius`` [m], ``length`` [m], ``turns`` (count) and
-    ``current`` [A] per turn; the sheet carries the surface current n I = turns·current/length
-    [A/m], right-handed about ``axis``. Field: Derby & Olbert (Am. J. Phys. 78, 2010) with
-    Bulirsch's cel; it equals the limit of ``turns`` loops smeared uniformly over the length, and
-    a stack of ``turns`` discrete loops approaches it away from the windings as O(1/turns^2).
+    B: np.ndarray
+    kind = _kf.KIND_UNIFORM
+    type_name = "uniform"
+    record_layout = ("B",)
+
+    class Schema(Strict):
+        """Uniform applied field."""
+
+        type: Literal["uniform"]
+        """Type tag."""
+        B: Vec3
+        """Flux density [T]."""
+
+    def __init__(self, B):
+        self.B = _vec3(B, "B")
+
+    def _eval(self, p, want_grad):
+        b = np.broadcast_to(self.B, p.shape).copy()
+        return b, (np.zeros((p.shape[0], 3, 3)) if want_grad else None)
+
+
+@dataclass(init=False)
+class MagnetizedSphere(Source):
+    """Uniformly magnetised sphere (as magpylib's ``Sphere``): ``center`` [m], ``diameter`` [m],
+    ``polarization`` J = mu0 M [T] (a 3-vector; a sphere's field does not depend on its rotation).
+
+    Outside, exactly the field of a point dipole of moment m = M V = J (4/3 pi R^3) / mu0 at the
+    centre; inside (r < R) the uniform B = 2/3 J (H = -M/3, demagnetization factor 1/3) with zero
+    gradient. On the surface B jumps (its normal part is continuous).
     """
 
     center: np.ndarray
-    axis: np.ndarray
-    radius: float
-    length: float
-    turns: float
-    current: float
-    kind = KIND_SHEET
+    diameter: float
+    polarization: np.ndarray
+    kind = _kf.KIND_SPHERE
+    type_name = "sphere"
+    record_layout = ("center", "polarization", "radius")
 
-    def __init__(self, center, axis, radius, length, turns, current):
+    class Schema(Strict):
+        """Uniformly magnetized sphere (a ball magnet)."""
+
+        type: Literal["sphere"]
+        """Type tag."""
+        center: Vec3
+        """Centre [m]."""
+        diameter: PositiveFloat
+        """Diameter [m]."""
+        polarization: Vec3
+        """Magnetic polarization J = mu0 M [T]: outside, the field of a point dipole of moment J V / mu0; inside, 2/3 J."""
+
+    def __init__(self, center, diameter, polarization):
         self.center = _vec3(center, "center")
-        self.axis = _unit(axis, "axis")
-        self.radius = _positive(radius, "radius")
-        self.length = _positive(length, "length")
-        self.turns = _positive(turns, "turns")
-        self.current = float(current)
+        self.diameter = _positive(diameter, "diameter")
+        self.polarization = _vec3(polarization, "polarization")
 
     @property
-    def sheet_b0(self) -> float:
-        """mu0 n I [T], the field deep inside an infinitely long version of this solenoid."""
-        return MU_0 * self.turns * self.current / self.length
+    def radius(self) -> float:
+        """Radius [m]."""
+        return 0.5 * self.diameter
+
+    @property
+    def moment(self) -> np.ndarray:
+        """The equivalent point dipole's moment M V [A·m²]."""
+        return self.polarization * (4.0 / 3.0 * np.pi * self.radius**3 / MU_0)
 
     def _eval(self, p, want_grad):
+        b, g = Dipole(self.center, self.moment)._eval(p, want_grad)
         rel = p - self.center
-        z = rel @ self.axis
-        rho = np.linalg.norm(rel - z[:, None] * self.axis[None, :], axis=1)
-        comps = _sheet_cyl(self.radius, 0.5 * self.length, self.sheet_b0, rho, z, want_grad)
-        return _axisymmetric_to_world(rel, self.axis, *comps, want_grad)
+        inside = np.einsum("ni,ni->n", rel, rel) < self.radius**2
+        b[inside] = (2.0 / 3.0) * self.polarization
+        if want_grad:
+            g[inside] = 0.0
+        return b, g
 
-    def _record(self):
-        return np.concatenate([self.center, self.axis, [self.radius, 0.5 * self.length, self.sheet_b0]])
-
-
-@dataclass(init=False)
-class CylinderMagnet(Source):
-    """Axially magnetised solid cylinder: ``center`` [m], unit ``axis``, ``diameter``, ``height`` [m].
-
-    ``polarization`` J = mu0 M [T] is a scalar along ``axis``. By the Amperian equivalence the
-    B-field (inside and outside) is that of a current sheet with n I = M, so this shares the
-    solenoid's formula with B0 = J.
-    """
-
-    center: np.ndarray
-    axis: np.ndarray
-    diameter: float
-    height: float
-    polarization: float
-    kind = KIND_SHEET
-
-    def __init__(self, center, axis, diameter, height, polarization):
-        self.center = _vec3(center, "center")
-        self.axis = _unit(axis, "axis")
-        self.diameter = _positive(diameter, "diameter")
-        self.height = _positive(height, "height")
-        self.polarization = float(polarization)
-
-    def _eval(self, p, want_grad):
-        rel = p - self.center
-        z = rel @ self.axis
-        rho = np.linalg.norm(rel - z[:, None] * self.axis[None, :], axis=1)
-        comps = _sheet_cyl(0.5 * self.diameter, 0.5 * self.height, self.polarization, rho, z, want_grad)
-        return _axisymmetric_to_world(rel, self.axis, *comps, want_grad)
-
-    def _record(self):
-        return np.concatenate(
-            [self.center, self.axis, [0.5 * self.diameter, 0.5 * self.height, self.polarization]]
-        )
-
-
-@dataclass(init=False)
-class CuboidMagnet(Source):
-    """Uniformly magnetised cuboid (as magpylib's ``Cuboid``).
-
-    Args:
-        center: centre [m], (3,).
-        dimensions: full edge lengths [m] along the body x, y, z axes, (3,).
-        polarization: J = mu0 M [T], a 3-vector **in the body frame** (magpylib's convention: it
-            turns with the magnet).
-        rotation: optional Warp ``(x, y, z, w)`` quaternion, body to world.
-    """
-
-    center: np.ndarray
-    dimensions: np.ndarray
-    polarization: np.ndarray
-    rotation: np.ndarray
-    kind = KIND_CUBOID
-
-    def __init__(self, center, dimensions, polarization, rotation=None):
-        self.center = _vec3(center, "center")
-        self.dimensions = _vec3(dimensions, "dimensions")
-        if np.any(self.dimensions <= 0.0):
-            raise ValueError("cuboid dimensions must be positive")
-        self.polarization = _vec3(polarization, "polarization")
-        q = np.array([0.0, 0.0, 0.0, 1.0]) if rotation is None else np.asarray(rotation, dtype=np.float64)
-        if q.shape != (4,) or np.linalg.norm(q) == 0.0:
-            raise ValueError("rotation must be an (x, y, z, w) quaternion")
-        self.rotation = q / np.linalg.norm(q)
-
-    def _eval(self, p, want_grad):
-        rot = quat_to_matrix(self.rotation)
-        loc = (p - self.center) @ rot  # R^T (p - c)
-        half = 0.5 * self.dimensions
-        b = np.zeros_like(loc)
-        g = np.zeros((loc.shape[0], 3, 3))
-        for axis, perm in ((0, (1, 2, 0)), (1, (2, 0, 1)), (2, (0, 1, 2))):
-            j = self.polarization[axis]
-            if j == 0.0:
-                continue
-            perm = list(perm)
-            h, gg = _cuboid_core_z(loc[:, perm], half[perm])
-            b[:, perm] += j * h
-            g[np.ix_(np.arange(loc.shape[0]), perm, perm)] += j * gg
-        bw = b @ rot.T
-        gw = rot[None] @ g @ rot.T[None] if want_grad else None
-        return bw, gw
-
-    def _record(self):
-        return np.concatenate([self.center, self.rotation, 0.5 * self.dimensions, self.polarization])
+    def primitives(self, plate_size):
+        return [Primitive("sphere", self.center, (0.0, 0.0, 0.0, 1.0), (self.radius,), "magnet", _pole(self.polarization))]
 
 
 class Superposition(Source):
@@ -754,22 +1011,11 @@ class DeviceField:
         return b.numpy().astype(np.float64), g.numpy().astype(np.float64)
 
 
-_CONFIG_KINDS = {
-    "cuboid": CuboidMagnet,
-    "cylinder": CylinderMagnet,
-    "loop": CurrentLoop,
-    "solenoid": Solenoid,
-    "wire": Wire,
-    "dipole": Dipole,
-    "uniform": UniformField,
-}
-
-
 def source_from_config(kind: str, params: dict) -> Source:
     """Build a source from a scene-file table.
 
     Args:
-        kind: one of "cuboid", "cylinder", "loop", "solenoid", "wire", "dipole", "uniform".
+        kind: a source type's scene-file name, a key of :data:`SOURCE_CLASSES` ("cuboid", "wire", ...).
         params: keyword arguments with exactly the constructor names, e.g.
             ``{"center": [0, 0, 0], "normal": [0, 0, 1], "radius": 0.01, "current": 2.0}``.
 
@@ -779,9 +1025,9 @@ def source_from_config(kind: str, params: dict) -> Source:
     import inspect
 
     try:
-        cls = _CONFIG_KINDS[kind]
+        cls = SOURCE_CLASSES[kind]
     except KeyError:
-        raise ValueError(f"unknown field source kind {kind!r}; expected one of {sorted(_CONFIG_KINDS)}") from None
+        raise ValueError(f"unknown field source kind {kind!r}; expected one of {sorted(SOURCE_CLASSES)}") from None
     sig = inspect.signature(cls.__init__)
     names = [n for n in sig.parameters if n != "self"]
     required = {n for n in names if sig.parameters[n].default is inspect.Parameter.empty}

@@ -99,9 +99,9 @@ def comparison_figure(h5_path, out_path, image: np.ndarray | None = None, frame:
 def _comparison_figure(h5_path, out_path, image, frame, device, scene, tick) -> Path:
     plt = _agg()
     if image is None:
-        from .cli import _render_file
+        from .render.frames import render_trajectory_frame
 
-        image = _render_file(Path(h5_path), frame, "top", 1200, None, "iron", 2, True, device)
+        image = render_trajectory_frame(Path(h5_path), frame, "top", 1200, None, "iron", 2, True, device)
     tick("filings rendered")
     aspect = scene.plate.size[1] / scene.plate.size[0]
     fig = plt.figure(figsize=(18, 6.2 * max(aspect, 0.5) + 0.8), dpi=110)

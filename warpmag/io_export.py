@@ -27,6 +27,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from .rotation import quat_to_matrix
+
 __all__ = ["export_gsd", "export_vtk", "shape_tensors", "quat_xyzw_to_wxyz"]
 
 _FILINGS = "particles/filings"
@@ -38,29 +40,14 @@ def quat_xyzw_to_wxyz(q: np.ndarray) -> np.ndarray:
     return np.concatenate([q[..., 3:4], q[..., :3]], axis=-1)
 
 
-def _rotation_matrices(q: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) body-to-world rotations of unit quaternions (x, y, z, w)."""
-    q = np.asarray(q, dtype=np.float64)
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    x, y, z, w = q.T
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        1,
-    )
-
-
 def shape_tensors(q: np.ndarray, semi_axes: np.ndarray) -> np.ndarray:
     """(N, 3, 3) symmetric R diag(a, b, c) R^T: eigenvectors the body axes, eigenvalues the semi-axes."""
-    r = _rotation_matrices(q)
+    r = quat_to_matrix(np.asarray(q, dtype=np.float64).reshape(-1, 4))
     return np.einsum("nij,nj,nkj->nik", r, np.asarray(semi_axes, dtype=np.float64), r)
 
 
 def _frames(path, progress: bool, desc: str):
-    from .io_usd import read_h5md_frame
+    from .io_h5md import read_h5md_frame
 
     with h5py.File(path, "r") as f:
         count = int(f[f"{_FILINGS}/position/value"].shape[0])
@@ -82,7 +69,7 @@ def _frames(path, progress: bool, desc: str):
 
 def _box(path, pos) -> list[float]:
     """A box (Lx, Ly, Lz, 0, 0, 0) around the plate and the filings [m]."""
-    from .io_usd import read_h5md_scene
+    from .drawing import read_h5md_scene
 
     scene = read_h5md_scene(path)
     if scene is not None:

@@ -1,4 +1,4 @@
-"""H5MD 1.1 trajectory output and the restart checkpoint.
+"""H5MD 1.1 trajectory output and reading (whole or one frame), and the restart checkpoint.
 
 Trajectory layout (``trajectory.h5``)::
 
@@ -205,6 +205,45 @@ def read_trajectory(path) -> dict:
         out["semi_axes"] = grp["semi_axes"][:]
         out["scene"] = _scene_text(f)
     return out
+
+
+def h5md_frame_count(path) -> int:
+    """Number of frames in an H5MD trajectory (length of ``/particles/filings/position/value``)."""
+    with h5py.File(path, "r") as f:
+        return int(f["particles/filings/position/value"].shape[0])
+
+
+def _step_time(group, frame: int, name: str):
+    ds = group[name]
+    if ds.shape == ():  # H5MD fixed interval: value times frame plus optional offset
+        return ds[()] * frame + ds.attrs.get("offset", 0)
+    return ds[frame]
+
+
+def read_h5md_frame(path, frame: int):
+    """Read one frame of an H5MD filings trajectory.
+
+    Args:
+        path: H5MD file.
+        frame: Frame index (negative counts from the end).
+
+    Returns:
+        (positions [m] (N, 3) float32, orientations (x, y, z, w) (N, 4) float32,
+        semi_axes [m] (N, 3) float32, step (int), time [s] (float)).
+    """
+    with h5py.File(path, "r") as f:
+        g = f["particles/filings"]
+        count = g["position/value"].shape[0]
+        if not -count <= frame < count:
+            raise IndexError(f"frame {frame} out of range for {count} frames in {path}")
+        frame = frame % count
+        pos = np.asarray(g["position/value"][frame], dtype=np.float32)
+        quat = np.asarray(g["orientation/value"][frame], dtype=np.float32)
+        axes_node = g["semi_axes"]
+        axes = axes_node["value"][0] if isinstance(axes_node, h5py.Group) else axes_node[()]
+        step = int(_step_time(g["position"], frame, "step"))
+        time = float(_step_time(g["position"], frame, "time"))
+    return pos, quat, np.asarray(axes, dtype=np.float32), step, time
 
 
 def _scene_text(f: h5py.File) -> str | None:

@@ -1,4 +1,4 @@
-"""USD export of filing trajectories (``UsdGeom.PointInstancer``) and H5MD frame readers.
+"""USD export of filing trajectories (``UsdGeom.PointInstancer``).
 
 Stage layout (upAxis Z, metersPerUnit 1, one time code per written frame)::
 
@@ -7,7 +7,8 @@ Stage layout (upAxis Z, metersPerUnit 1, one time code per written frame)::
                                    scales = semi-axes, protoIndices, ids (authored once)
         Prototypes/Ellipsoid       Sphere radius 1 (scaled per instance into the ellipsoid)
       Plate                        Cube, paper material
-      Sources/<type>_<i>           magnets (N/S halves), coils (torus / tube meshes), wires
+      Sources/<type>_<i>           each source's ``primitives``: magnets (N/S halves), coils
+                                   (torus / tube meshes), wires
       Looks/{Iron,Paper,MagnetNorth,MagnetSouth,Copper,Steel}   UsdPreviewSurface materials
       Camera                       top-down perspective camera (looks down -z, image up +y)
       Lights/{Sun,Dome}            DistantLight + DomeLight
@@ -28,71 +29,12 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import h5py
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, Vt
 
-from warpmag.render.renderer import RenderScene
-
-_FILINGS = "/particles/filings"
-
-
-# --------------------------------------------------------------------------------------------
-# H5MD
-# --------------------------------------------------------------------------------------------
-
-
-def h5md_frame_count(path) -> int:
-    """Number of frames in an H5MD trajectory (length of ``/particles/filings/position/value``)."""
-    with h5py.File(path, "r") as f:
-        return int(f[f"{_FILINGS}/position/value"].shape[0])
-
-
-def _step_time(group, frame: int, name: str):
-    ds = group[name]
-    if ds.shape == ():  # H5MD fixed interval: value times frame plus optional offset
-        return ds[()] * frame + ds.attrs.get("offset", 0)
-    return ds[frame]
-
-
-def read_h5md_frame(path, frame: int):
-    """Read one frame of an H5MD filings trajectory.
-
-    Args:
-        path: H5MD file.
-        frame: Frame index (negative counts from the end).
-
-    Returns:
-        (positions [m] (N, 3) float32, orientations (x, y, z, w) (N, 4) float32,
-        semi_axes [m] (N, 3) float32, step (int), time [s] (float)).
-    """
-    with h5py.File(path, "r") as f:
-        g = f[_FILINGS]
-        count = g["position/value"].shape[0]
-        if not -count <= frame < count:
-            raise IndexError(f"frame {frame} out of range for {count} frames in {path}")
-        frame = frame % count
-        pos = np.asarray(g["position/value"][frame], dtype=np.float32)
-        quat = np.asarray(g["orientation/value"][frame], dtype=np.float32)
-        axes_node = g["semi_axes"]
-        axes = axes_node["value"][0] if isinstance(axes_node, h5py.Group) else axes_node[()]
-        step = int(_step_time(g["position"], frame, "step"))
-        time = float(_step_time(g["position"], frame, "time"))
-    return pos, quat, np.asarray(axes, dtype=np.float32), step, time
-
-
-def read_h5md_scene(path) -> RenderScene | None:
-    """The ``RenderScene`` of the TOML text in ``/parameters/scene`` with the run's overrides, or
-    ``None`` if absent."""
-    import tomllib
-
-    from .io_h5md import read_scene_overrides, read_scene_text
-    from .scene import apply_overrides
-
-    text = read_scene_text(path)
-    if text is None:
-        return None
-    return RenderScene.from_dict(apply_overrides(tomllib.loads(text), read_scene_overrides(path), path=str(path)))
+from warpmag.drawing import RenderScene, read_h5md_scene
+from warpmag.io_h5md import h5md_frame_count, read_h5md_frame
+from warpmag.rotation import quat_rotate, quat_z_to
 
 
 # --------------------------------------------------------------------------------------------
@@ -118,18 +60,6 @@ def _gf_quat(q_xyzw) -> Gf.Quatf:
     """One Warp (x, y, z, w) quaternion as ``Gf.Quatf(w, x, y, z)`` for xformOp:orient."""
     x, y, z, w = (float(v) for v in q_xyzw)
     return Gf.Quatf(w, x, y, z)
-
-
-def _quat_z_to(axis) -> np.ndarray:
-    """Warp-order quaternion rotating +z onto ``axis``."""
-    a = np.asarray(axis, dtype=np.float64)
-    a = a / np.linalg.norm(a)
-    c = float(a[2])
-    if c < -1.0 + 1e-12:
-        return np.array([1.0, 0.0, 0.0, 0.0])
-    v = np.cross([0.0, 0.0, 1.0], a)
-    q = np.array([v[0], v[1], v[2], 1.0 + c])
-    return q / np.linalg.norm(q)
 
 
 # --------------------------------------------------------------------------------------------
@@ -239,59 +169,79 @@ def _cylinder(stage, path, radius, height, translate, orient, material):
     return cyl
 
 
-def _add_sources(stage, scene: RenderScene, mats) -> None:
-    UsdGeom.Xform.Define(stage, "/World/Sources")
-    for i, src in enumerate(scene.sources):
-        kind = src["type"]
-        if kind == "uniform":
-            continue
-        root = f"/World/Sources/{kind}_{i}"
-        if kind == "cuboid":
-            xf = UsdGeom.Xform.Define(stage, root)
-            _xform(xf, src["center"], src.get("rotation") or (0, 0, 0, 1))
-            dims = np.asarray(src["dimensions"], dtype=np.float64)
-            pol = np.asarray(src["polarization"], dtype=np.float64)
-            # split the box in two halves across its local axis closest to the polarization
-            k = int(np.argmax(np.abs(pol)))
-            sign = 1.0 if pol[k] >= 0 else -1.0
-            half = dims.copy()
-            half[k] *= 0.5
-            for name, s in (("North", sign), ("South", -sign)):
-                off = np.zeros(3)
-                off[k] = 0.25 * dims[k] * s
-                _unit_cube(stage, f"{root}/{name}", off, None, half, mats[f"Magnet{name}"])
-        elif kind == "cylinder":
-            xf = UsdGeom.Xform.Define(stage, root)
-            _xform(xf, src["center"], _quat_z_to(src["axis"]))
-            h = float(src["height"])
-            sign = 1.0 if float(src["polarization"]) >= 0 else -1.0
-            for name, s in (("North", sign), ("South", -sign)):
-                _cylinder(stage, f"{root}/{name}", 0.5 * float(src["diameter"]), 0.5 * h, (0, 0, 0.25 * h * s), None, mats[f"Magnet{name}"])
-        elif kind == "loop":
-            r = float(src["radius"])
-            mesh = _mesh(stage, root, *_torus_points(r, 0.05 * r))
-            _xform(mesh, src["center"], _quat_z_to(src["normal"]))
-            _bind(mesh, mats["Copper"])
-        elif kind == "solenoid":
-            r = float(src["radius"])
-            mesh = _mesh(stage, root, *_tube_points(1.06 * r, 0.94 * r, 0.5 * float(src["length"])))
-            _xform(mesh, src["center"], _quat_z_to(src["axis"]))
-            _bind(mesh, mats["Copper"])
-        elif kind == "wire":
-            a, b = np.asarray(src["start"], float), np.asarray(src["end"], float)
-            _cylinder(stage, root, float(src.get("radius", 1.0e-3)), float(np.linalg.norm(b - a)), 0.5 * (a + b), _quat_z_to(b - a), mats["Copper"])
-        elif kind == "dipole":
-            m = np.asarray(src["moment"], dtype=np.float64)
-            r = 0.025 * min(scene.plate_size)
-            xf = UsdGeom.Xform.Define(stage, root)
-            _xform(xf, src["center"], _quat_z_to(m) if np.linalg.norm(m) > 0 else None)
-            sphere = UsdGeom.Sphere.Define(stage, f"{root}/Body")
+def _add_primitive(stage, path, p, mats) -> None:
+    """One ``warpmag.drawing.Primitive`` at ``path``: a magnet's box or cylinder is split into its
+    north and south halves (across the local axis closest to its pole), a magnet sphere is steel
+    with a north arrow along its pole, conductors are copper."""
+    if p.material != "magnet":
+        if p.shape == "torus":
+            mesh = _mesh(stage, path, *_torus_points(p.size[0], p.size[1]))
+        elif p.shape == "tube":
+            mesh = _mesh(stage, path, *_tube_points(*p.size))
+        elif p.shape == "cylinder":
+            _cylinder(stage, path, p.size[0], 2.0 * p.size[1], p.center, p.rotation, mats["Copper"])
+            return
+        elif p.shape == "box":
+            _unit_cube(stage, path, p.center, p.rotation, 2.0 * np.asarray(p.size), mats["Copper"])
+            return
+        else:
+            sphere = UsdGeom.Sphere.Define(stage, path)
+            r = p.size[0]
             sphere.CreateRadiusAttr(r)
             sphere.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(-r, -r, -r), Gf.Vec3f(r, r, r)]))
-            _bind(sphere, mats["Steel"])
-            _cylinder(stage, f"{root}/NorthArrow", 0.25 * r, 1.2 * r, (0, 0, 0.9 * r), None, mats["MagnetNorth"])
-        else:
-            raise ValueError(f"unknown source type {kind!r}")
+            _xform(sphere, p.center)
+            _bind(sphere, mats["Copper"])
+            return
+        _xform(mesh, p.center, p.rotation)
+        _bind(mesh, mats["Copper"])
+        return
+    xf = UsdGeom.Xform.Define(stage, path)
+    pole = np.asarray(p.pole, dtype=np.float64)
+    if p.shape == "sphere":
+        r = p.size[0]
+        _xform(xf, p.center, quat_z_to(pole) if np.linalg.norm(pole) > 0 else None)
+        sphere = UsdGeom.Sphere.Define(stage, f"{path}/Body")
+        sphere.CreateRadiusAttr(r)
+        sphere.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(-r, -r, -r), Gf.Vec3f(r, r, r)]))
+        _bind(sphere, mats["Steel"])
+        _cylinder(stage, f"{path}/NorthArrow", 0.25 * r, 1.2 * r, (0, 0, 0.9 * r), None, mats["MagnetNorth"])
+        return
+    _xform(xf, p.center, p.rotation)
+    q = np.asarray(p.rotation, dtype=np.float64)
+    local_pole = quat_rotate(q * np.array([-1.0, -1.0, -1.0, 1.0]) / np.linalg.norm(q), pole)
+    if p.shape == "box":
+        dims = 2.0 * np.asarray(p.size, dtype=np.float64)
+        k = int(np.argmax(np.abs(local_pole)))
+        sign = 1.0 if local_pole[k] >= 0 else -1.0
+        half = dims.copy()
+        half[k] *= 0.5
+        for name, s in (("North", sign), ("South", -sign)):
+            off = np.zeros(3)
+            off[k] = 0.25 * dims[k] * s
+            _unit_cube(stage, f"{path}/{name}", off, None, half, mats[f"Magnet{name}"])
+    elif p.shape == "cylinder":
+        h = 2.0 * p.size[1]
+        sign = 1.0 if local_pole[2] >= 0 else -1.0
+        for name, s in (("North", sign), ("South", -sign)):
+            _cylinder(stage, f"{path}/{name}", p.size[0], 0.5 * h, (0, 0, 0.25 * h * s), None, mats[f"Magnet{name}"])
+    else:
+        raise ValueError(f"a magnet drawn as a {p.shape!r} is not supported in USD")
+
+
+def _add_sources(stage, scene: RenderScene, mats) -> None:
+    """Each source's primitives under /World/Sources/<type>_<i> (its parts as Part_<k> when it has several)."""
+    UsdGeom.Xform.Define(stage, "/World/Sources")
+    for i, src in enumerate(scene.sources):
+        prims = src.primitives(scene.plate_size)
+        if not prims:
+            continue
+        root = f"/World/Sources/{src.type_name}_{i}"
+        if len(prims) == 1:
+            _add_primitive(stage, root, prims[0], mats)
+            continue
+        UsdGeom.Xform.Define(stage, root)
+        for k, p in enumerate(prims):
+            _add_primitive(stage, f"{root}/Part_{k}", p, mats)
 
 
 # --------------------------------------------------------------------------------------------
@@ -390,7 +340,7 @@ class WriterUSD:
         sun.CreateIntensityAttr(3.0)
         sun.CreateAngleAttr(2.0)
         # a DistantLight shines along its local -z: turn local +z towards the light
-        _xform(sun, (0.0, 0.0, 0.0), _quat_z_to((-0.45, 0.55, 0.70)))
+        _xform(sun, (0.0, 0.0, 0.0), quat_z_to((-0.45, 0.55, 0.70)))
         dome = UsdLux.DomeLight.Define(stage, "/World/Lights/Dome")
         dome.CreateIntensityAttr(0.4)
 

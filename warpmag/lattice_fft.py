@@ -20,8 +20,9 @@ import itertools
 import numpy as np
 import warp as wp
 
-from warpmag.dipole import _SYM2, _SYM3, _SYM4, MU0_OVER_4PI, _inverse_power_derivative, _multiplicity
+from warpmag.constants import MU_0_OVER_4PI as MU0_OVER_4PI
 from warpmag.kernels import lattice_fft as kl
+from warpmag.multipoles import _SYM2, _SYM3, _SYM4, _inverse_power_derivative, _multiplicity
 
 SPECTRUM_ASYMMETRY_MAX = 1e-9
 """Largest discarded (imaginary or real) part of a kernel spectrum, relative to its kept part:

@@ -46,8 +46,9 @@ import numpy as np
 import scipy.optimize
 from scipy.special import elliprd
 
-MU0 = 4.0e-7 * np.pi  # [T·m/A]
-MU0_OVER_4PI = 1.0e-7  # [T·m/A]
+from warpmag.constants import MU_0 as MU0  # [T·m/A]
+from warpmag.constants import MU_0_OVER_4PI as MU0_OVER_4PI  # [T·m/A]
+from warpmag.rotation import quat_to_matrix
 
 # Default surface quadrature of the one-sided integral (Gauss-Legendre nodes in t, trapezoid nodes
 # in f). Measured with benchmarks/bench_close_range.py: relative change of F between (96, 64) and
@@ -60,24 +61,6 @@ DEFAULT_N_PHI = 64
 # ---------------------------------------------------------------------------------------------
 # Geometry helpers
 # ---------------------------------------------------------------------------------------------
-
-
-def quat_to_matrix(q) -> np.ndarray:
-    """Rotation matrix (body to world) of unit quaternion(s) ``(x, y, z, w)``, shape (..., 3, 3)."""
-    q = np.asarray(q, dtype=np.float64)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    r = np.empty(q.shape[:-1] + (3, 3))
-    r[..., 0, 0] = 1.0 - 2.0 * (y * y + z * z)
-    r[..., 0, 1] = 2.0 * (x * y - z * w)
-    r[..., 0, 2] = 2.0 * (x * z + y * w)
-    r[..., 1, 0] = 2.0 * (x * y + z * w)
-    r[..., 1, 1] = 1.0 - 2.0 * (x * x + z * z)
-    r[..., 1, 2] = 2.0 * (y * z - x * w)
-    r[..., 2, 0] = 2.0 * (x * z - y * w)
-    r[..., 2, 1] = 2.0 * (y * z + x * w)
-    r[..., 2, 2] = 1.0 - 2.0 * (x * x + y * y)
-    return r
 
 
 def random_quaternions(rng: np.random.Generator, n: int) -> np.ndarray:

@@ -22,7 +22,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .strew import quat_rotate_np
+from .rotation import quat_rotate as quat_rotate_np
 
 __all__ = ["Counted", "Fidelity", "alignment_angles", "counted_filings", "fidelity", "inplane_angles"]
 

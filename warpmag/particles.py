@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from warpmag.fields import quat_to_matrix
+from warpmag.rotation import quat_to_matrix
 
 MODELS = {"saturated": 0, "linear": 1}
 

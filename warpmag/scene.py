@@ -12,12 +12,11 @@ allowed. Nothing is built or run before the whole file has passed.
 
 from __future__ import annotations
 
-import math
 import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, Field, ValidationError, field_validator, model_validator
 
 __all__ = ["Scene", "SceneError", "load_scene", "parse_scene", "apply_overrides"]
 
@@ -26,150 +25,10 @@ class SceneError(ValueError):
     """A scene file could not be read or failed validation (the message says where and why)."""
 
 
-def _unit_quat(v):
-    """A rotation must be a unit quaternion (x, y, z, w) to 1e-3: a norm far from 1 is a typo."""
-    n = math.sqrt(sum(c * c for c in v))
-    if abs(n - 1.0) > 1e-3:
-        raise ValueError(f"rotation must be a unit quaternion (x, y, z, w); its norm is {n:.6g} (each component divided by it gives the unit one)")
-    return v
-
-
-PositiveFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
-NonNegFloat = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
-Vec3 = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
-Quat = Annotated[tuple[FiniteFloat, FiniteFloat, FiniteFloat, FiniteFloat], AfterValidator(_unit_quat)]
-Range = tuple[FiniteFloat, FiniteFloat]
-LengthSpec = Union[PositiveFloat, tuple[PositiveFloat, PositiveFloat]]
-
-
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, use_attribute_docstrings=True)
-
-
-# --------------------------------------------------------------------------------------------
-# Field sources. The keys are the constructor arguments of warpmag.fields' source classes.
-# --------------------------------------------------------------------------------------------
-
-
-def _nonzero(v: Vec3, what: str) -> Vec3:
-    if math.hypot(*v) == 0.0:
-        raise ValueError(f"{what} must be a non-zero vector")
-    return v
-
-
-class CuboidSource(_Strict):
-    """Uniformly magnetized box (a bar magnet)."""
-
-    type: Literal["cuboid"]
-    """Type tag."""
-    center: Vec3
-    """Centre [m]."""
-    dimensions: tuple[PositiveFloat, PositiveFloat, PositiveFloat]
-    """Full edge lengths along the box's local x, y, z [m]."""
-    polarization: Vec3
-    """Magnetic polarization J = mu0 M in the box's local frame [T]."""
-    rotation: Quat | None = None
-    """Orientation, a unit quaternion (x, y, z, w; norm 1 to 1e-3), local to world; ``None`` is the identity."""
-
-
-class CylinderSource(_Strict):
-    """Axially magnetized cylinder."""
-
-    type: Literal["cylinder"]
-    """Type tag."""
-    center: Vec3
-    """Centre [m]."""
-    axis: Vec3
-    """Cylinder axis (normalised on load)."""
-    diameter: PositiveFloat
-    """Diameter [m]."""
-    height: PositiveFloat
-    """Height along the axis [m]."""
-    polarization: FiniteFloat
-    """Polarization along ``axis`` [T]."""
-
-    _axis = field_validator("axis")(lambda cls, v: _nonzero(v, "axis"))
-
-
-class LoopSource(_Strict):
-    """Circular current loop; positive current circulates right-handed about ``normal``."""
-
-    type: Literal["loop"]
-    """Type tag."""
-    center: Vec3
-    """Centre [m]."""
-    normal: Vec3
-    """Normal of the loop plane (any length)."""
-    radius: PositiveFloat
-    """Radius [m]."""
-    current: FiniteFloat
-    """Current [A]."""
-
-    _normal = field_validator("normal")(lambda cls, v: _nonzero(v, "normal"))
-
-
-class SolenoidSource(_Strict):
-    """Air-core coil of ``turns`` turns, right-handed about ``axis``."""
-
-    type: Literal["solenoid"]
-    """Type tag."""
-    center: Vec3
-    """Centre [m]."""
-    axis: Vec3
-    """Axis direction (any length; normalised on load)."""
-    radius: PositiveFloat
-    """Radius [m]."""
-    length: PositiveFloat
-    """Length along the axis [m]."""
-    turns: Annotated[int, Field(gt=0)]
-    """Number of turns."""
-    current: FiniteFloat
-    """Current [A]."""
-
-    _axis = field_validator("axis")(lambda cls, v: _nonzero(v, "axis"))
-
-
-class WireSource(_Strict):
-    """Straight conductor from ``start`` to ``end`` carrying ``current`` [A] in that direction."""
-
-    type: Literal["wire"]
-    """Type tag."""
-    start: Vec3
-    """Start point [m]."""
-    end: Vec3
-    """End point [m]."""
-    current: FiniteFloat
-    """Current [A]."""
-    radius: PositiveFloat = 1.0e-3
-    """Conductor radius [m]: drawn, and a collider where contacts are on."""
-
-    @model_validator(mode="after")
-    def _length(self):
-        if self.start == self.end:
-            raise ValueError("wire start and end must differ")
-        return self
-
-
-class DipoleSource(_Strict):
-    """Point dipole."""
-
-    type: Literal["dipole"]
-    """Type tag."""
-    center: Vec3
-    """Centre [m]."""
-    moment: Vec3
-    """Moment [A m^2]."""
-
-
-class UniformSource(_Strict):
-    """Uniform applied field."""
-
-    type: Literal["uniform"]
-    """Type tag."""
-    B: Vec3
-    """Flux density [T]."""
-
+from .fields import SOURCE_CLASSES
+from .schema import FiniteFloat, LengthSpec, NonNegFloat, PositiveFloat, Quat, Range, Vec3
+from .schema import Strict as _Strict
+from .schema import nonzero as _nonzero
 
 # --------------------------------------------------------------------------------------------
 # Colliders: solid obstacles the particles touch with the same contact law as the plate.
@@ -222,11 +81,10 @@ class BoxCollider(_Strict):
 Collider = Annotated[Union[CapsuleCollider, CylinderCollider, BoxCollider], Field(discriminator="type")]
 COLLIDER_TYPES = ("capsule", "cylinder", "box")
 
-Source = Annotated[
-    Union[CuboidSource, CylinderSource, LoopSource, SolenoidSource, WireSource, DipoleSource, UniformSource],
-    Field(discriminator="type"),
-]
-SOURCE_TYPES = ("cuboid", "cylinder", "loop", "solenoid", "wire", "dipole", "uniform")
+# Field sources: each source class of warpmag.fields declares its own table (``Schema``) and
+# registers itself in SOURCE_CLASSES, so a new source needs no line here.
+Source = Annotated[Union[tuple(cls.Schema for cls in SOURCE_CLASSES.values())], Field(discriminator="type")]
+SOURCE_TYPES = tuple(SOURCE_CLASSES)
 
 # --------------------------------------------------------------------------------------------
 # Sections
@@ -494,11 +352,7 @@ class Scene(_Strict):
         """The scene's applied field: the superposition of its sources (``warpmag.fields``)."""
         from . import fields
 
-        # keys that only draw a source or make it a collider (a wire's radius) are not field parameters
-        drawing_only = {"type", "radius"}
-        return fields.Superposition(
-            [fields.source_from_config(s.type, s.model_dump(exclude=drawing_only if s.type == "wire" else {"type"})) for s in self.sources]
-        )
+        return fields.Superposition([SOURCE_CLASSES[s.type].from_schema(s) for s in self.sources])
 
     @model_validator(mode="after")
     def _check(self):
@@ -582,10 +436,8 @@ def _format_errors(err: ValidationError, path: str, data: dict) -> str:
 
 
 def _source_class(t):
-    for cls in (CuboidSource, CylinderSource, LoopSource, SolenoidSource, WireSource, DipoleSource, UniformSource):
-        if cls.model_fields["type"].annotation.__args__[0] == t:
-            return cls
-    return None
+    cls = SOURCE_CLASSES.get(t) if isinstance(t, str) else None
+    return None if cls is None else cls.Schema
 
 
 def _collider_class(t):
@@ -775,9 +627,9 @@ def scene_reference() -> str:
         ("output", OutputSection),
     ]:
         table(f"[{key}]" if key != "particles.shapes" else "[[particles.shapes]]", model, key)
-    for cls in (CuboidSource, CylinderSource, LoopSource, SolenoidSource, WireSource, DipoleSource, UniformSource):
-        t = cls.model_fields["type"].annotation.__args__[0]
-        table(f'[[sources]] type = "{t}"', cls, "sources" if t == "cuboid" else "")
+    for k, (t, source_cls) in enumerate(SOURCE_CLASSES.items()):
+        cls = source_cls.Schema
+        table(f'[[sources]] type = "{t}"', cls, "sources" if k == 0 else "")
         out.insert(len(out) - len(cls.model_fields) - 3, (cls.__doc__ or "").strip() + "\n")
     for cls in (CapsuleCollider, CylinderCollider, BoxCollider):
         t = cls.model_fields["type"].annotation.__args__[0]
@@ -786,4 +638,9 @@ def scene_reference() -> str:
 
 
 if __name__ == "__main__":
-    print(scene_reference())
+    # run as `python -m warpmag.scene`, this file is a second module beside the imported
+    # warpmag.scene; print the imported one's reference (pydantic reads the key docstrings from
+    # the source of the module a class was defined in)
+    from warpmag.scene import scene_reference as _reference
+
+    print(_reference())

@@ -26,104 +26,12 @@ import numpy as np
 import warp as wp
 
 from .kernels import integrate as kint
-from .kernels import plate as kplate
+from .mass_scaling import MassScaling, contact_masses  # noqa: F401  (re-exported: imported from here too)
 from .model import Model
+from .plate import PlateStage  # noqa: F401  (re-exported)
 from .state import State
 
 __all__ = ["SolverSoftDEM", "PlateStage", "MassScaling", "contact_masses"]
-
-
-class MassScaling:
-    """Selective mass scaling: per-particle inertia scales for contacts stiffer than the step.
-
-    The contact stages read ``mass_eff`` and ``inertia_eff`` (the model's mass and inertia times
-    ``scale``) instead of the model's, and raise ``demand`` to the scale each particle's stiffest
-    contact needs; ``kernels.integrate.integrate_rigid_scaled`` moves the particles with the
-    scaled inertia and sets the next step's scale (see its module docstring). ``scale`` is saved
-    in checkpoints.
-    """
-
-    def __init__(self, model: Model):
-        n = model.particle_count
-        dev = model.device
-        self.max_scale = float(model.scene.contact.max_mass_scale)
-        self.target_ratio = float(model.scene.contact.mass_scale_ratio)
-        self.scale = wp.full(n, 1.0, dtype=float, device=dev)
-        self.demand = wp.zeros(n, dtype=float, device=dev)
-        self.mass_eff = wp.clone(model.particle_mass)
-        self.inertia_eff = wp.clone(model.particle_inertia)
-
-    def particle_arrays(self) -> dict:
-        """Arrays whose first axis is the particle (permuted when the particles are sorted)."""
-        return {"scale": self.scale, "demand": self.demand, "mass_eff": self.mass_eff, "inertia_eff": self.inertia_eff}
-
-    def apply(self, model: Model):
-        """Recompute the scaled mass and inertia from ``scale`` (after a restore)."""
-        if model.particle_count:
-            wp.launch(
-                kint.apply_mass_scale,
-                dim=model.particle_count,
-                inputs=[model.particle_mass, model.particle_inertia, self.scale],
-                outputs=[self.mass_eff, self.inertia_eff],
-                device=model.device,
-            )
-
-
-def contact_masses(model: Model, scaling: MassScaling | None) -> list:
-    """The contact kernels' (mass, inertia) and trailing (track_scale, mass_scale, scale_demand)
-    arguments: the model's masses and no tracking without scaling (the two arrays are then
-    placeholders the kernels never touch)."""
-    if scaling is None:
-        return [model.particle_mass, model.particle_inertia], [False, model.particle_mass, model.particle_mass]
-    return [scaling.mass_eff, scaling.inertia_eff], [True, scaling.scale, scaling.demand]
-
-
-class PlateStage:
-    """Contact of every particle with the plate's top surface, tapped when the scene says so.
-
-    Tapping (``[tapping] amplitude > 0``) vibrates the plate vertically; the plate's phase comes
-    from the state's device step counter ``state.clock``, which this stage advances once per
-    step, so captured graphs replay it correctly. Without tapping neither is launched.
-    """
-
-    name = "plate"
-    capturable = True
-    scaling = None
-    """The solver's :class:`MassScaling` (``None``: the model's masses)."""
-
-    def __init__(self, model: Model):
-        tap = model.scene.tapping
-        self.tapping = tap.amplitude > 0.0
-        self.omega = 2.0 * math.pi * tap.frequency
-
-    def eval(self, model: Model, state: State):
-        tap = model.scene.tapping
-        masses, track = contact_masses(model, self.scaling)
-        wp.launch(
-            kplate.eval_plate_contact,
-            dim=model.particle_count,
-            inputs=[
-                model.particle_axes,
-                *masses,
-                model.plate_z,
-                model.plate_half,
-                model.material,
-                state.clock,
-                model.scene.simulation.dt,
-                tap.amplitude if self.tapping else 0.0,
-                self.omega,
-                tap.start,
-                tap.stop,
-                state.particle_pos,
-                state.particle_quat,
-                state.particle_vel,
-                state.particle_omega,
-            ],
-            outputs=[state.particle_f, state.particle_tau, *track],
-            device=model.device,
-        )
-        if self.tapping:
-            wp.launch(kplate.advance_clock, dim=1, inputs=[], outputs=[state.clock], device=model.device)
 
 
 class SolverSoftDEM:
@@ -148,7 +56,7 @@ class SolverSoftDEM:
             mag = build_magnetic_stage(model)
             if mag is not None:
                 stages.append(mag)
-            if model.scene.physics.contacts and model.particle_count > 1:
+            if model.scene.physics.contacts and model.run_particle_count > 1:
                 from .contacts import ContactStage
 
                 stages.append(ContactStage(model))
@@ -175,7 +83,7 @@ class SolverSoftDEM:
         if self._order is None or self._order.state is not state:
             from .reorder import ParticleOrder
 
-            a_max = float(self.model.semi_axes_np[:, 0].max()) if self.model.particle_count else 0.0
+            a_max = self.model.max_semi_axis
             holders = list(self.stages) + ([self.scaling] if self.scaling is not None else [])
             self._order = ParticleOrder(self.model, state, holders, 2.0 * a_max)
         return self._order

@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .rotation import quat_rotate as quat_rotate_np
 from .scene import Scene, SceneError
 
 __all__ = ["strew", "sample_shapes", "random_quaternions", "quat_rotate_np", "capsule_overlaps"]
@@ -29,13 +30,6 @@ def random_quaternions(rng: np.random.Generator, n: int) -> np.ndarray:
     s1, s2 = np.sqrt(1.0 - u1), np.sqrt(u1)
     t2, t3 = 2.0 * np.pi * u2, 2.0 * np.pi * u3
     return np.stack([s1 * np.sin(t2), s1 * np.cos(t2), s2 * np.sin(t3), s2 * np.cos(t3)], axis=1)
-
-
-def quat_rotate_np(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate vectors ``v`` (..., 3) by unit quaternions ``q`` (..., 4), (x, y, z, w), body to world."""
-    u, w = q[..., :3], q[..., 3:4]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
 
 
 def sample_shapes(scene: Scene, n: int, rng: np.random.Generator) -> np.ndarray:
