@@ -101,6 +101,7 @@ COVERED_OTHERWISE = {
     "tools/plot_speed_error.py": "writes a PNG: test_plot_speed_error",
     "tools/solenoid_variant.py": "writes a scene file: test_solenoid_variant",
     "tools/device_resplit.sh": "splits a wheel bundle: test_device_resplit",
+    "tools/viewer_load_time.py": "needs headless Chromium and a large run: tests/test_viewer.py drives the same page and its load path",
 }
 
 
