@@ -54,6 +54,7 @@ def test_large_case_capacities_stay_in_int32(n):
     m = _Model()
     m.scene, m.particle_count = scene, n
     m.semi_axes_np = np.array([[a_max, a_max, a_max]])
+    m.max_semi_axis = a_max
     lo, hi = magnetic_domain(m, cell)
     dip = DipoleInteractions(cell_size=cell, far_field="fft", domain=(lo, hi), device="cpu")  # sizes only: nothing allocated
     assert int(np.prod(dip._dims)) < INT32_MAX

@@ -96,6 +96,12 @@ def create_parser() -> argparse.ArgumentParser:
     e.add_argument("--out", help="output file: .usd/.usdc/.usda, .gsd, or .pvd (with its .vtu frames in OUT_frames/)")
     e.add_argument("--fps", type=float, default=24.0, help="USD: time codes per second of the stage")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    v = sub.add_parser("view", help="interactive viewer in the browser (a local web server; works on a run in progress)")
+    v.add_argument("trajectory", help="run folder (holding trajectory.h5) or trajectory .h5 file written by 'warpmag run'")
+    v.add_argument("--port", type=int, default=8765, help="port to listen on (default 8765; 0 picks a free one)")
+    v.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)")
+    v.add_argument("--no-browser", action="store_true", help="do not open the page in the default browser")
     return p
 
 
@@ -194,6 +200,28 @@ def cmd_run(args) -> int:
     from .resources import ResourceError, check_memory, estimate_memory, available_memory, format_bytes
     from .scene import SceneError, load_scene
     from .simulation import DeviceError, OutputError, Simulation, SimulationError
+    from .distributed import mpi as _mpi
+
+    try:
+        comm = _mpi.world()  # mpiexec -n K (K > 1): the plate split over K ranks
+    except _mpi.DistributedError as exc:
+        return _error(str(exc))
+    if comm is not None:
+        import functools
+
+        from .distributed.decomposition import DecompositionError
+        from .distributed.simulation import DistributedSimulation
+
+        if comm.Get_rank() != 0:  # rank 0 speaks for all; a failing rank names itself (mpi.abort)
+            sys.stdout = open(os.devnull, "w")
+            sys.stderr = open(os.devnull, "w")
+            args.quiet = True
+        resume_run = functools.partial(DistributedSimulation.resume, comm=comm)
+        Simulation = functools.partial(DistributedSimulation, comm=comm)  # noqa: N806
+        input_errors = (DecompositionError, _mpi.DistributedError)
+    else:
+        resume_run = Simulation.resume
+        input_errors = ()
 
     for flag in ("particles", "steps", "frames"):
         v = getattr(args, flag)
@@ -205,13 +233,13 @@ def cmd_run(args) -> int:
     created: list[Path] = []  # folders this command made (removed again if the run leaves nothing in them)
     out = None
     try:
-        device = _resolve_device(args.device)
+        device = _resolve_device(args.device) if comm is None else _mpi.select_device(args.device, comm)
         if args.resume:
             if args.out is None and args.scene is None:
                 return _error("--resume needs --out FOLDER or a scene name (whose default folder is out/<name>)")
             out = _run_folder_out(args, None)
             try:
-                sim = Simulation.resume(out, device=device, check_memory=not args.no_memory_check)
+                sim = resume_run(out, device=device, check_memory=not args.no_memory_check)
             except SimulationError as exc:  # no or unreadable checkpoint: bad input
                 keep = ""
                 if (out / "trajectory.h5").exists() and "checkpoint" in str(exc):
@@ -257,7 +285,7 @@ def cmd_run(args) -> int:
                     return _error(str(exc))
                 print("it fits; nothing was run (drop --dry-run to run it)")
                 return 0
-            if not args.no_memory_check:
+            if not args.no_memory_check and comm is None:  # (a rank holds a share: the whole run's estimate does not apply)
                 check_memory(scene, n, device, estimate=est)
             if out is not None:
                 missing = [p for p in [out, *out.parents] if not p.exists()]
@@ -275,7 +303,7 @@ def cmd_run(args) -> int:
                         (out / "trajectory.h5").unlink()
             sim = Simulation(scene, particles=n, device=device, seed=args.seed, check_memory=False)
         summary = sim.run(steps=args.steps, progress=not args.quiet, out_dir=None if args.no_output else out, frames=args.frames)
-    except (SceneError, DeviceError, ResourceError, OutputError) as exc:
+    except (SceneError, DeviceError, ResourceError, OutputError, *input_errors) as exc:
         _remove_empty(created)
         return _error(str(exc))
     except SimulationError as exc:
@@ -288,7 +316,7 @@ def cmd_run(args) -> int:
     fid = sim.last_fidelity or (sim.fidelity() if args.no_output else None)
     if fid is not None:
         print(f"{sim.scene.name}: {fid.summary()}")
-    if out is not None and not args.no_output:
+    if out is not None and not args.no_output and (comm is None or comm.Get_rank() == 0):
         traj = out / "trajectory.h5"
         for name, wanted in (("final.png", not args.no_render), ("trajectory.usdc", not args.no_usd)):
             if not wanted:
@@ -321,6 +349,8 @@ def cmd_run(args) -> int:
         f"{sim.scene.name}: {summary.particle_count:,d} particles, {summary.steps:,d} steps in {summary.wall_s:.1f} s "
         f"({summary.steps_per_s:,.0f} steps/s, {summary.particle_steps_per_s:.3g} particle-steps/s) on {summary.device}{where}"
     )
+    for line in getattr(summary, "lines", list)():
+        print(f"{sim.scene.name}: {line}")
     return 0
 
 
@@ -339,29 +369,10 @@ def _first_line(exc: BaseException) -> str:
 
 
 def _render_file(traj, frame, camera, width, height, color, aa, shadows, device, shadow_method="rays"):
-    """Render one frame of a trajectory with the scene stored in it."""
-    import numpy as np
+    """Render one frame of a trajectory with the scene stored in it (``warpmag.render.frames``)."""
+    from .render.frames import render_trajectory_frame
 
-    from .io_usd import read_h5md_frame, read_h5md_scene
-    from .render import Camera, color_by_alignment, color_by_magnitude, render_frame
-
-    pos, quat, axes, _, _ = read_h5md_frame(traj, frame)
-    rscene = read_h5md_scene(traj)
-    bounds = rscene.bounds() if rscene is not None else (pos.min(0), pos.max(0))
-    if camera == "top":
-        cam = Camera.top_down(bounds, width=width, height=height)
-    else:
-        cam = Camera.oblique(bounds, width=width, height=height or (3 * width) // 4)
-    colors = None
-    if color != "iron":
-        from .io_h5md import read_scene
-
-        b = read_scene(traj).field.field(np.asarray(pos, dtype=np.float64))
-        if color == "alignment":
-            colors = color_by_alignment(quat, b)
-        else:
-            colors = color_by_magnitude(np.linalg.norm(b, axis=1), log=True)
-    return render_frame(pos, quat, axes, rscene, cam, colors=colors, shadows=shadows, aa=aa, device=device, shadow_method="map" if shadow_method == "map" else "bvh")
+    return render_trajectory_frame(traj, frame, camera, width, height, color, aa, shadows, device, shadow_method)
 
 
 class _BadTrajectory(Exception):
@@ -567,6 +578,17 @@ def cmd_export(args) -> int:
     return 0
 
 
+def cmd_view(args) -> int:
+    """``warpmag view``: serve the trajectory to the browser viewer until Ctrl-C (warpmag.viewer)."""
+    from .viewer.frames import ViewerError
+    from .viewer.server import serve
+
+    try:
+        return serve(args.trajectory, host=args.host, port=args.port, open_browser=not args.no_browser)
+    except ViewerError as exc:
+        return _error(str(exc))
+
+
 def _scene_stem(scene: str) -> str:
     p = Path(scene)
     return p.stem if p.suffix == ".toml" else scene
@@ -640,7 +662,7 @@ def _main(argv: list[str]) -> int:
         return EXIT_USAGE
     if os.environ.get("WARPMAG_QUIET"):
         args.quiet = True if hasattr(args, "quiet") else None
-    handler = {"scenes": cmd_scenes, "run": cmd_run, "render": cmd_render, "export": cmd_export, "figure": cmd_figure}[args.command]
+    handler = {"scenes": cmd_scenes, "run": cmd_run, "render": cmd_render, "export": cmd_export, "figure": cmd_figure, "view": cmd_view}[args.command]
     return handler(args)
 
 

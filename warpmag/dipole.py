@@ -36,9 +36,9 @@ import numpy as np
 import scipy.fft
 import warp as wp
 
+from warpmag.constants import MU_0_OVER_4PI as MU0_OVER_4PI  # mu0 / (4 pi) [T·m/A]
+from warpmag.multipoles import _SYM2, _SYM3, _SYM4, _inverse_power_derivative, _multiplicity, _sym3_full, _sym4_full, _sym_full  # noqa: F401
 from warpmag.kernels import dipole as kd
-
-MU0_OVER_4PI = 1.0e-7  # mu0 / (4 pi) [T·m/A], same constant as warpmag.kernels.dipole
 
 FAR_FIELD_MODES = ("none", "cells", "fft")
 FAR_ORDERS = (1, 2, 3)
@@ -153,6 +153,14 @@ class DipoleInteractions:
         """Optional per-particle charge-pair half-separations d [m] (wp.array of vec3): the near
         field then comes from charge pairs +-|m|/(2|d|) at x +- d (``kernels.near_charges``)
         instead of point dipoles; the far field is unchanged. ``None``: point dipoles."""
+        self.cell_exchange = None
+        """Optional object whose ``merge(self)`` runs after each call's per-cell sums and before
+        the far field, and ``restore(self)`` before the sums: a distributed run replaces the
+        occupied cells of this rank's particles by the whole plate's, and puts the rank's own
+        cell runs (of ``bind``) back for the next call (``warpmag.distributed.far_field``).
+        ``None``: the particles' own cells."""
+        self.binds = 0
+        """``bind`` calls so far."""
         self.charge_smear = None
         """With ``charge_offsets``: per-particle smearing radii rho [m] (wp.array of float; a pair's
         charges interact as balls of radius rho_i + rho_j, ``kernels.dipole_charges``). ``None``: 0."""
@@ -221,29 +229,13 @@ class DipoleInteractions:
         if self.far_field != "none":
             self._keys = wp.zeros(2 * n, dtype=wp.int32, device=d)  # radix sort needs 2n
             self._index = wp.zeros(2 * n, dtype=wp.int32, device=d)
-            self._run_key = wp.zeros(n, dtype=wp.int32, device=d)
-            self._run_length = wp.zeros(n, dtype=wp.int32, device=d)
-            self._run_start = wp.zeros(n, dtype=wp.int32, device=d)
-            self._run_count = wp.zeros(1, dtype=wp.int32, device=d)
             self._particle_cell_index = wp.zeros(n, dtype=wp.int32, device=d)
-            self._cell_coord = wp.zeros(n, dtype=wp.vec3i, device=d)
-            self._cell_pos = wp.zeros(n, dtype=wp.vec3, device=d)
-            self._cell_offset = wp.zeros(n, dtype=wp.vec3, device=d)
-            self._lattice_offset = wp.zeros(1, dtype=wp.vec3, device=d)
-            self._cell_moment = wp.zeros(n, dtype=wp.vec3, device=d)
-            self._cell_field = wp.zeros(n, dtype=wp.vec3, device=d)
-            self._cell_grad = wp.zeros(n, dtype=wp.mat33, device=d)
             self._far_b = wp.zeros(n, dtype=wp.vec3, device=d)
             self._far_g = wp.zeros(n, dtype=wp.mat33, device=d)
-            # order >= 2: first moments and second derivatives; order 3: second moments and
-            # third derivatives (placeholders below that order)
-            m2 = n if self.far_order >= 2 else 1
-            m3 = n if self.far_order == 3 else 1
-            self._cell_quad = wp.zeros(m2, dtype=wp.mat33, device=d)
-            self._cell_hess = wp.zeros((m2, 3), dtype=wp.mat33, device=d)
-            self._cell_oct = wp.zeros(m3, dtype=kd.vec10f, device=d)
-            self._cell_oct_raw = wp.zeros((m3 if self.cell_source == "lattice" else 1, 3), dtype=wp.mat33, device=d)
-            self._cell_d3 = wp.zeros(m3, dtype=kd.vec15f, device=d)
+            self._run_count = wp.zeros(1, dtype=wp.int32, device=d)
+            self._lattice_offset = wp.zeros(1, dtype=wp.vec3, device=d)
+            self._cell_capacity = -1
+            self.reserve_cells(n)
             # far_every: device clock and the cache of the last recomputation (placeholders at 1)
             self._far_clock = wp.zeros(1, dtype=wp.int32, device=d)
             self._far_due = wp.ones(1, dtype=wp.int32, device=d)
@@ -262,6 +254,34 @@ class DipoleInteractions:
             self._build_grid(wp.zeros(n, dtype=wp.vec3, device=d), self._dims)
             if self.far_field == "fft" and self._lattice_fft is None:
                 self._lattice_fft = self._new_lattice_fft()
+
+    def reserve_cells(self, m: int):
+        """Allocate the per-cell buffers for ``m`` occupied cells (``reserve`` sizes them to the
+        particle count, the most cells the particles can occupy; a distributed run's rank holds
+        the whole plate's cells, which can be more than its particles)."""
+        if m <= self._cell_capacity:
+            return
+        d = self.device
+        n = m
+        self._cell_capacity = m
+        self._run_key = wp.zeros(n, dtype=wp.int32, device=d)
+        self._run_length = wp.zeros(n, dtype=wp.int32, device=d)
+        self._run_start = wp.zeros(n, dtype=wp.int32, device=d)
+        self._cell_coord = wp.zeros(n, dtype=wp.vec3i, device=d)
+        self._cell_pos = wp.zeros(n, dtype=wp.vec3, device=d)
+        self._cell_offset = wp.zeros(n, dtype=wp.vec3, device=d)
+        self._cell_moment = wp.zeros(n, dtype=wp.vec3, device=d)
+        self._cell_field = wp.zeros(n, dtype=wp.vec3, device=d)
+        self._cell_grad = wp.zeros(n, dtype=wp.mat33, device=d)
+        # order >= 2: first moments and second derivatives; order 3: second moments and
+        # third derivatives (placeholders below that order)
+        m2 = n if self.far_order >= 2 else 1
+        m3 = n if self.far_order == 3 else 1
+        self._cell_quad = wp.zeros(m2, dtype=wp.mat33, device=d)
+        self._cell_hess = wp.zeros((m2, 3), dtype=wp.mat33, device=d)
+        self._cell_oct = wp.zeros(m3, dtype=kd.vec10f, device=d)
+        self._cell_oct_raw = wp.zeros((m3 if self.cell_source == "lattice" else 1, 3), dtype=wp.mat33, device=d)
+        self._cell_d3 = wp.zeros(m3, dtype=kd.vec15f, device=d)
 
     def _smear(self) -> wp.array:
         if self.charge_smear is None:
@@ -368,6 +388,8 @@ class DipoleInteractions:
         wp.utils.array_scan(self._run_length, self._run_start, inclusive=False)
 
     def _cell_dipoles(self, moments):
+        if self.cell_exchange is not None:
+            self.cell_exchange.restore(self)
         positions = self._positions
         n = positions.shape[0]
         o = wp.vec3i(*[int(v) for v in self._origin])
@@ -401,6 +423,8 @@ class DipoleInteractions:
             ],
             device=self.device,
         )
+        if self.cell_exchange is not None:
+            self.cell_exchange.merge(self)
         if self.cell_source == "lattice":
             wp.launch(
                 kd.compute_lattice_offset,
@@ -411,7 +435,7 @@ class DipoleInteractions:
             )
             wp.launch(
                 kd.compute_lattice_cell_pos,
-                dim=n,
+                dim=self._cell_capacity,
                 inputs=[self._cell_coord, self._run_count, self._lattice_offset, self.cell_size, self.far_order, self._cell_moment, self._cell_oct_raw],
                 outputs=[self._cell_pos, self._cell_quad, self._cell_oct],
                 device=self.device,
@@ -445,7 +469,7 @@ class DipoleInteractions:
         )
 
     def _new_lattice_fft(self):
-        # imported here: warpmag.lattice_fft builds on this module's tensor helpers
+        # imported here: only far_field = "fft" needs it
         from warpmag.lattice_fft import LatticeFFT
 
         return LatticeFFT(self._dims, self.cell_size, self.far_order, self.device, block=self.near_block)
@@ -478,7 +502,7 @@ class DipoleInteractions:
             self._run_key,
             self._run_count,
             self._far_due,
-            self._capacity,
+            self._cell_capacity,
             self._cell_moment,
             self._cell_quad,
             self._cell_oct,
@@ -498,6 +522,7 @@ class DipoleInteractions:
         n = positions.shape[0]
         self.reserve(n)
         self._positions = positions
+        self.binds += 1
         if n == 0:
             return
         t0 = time.perf_counter()
@@ -540,7 +565,7 @@ class DipoleInteractions:
         t0 = self._mark("cells", t0)
         cached = self.far_every > 1
         if self.far_field == "cells":
-            self._far_direct(n, want_grad or cached)
+            self._far_direct(self._cell_capacity, want_grad or cached)
         else:
             self._far_fft()
         if cached:
@@ -737,69 +762,6 @@ def _lattice_kernels(dims: tuple[int, int, int], h: float, block: int = 1) -> tu
     )
     ax = (-3, -2, -1)
     return shape, scipy.fft.rfftn(t2, axes=ax), scipy.fft.rfftn(t3, axes=ax)
-
-
-_SYM2 = tuple(itertools.combinations_with_replacement(range(3), 2))  # 6 index pairs a <= b
-_SYM3 = tuple(itertools.combinations_with_replacement(range(3), 3))  # 10 index triples
-_SYM4 = tuple(itertools.combinations_with_replacement(range(3), 4))  # 15 index quadruples
-
-
-def _multiplicity(idx) -> float:
-    """Number of distinct permutations of the index tuple ``idx`` (its weight in a symmetric sum)."""
-    return float(len(set(itertools.permutations(idx))))
-
-
-def _sym_full(distinct: np.ndarray, table) -> np.ndarray:
-    """Full fully-symmetric tensors (..., 3, ..., 3) from their distinct components (..., len(table))."""
-    rank = len(table[0])
-    out = np.zeros(distinct.shape[:-1] + (3,) * rank, dtype=distinct.dtype)
-    for k, idx in enumerate(table):
-        for perm in set(itertools.permutations(idx)):
-            out[(Ellipsis,) + perm] = distinct[..., k]
-    return out
-
-
-def _sym3_full(distinct: np.ndarray) -> np.ndarray:
-    """(..., 3, 3, 3) from the 10 components in the order 000 001 002 011 012 022 111 112 122 222."""
-    return _sym_full(distinct, _SYM3)
-
-
-def _sym4_full(distinct: np.ndarray) -> np.ndarray:
-    """(..., 3, 3, 3, 3) from the 15 sorted components 0000 0001 ... 2222."""
-    return _sym_full(distinct, _SYM4)
-
-
-def _inverse_power_derivative(nvec: np.ndarray, idx: tuple[int, ...]) -> np.ndarray:
-    """r^(n+1) d^n(1/r)/dx_idx[0]..dx_idx[n-1] for n = len(idx) in 2..5, as a function of n = r/|r|.
-
-    n = 2: 3 n_a n_b - d_ab;  n = 3: -15 n_a n_b n_c + 3 (n_a d_bc + n_b d_ac + n_c d_ab);
-    n = 4: 105 n_a n_b n_c n_d - 15 (six n n d terms) + 3 (three d d terms);
-    n = 5: -945 n^5 + 105 (ten n n n d terms) - 15 (fifteen n d d terms).
-    """
-    n = [nvec[i] for i in idx]
-    dl = lambda a, b: float(idx[a] == idx[b])  # noqa: E731
-    if len(idx) == 5:
-        # -945 n^5 + 105 (ten n n n d terms) - 15 (fifteen n d d terms)
-        nnnd = 0.0
-        for a, b in itertools.combinations(range(5), 2):
-            if dl(a, b):
-                rest = [n[c] for c in range(5) if c not in (a, b)]
-                nnnd = nnnd + rest[0] * rest[1] * rest[2]
-        ndd = 0.0
-        for i in range(5):
-            r = [c for c in range(5) if c != i]
-            w = dl(r[0], r[1]) * dl(r[2], r[3]) + dl(r[0], r[2]) * dl(r[1], r[3]) + dl(r[0], r[3]) * dl(r[1], r[2])
-            if w:
-                ndd = ndd + w * n[i]
-        return -945.0 * n[0] * n[1] * n[2] * n[3] * n[4] + 105.0 * nnnd - 15.0 * ndd
-    if len(idx) == 2:
-        return 3.0 * n[0] * n[1] - dl(0, 1)
-    if len(idx) == 3:
-        return -15.0 * n[0] * n[1] * n[2] + 3.0 * (n[0] * dl(1, 2) + n[1] * dl(0, 2) + n[2] * dl(0, 1))
-    pairs = ((0, 1, 2, 3), (0, 2, 1, 3), (0, 3, 1, 2), (1, 2, 0, 3), (1, 3, 0, 2), (2, 3, 0, 1))
-    nnd = sum(n[a] * n[b] * dl(c, d) for a, b, c, d in pairs)
-    dd = dl(0, 1) * dl(2, 3) + dl(0, 2) * dl(1, 3) + dl(0, 3) * dl(1, 2)
-    return 105.0 * n[0] * n[1] * n[2] * n[3] - 15.0 * nnd + 3.0 * dd
 
 
 def _lattice_derivative_spectra(dims: tuple[int, int, int], h: float, orders=(2, 3, 4), block: int = 1) -> tuple[tuple[int, ...], dict]:

@@ -63,13 +63,13 @@ class MagneticStage:
         self._rate_sq = wp.zeros(n, dtype=float, device=dev)
         # the orientation each stored moment was set at (zero: not yet set; update_moments)
         self.moment_quat = wp.zeros(n, dtype=wp.quat, device=dev)
-        self.use_dip = bool(config.dipole) and n > 1
+        self.use_dip = bool(config.dipole) and model.run_particle_count > 1
         self.model_kind = kmag.MODEL_SATURATED if model.scene.particles.magnetization == "saturated" else kmag.MODEL_SOFT
         self.domain = None
         if self.use_dip:
             # default: 4 largest semi-axes for the 3x3x3 block, and cells that keep the block's
             # extent (2 k + 1) h the same for a wider one
-            cell = config.cell_size or 4.0 * float(axes[:, 0].max()) * 3.0 / (2 * config.near_block + 1)
+            cell = config.cell_size or 4.0 * model.max_semi_axis * 3.0 / (2 * config.near_block + 1)
             self.domain = magnetic_domain(model, cell)
             self.dipoles = DipoleInteractions(
                 cell_size=cell,
@@ -269,7 +269,7 @@ def magnetic_domain(model, cell_size: float) -> tuple[np.ndarray, np.ndarray]:
     out of the far field). Returns ``(lo, hi)``.
     """
     scene = model.scene
-    a_max = float(model.semi_axes_np[:, 0].max()) if model.particle_count else 0.0
+    a_max = model.max_semi_axis
     hx, hy = (0.5 * float(s) for s in scene.plate.size)
     z0 = float(scene.plate.z)
     top = z0 + float(scene.strew.height[1]) + 2.0 * a_max + cell_size

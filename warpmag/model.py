@@ -72,12 +72,28 @@ class Model:
     """Half extents of the plate in x and y [m]."""
     material: ContactMaterial
     """Contact law parameters."""
+    max_semi_axis: float = 0.0
+    """The largest semi-axis of the run's particles [m]: it sizes the contact cells, the
+    near-field cells and the far-field lattice's height. Resolved once, by :func:`build_model`;
+    a distributed run's rank holds a subset of the particles and passes the whole run's value,
+    so that every rank cuts space into the same cells as a single-rank run."""
+    run_particle_count: int = 0
+    """The run's particle count (``particle_count`` but on a distributed run's rank): which
+    stages a step has depends on it (no particle-particle forces for a single particle), so
+    every rank builds the stages of the whole run."""
 
 
-def build_model(scene: Scene, semi_axes: np.ndarray, device) -> Model:
-    """Build the :class:`Model` for ``scene`` with the given per-particle semi-axes (N, 3)."""
+def build_model(scene: Scene, semi_axes: np.ndarray, device, max_semi_axis: float | None = None, run_particle_count: int | None = None) -> Model:
+    """Build the :class:`Model` for ``scene`` with the given per-particle semi-axes (N, 3).
+
+    ``max_semi_axis``: the run's largest semi-axis [m] when these particles are part of a larger
+    run (a distributed run's rank); default: the largest of ``semi_axes`` (0 without particles).
+    ``run_particle_count``: that run's particle count; default: these particles' count.
+    """
     device = wp.get_device(device)
     n = len(semi_axes)
+    if max_semi_axis is None:
+        max_semi_axis = float(np.max(np.asarray(semi_axes)[:, 0])) if n else 0.0
     vol, mass, inertia = ellipsoid_mass_properties(semi_axes, scene.particles.density)
     g = scene.simulation.gravity if scene.physics.gravity else (0.0, 0.0, 0.0)
     return Model(
@@ -94,4 +110,6 @@ def build_model(scene: Scene, semi_axes: np.ndarray, device) -> Model:
         plate_z=float(scene.plate.z),
         plate_half=wp.vec2(scene.plate.size[0] / 2, scene.plate.size[1] / 2),
         material=contact_material(scene),
+        max_semi_axis=float(max_semi_axis),
+        run_particle_count=int(n if run_particle_count is None else run_particle_count),
     )

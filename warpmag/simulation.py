@@ -165,16 +165,23 @@ class Simulation:
         """
         out_dir = Path(out_dir)
         try:
-            snap, info, text, ckpt, problem = load_latest_checkpoint(out_dir)
+            loaded = load_latest_checkpoint(out_dir)
         except CheckpointError as exc:
             raise SimulationError(str(exc)) from None
+        return cls._from_checkpoint(out_dir, loaded, device=device, check_memory=check_memory)
+
+    @classmethod
+    def _from_checkpoint(cls, out_dir: Path, loaded: tuple, **kwargs) -> "Simulation":
+        """The run of a loaded checkpoint (``load_latest_checkpoint``'s tuple); ``kwargs`` go to
+        the constructor with the checkpoint's scene, seed and state."""
+        snap, info, text, ckpt, problem = loaded
         try:
             overrides = json.loads(info.get("scene_overrides", "{}"))
             scene = parse_scene(text, path=str(info.get("scene_path", ckpt)), overrides=overrides or None)
         except (ValueError, TypeError) as exc:  # SceneError is a ValueError
             raise SimulationError(f"checkpoint '{ckpt}': its scene cannot be rebuilt: {exc}") from None
         try:
-            sim = cls(scene, device=device, seed=int(info.get("seed", 0)), check_memory=check_memory, _initial=snap)
+            sim = cls(scene, seed=int(info.get("seed", 0)), _initial=snap, **kwargs)
         except ValueError as exc:  # stage arrays of the wrong shape (solver.restore_persistent)
             if isinstance(exc, (SceneError, DeviceError)):
                 raise
@@ -230,8 +237,7 @@ class Simulation:
         total = int(steps if steps is not None else (info["total_steps"] if info else self.scene.simulation.steps))
         nframes = int(frames if frames is not None else (info["frames"] if info else self.scene.output.frames))
         interval = max(1, math.ceil(total / max(nframes, 1)))
-        state = self.wp_state
-        start = state.step
+        start = self.wp_state.step
         writer = None
         ckpt_every = self.scene.output.checkpoint_every
         run_info = self.run_info(total, nframes)
@@ -242,21 +248,24 @@ class Simulation:
             traj = out_dir / "trajectory.h5"
             if self.particle_count == 0:
                 raise SimulationError(f"output folder '{out_dir}': a run with no particles has nothing to write (particles.count must be >= 1)")
+        open_error = None
+        if out_dir is not None and self._writes_output:
             try:
                 if self._damaged_checkpoint is not None and self._damaged_checkpoint.exists():
                     os.replace(self._damaged_checkpoint, self._damaged_checkpoint.with_name(self._damaged_checkpoint.name + ".damaged"))
                     self._damaged_checkpoint = None
                 if info is not None and traj.exists():
-                    writer = WriterH5MD(traj, self.model.semi_axes_np, self.scene.text, run_info, resume_step=start)
+                    writer = WriterH5MD(traj, self._semi_axes(), self.scene.text, run_info, resume_step=start)
                 else:
-                    writer = WriterH5MD(traj, self.model.semi_axes_np, self.scene.text, run_info)
+                    writer = WriterH5MD(traj, self._semi_axes(), self.scene.text, run_info)
                     fresh = True
             except (OSError, KeyError, ValueError) as exc:  # KeyError, ValueError: a damaged trajectory's layout
                 what = "cannot open" if info is not None and traj.exists() else "cannot write"
-                raise OutputError(f"output folder '{out_dir}': {what} {traj.name}: {_first_line(exc)}") from None
+                open_error = OutputError(f"output folder '{out_dir}': {what} {traj.name}: {_first_line(exc)}")
+        self._raise_shared(open_error)
         frames_written = 0
         bar = None
-        if progress:
+        if progress and self._writes_output:
             from tqdm import tqdm
 
             # a resumed run's bar counts from the checkpoint's step
@@ -272,25 +281,23 @@ class Simulation:
         t0 = _time.perf_counter()
         done = False
         try:
-            if writer is not None and writer.frame_count == 0:
-                self._write_safely(writer, out_dir, run_info, checkpoint=True)
+            if out_dir is not None and self._first_frame_due(writer):
+                self._frame(writer, out_dir, run_info, checkpoint=True)
                 fresh = False
-            while state.step < end:
-                nxt = min(total, (state.step // interval + 1) * interval)
-                block = nxt - state.step
-                self.solver.advance(state, block)
-                wp.synchronize_device(self.device)
+            while self.wp_state.step < end:
+                step = self.wp_state.step
+                nxt = min(total, (step // interval + 1) * interval)
+                block = nxt - step
+                self._advance(block)
+                step = self.wp_state.step
                 if bar is not None:
                     bar.update(block)
                     el = _time.perf_counter() - t0
-                    rate = (state.step - start) / el if el > 0 else 0.0
+                    rate = (step - start) / el if el > 0 else 0.0
                     bar.set_postfix_str(f"{rate:,.0f} steps/s, {rate * self.particle_count:.3g} particle-steps/s")
-                if writer is not None:
-                    k = state.step // interval
-                    self._write_safely(writer, out_dir, run_info, checkpoint=(k % ckpt_every == 0) or state.step >= end)
+                k = step // interval
+                if self._frame(writer, out_dir, run_info, checkpoint=(k % ckpt_every == 0) or step >= end):
                     frames_written += 1
-                else:
-                    self._check_finite()
             done = True
         finally:
             if bar is not None:
@@ -308,15 +315,49 @@ class Simulation:
                 except OSError:
                     pass
         wall = _time.perf_counter() - t0
-        contacts = next((st for st in self.solver.stages if st.name == "contacts"), None)
-        overflow = contacts.dropped_candidates() if contacts is not None else 0
-        return RunSummary(state.step - start, wall, self.particle_count, frames_written, self.device, overflow)
+        return RunSummary(self.wp_state.step - start, wall, self.particle_count, frames_written, self.device, self._dropped_candidates())
 
-    def _write_safely(self, writer: WriterH5MD, out_dir: Path, run_info: dict, checkpoint: bool):
+    # the run's seams: a distributed run (``warpmag.distributed``) steps, gathers and writes in these
+
+    _writes_output = True
+    """Whether this process writes the trajectory and shows the progress (a distributed run's rank 0)."""
+
+    def _semi_axes(self) -> np.ndarray:
+        """All particles' semi-axes (N, 3) in id order, for the trajectory."""
+        return self.model.semi_axes_np
+
+    def _advance(self, steps: int):
+        """Advance by ``steps`` steps and wait for the device."""
+        self.solver.advance(self.wp_state, steps)
+        wp.synchronize_device(self.device)
+
+    def _first_frame_due(self, writer) -> bool:
+        """Whether the run's initial frame is still to be written (a new trajectory)."""
+        return writer is not None and writer.frame_count == 0
+
+    def _frame(self, writer, out_dir, run_info: dict, checkpoint: bool) -> bool:
+        """At a frame's step: write it (and a checkpoint) when there is a writer, else only check
+        the state. Returns whether a frame was written."""
+        if writer is None:
+            self._check_finite()
+            return False
+        self._write_safely(writer, out_dir, run_info, checkpoint)
+        return True
+
+    def _raise_shared(self, error: Exception | None):
+        """Raise ``error`` if there is one (a distributed run raises the writer's error on every rank)."""
+        if error is not None:
+            raise error
+
+    def _dropped_candidates(self) -> int:
+        contacts = next((st for st in self.solver.stages if st.name == "contacts"), None)
+        return contacts.dropped_candidates() if contacts is not None else 0
+
+    def _write_safely(self, writer: WriterH5MD, out_dir: Path, run_info: dict, checkpoint: bool, snap: Snapshot | None = None):
         """:meth:`_write`, with a failed write (a full disk, a file-size limit) reported as an
         :class:`OutputError` that says what is kept."""
         try:
-            self._write(writer, out_dir, run_info, checkpoint)
+            self._write(writer, out_dir, run_info, checkpoint, snap)
         except OSError as exc:
             step = self.wp_state.step
             raise OutputError(
@@ -349,8 +390,10 @@ class Simulation:
         snap = snap or self.state
         return fidelity(snap.positions, snap.orientations, snap.semi_axes, self.scene)
 
-    def _write(self, writer: WriterH5MD, out_dir: Path, run_info: dict, checkpoint: bool):
-        snap = self._check_finite()
+    def _write(self, writer: WriterH5MD, out_dir: Path, run_info: dict, checkpoint: bool, snap: Snapshot | None = None):
+        """Write the current state (or ``snap``, gathered with its ``stage_arrays`` for a
+        checkpoint) as a frame, its observables and, with ``checkpoint``, a checkpoint."""
+        snap = self._check_finite(snap)
         writer.write_frame(snap)
         if self.scene.output.observables:
             fid = self.fidelity(snap)
@@ -372,7 +415,8 @@ class Simulation:
                     },
                 )
         if checkpoint:
-            snap.stage_arrays = self.solver.persistent_arrays(self.wp_state)
+            if not snap.stage_arrays:
+                snap.stage_arrays = self.solver.persistent_arrays(self.wp_state)
             save_checkpoint(out_dir / "checkpoint.h5", snap, run_info, self.scene.text)
 
 
