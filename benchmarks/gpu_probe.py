@@ -52,6 +52,8 @@ def child(n: int, steps: int, device: str, scene: str, verify: bool, events: boo
         sim.step(steps)
         wp.synchronize_device(device)
         out["stage"] = "timed"
+        out["verified_steps"] = steps  # the checked part passed; a graph capture cannot run verified
+        wp.config.verify_cuda = False
         with harness.timer(device, events) as t:
             sim.step(20)
         out["step_ms"] = t.seconds / 20 * 1e3

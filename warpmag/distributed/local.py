@@ -67,6 +67,19 @@ class LocalProblem:
         self.solver = SolverSoftDEM(self.model, scene.simulation.dt)
         self.fields, self.index_fields = particle_fields(self.state, self.solver)
         self.axes = np.asarray(records["axes"], dtype=np.float64)
+        self._global_index: dict[str, np.ndarray] = {}
+        """Index lists as global ids where they name particles not held here (a checkpoint's,
+        restored on the rank that owns the particle; ``records`` returns them until a step)."""
+        self.reload(records, step, magnetics_calls)
+
+    def holds(self, ids: np.ndarray) -> bool:
+        """Whether this problem holds exactly the particles ``ids`` (sorted), so that
+        :meth:`reload` can take their records."""
+        return len(ids) == self.count and np.array_equal(self.ids, ids)
+
+    def reload(self, records: dict, step: int, magnetics_calls: int = 0):
+        """Put ``records`` of the same particles into the arrays (a step on particles held
+        last step too: no new model, state or stages, and the far field's lattice is kept)."""
         for name, arr in self.fields.items():
             src = records.get(name)
             if src is None:
@@ -75,9 +88,6 @@ class LocalProblem:
                 src = self.to_local(src)
             arr.assign(wp.array(np.ascontiguousarray(src), dtype=arr.dtype, device=arr.device))
         self.state.set_step(step, self.solver.dt)
-        self._global_index: dict[str, np.ndarray] = {}
-        """Index lists as global ids where they name particles not held here (a checkpoint's,
-        restored on the rank that owns the particle; ``records`` returns them until a step)."""
         mag = self.stage("magnetics")
         if mag is not None:
             mag._calls = int(magnetics_calls)

@@ -161,6 +161,8 @@ class DistributedSimulation(Simulation):
         self._held = [0, 0]  # owned, ghost particle-steps
         self.imbalance: list[tuple[int, float]] = []
         self.rebalances = 0
+        self.reloads = 0
+        """Steps whose particles were those of the step before (the local problem reused)."""
 
     # ------------------------------------------------------------------ construction
 
@@ -255,7 +257,12 @@ class DistributedSimulation(Simulation):
             if not local:
                 local = {"id": np.zeros(0, dtype=np.int64), "axes": np.zeros((0, 3))}
             step = self._step_index()
-            prob = LocalProblem(self.scene, local, self.device, self.max_semi_axis, self._count, step, self._mag_calls)
+            if self._problem.count and self._problem.holds(local["id"]):
+                prob = self._problem  # the same particles as last step: new values only
+                prob.reload(local, step, self._mag_calls)
+                self.reloads += 1
+            else:
+                prob = LocalProblem(self.scene, local, self.device, self.max_semi_axis, self._count, step, self._mag_calls)
             if self._cells is not None:
                 self._cells.owner = dec.owner_map()
                 mag = prob.stage("magnetics")
