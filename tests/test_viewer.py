@@ -463,6 +463,29 @@ def test_browser_image_matches_the_offline_renderer(browser, server, run_dir, vi
     assert console_errors(browser) == []
 
 
+@pytest.mark.parametrize("view", ["top", "oblique"])
+def test_browser_quads_and_texture_layout_do_not_change_the_image(browser, server, view):
+    """The oriented quads (along the silhouette ellipse's axes) cover every pixel the axis-aligned
+    rectangles do where the ray hits; the filings' data read from textures of any width."""
+    base = server.url + f"?width={W}&height={H}&view={view}"
+    open_page(browser, base + "&frame=3")
+    oriented = snapshot(browser)
+    open_page(browser, base + "&frame=3&quads=rect")
+    rect = snapshot(browser)
+    open_page(browser, base + "&frame=3&texshift=4")  # 16 texels wide: 12 full rows and 8 filings
+    narrow = snapshot(browser)
+    # the last frame, fetched as /api/frame/-1 before the scene's frame count is known
+    open_page(browser, base)
+    st = browser.execute_script("const V = window.warpmagViewer; return [V.shownFrame, V.timing]")
+    last = snapshot(browser)
+    assert st[0] == 3, st
+    assert all(k in st[1] for k in ("scene", "shaders", "frame", "upload")), st
+    changed = np.abs(oriented - rect).sum(-1) > 0
+    assert changed.mean() < 1e-4, changed.sum()
+    assert np.array_equal(oriented, narrow) and np.array_equal(oriented, last)
+    assert console_errors(browser) == []
+
+
 def test_browser_timeline_and_alignment_colour(browser, server, run_dir):
     open_page(browser, server.url + f"?width={W}&height={H}&view=top&frame=3")
     last = snapshot(browser)

@@ -1,16 +1,19 @@
 """Time the browser viewer's first frame: from navigation to the frame drawn (GPU finished).
 
-    python tools/viewer_load_time.py RUN_DIR|TRAJECTORY.h5 [--trials 5] [--size 1280x800]
+    python tools/viewer_load_time.py RUN_DIR|TRAJECTORY.h5 [--trials 5] [--size 1280x800] [--query 'quads=rect']
 
 Starts the viewer's server on a free port, opens the page in headless Chromium (SwiftShader:
 WebGL2 on the CPU) with a fresh page each trial, and prints the time from navigation start to
 the first frame on screen (the page's ``firstFrameMs``: scene, shaders and the last frame
 fetched, uploaded, drawn, and a pixel read back), then the time of a redraw after a camera
-move. The first trial also pays the server's encoding of the frame (later ones hit its cache).
+move, and the page's marks (``window.warpmagViewer.timing``: ms since navigation). The server
+prepares the scene and the last frame while the browser starts, as ``warpmag view`` does; the
+first trial is a browser that has compiled no shader yet.
 """
 
 import argparse
 import statistics
+import threading
 import time
 
 from selenium import webdriver
@@ -22,9 +25,11 @@ ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 ap.add_argument("trajectory")
 ap.add_argument("--trials", type=int, default=5)
 ap.add_argument("--size", default="1280x800", help="browser window WxH")
+ap.add_argument("--query", default="", help="URL parameters of the page, e.g. 'quads=rect'")
 args = ap.parse_args()
 
 srv, _ = start_in_thread(args.trajectory)
+threading.Thread(target=srv.state.prepare, daemon=True).start()  # as `warpmag view` does while the browser starts
 opts = webdriver.ChromeOptions()
 for a in ("--headless=new", "--no-sandbox", "--use-gl=swiftshader", "--enable-unsafe-swiftshader", f"--window-size={args.size.replace('x', ',')}"):
     opts.add_argument(a)
@@ -34,7 +39,7 @@ first, redraw = [], []
 try:
     for trial in range(args.trials):
         drv.get("about:blank")
-        drv.get(srv.url)
+        drv.get(srv.url + (f"?{args.query}" if args.query else ""))
         t0 = time.time()
         while time.time() - t0 < 120:
             st = drv.execute_script("const V = window.warpmagViewer; return V && (V.firstFrameMs || V.errors.length) ? [V.firstFrameMs, V.particles, V.errors] : null")
@@ -51,7 +56,8 @@ try:
         size = drv.execute_script("const c = document.getElementById('view'); return [c.width, c.height]")
         first.append(st[0])
         redraw.append(ms)
-        print(f"trial {trial}: {st[1]:,d} filings, {size[0]}x{size[1]} px: first frame {st[0]:.0f} ms, redraw {ms:.0f} ms", flush=True)
+        timing = drv.execute_script("return window.warpmagViewer.timing")
+        print(f"trial {trial}: {st[1]:,d} filings, {size[0]}x{size[1]} px: first frame {st[0]:.0f} ms, redraw {ms:.0f} ms; {timing}", flush=True)
 finally:
     drv.quit()
     srv.shutdown()

@@ -122,6 +122,16 @@ class ViewerState:
             self._scene_json = out
         return {**out, **info}
 
+    def prepare(self) -> None:
+        """Build what the page asks for first (the scene's JSON, the last frame's encoding), so
+        that the first page load finds them ready; failures are left for the requests to report."""
+        try:
+            self.scene_json()
+            if self.traj.frame_count() > 0:
+                self.traj.encoded_frame(-1)
+        except Exception:
+            pass
+
 
 def _plain(v):
     if isinstance(v, dict):
@@ -237,11 +247,17 @@ class ViewerServer(ThreadingHTTPServer):
     daemon_threads = True
     allow_reuse_address = False  # a port in use is reported, not shared
 
-    def __init__(self, trajectory, host: str = "127.0.0.1", port: int = 8765, verbose: bool = False):
+    def __init__(self, trajectory, host: str = "127.0.0.1", port: int = 8765, verbose: bool = False, prepare: bool = False):
         traj = trajectory if isinstance(trajectory, Trajectory) else Trajectory(trajectory)
         self.state = ViewerState(traj)
         self.verbose = verbose
         super().__init__((host, port), _Handler)
+        # prepare: while the browser starts, the scene's JSON and the last frame (ViewerState.prepare;
+        # off by default: the thread reads the file while the caller may open it with HDF5 locking)
+        self.preparing = None
+        if prepare:
+            self.preparing = threading.Thread(target=self.state.prepare, name="warpmag-viewer-prepare", daemon=True)
+            self.preparing.start()
 
     @property
     def url(self) -> str:
@@ -278,7 +294,7 @@ def serve(path, host: str = "127.0.0.1", port: int = 8765, open_browser: bool = 
     info = traj.info()
     traj.scene()
     try:
-        srv = ViewerServer(traj, host, int(port), verbose=verbose)
+        srv = ViewerServer(traj, host, int(port), verbose=verbose, prepare=True)
     except OSError as exc:
         if exc.errno == errno.EADDRINUSE:
             raise ViewerError(f"--port {port}: already in use on {host} (another 'warpmag view' or another program); pass another --port, or --port 0 for a free one") from None
@@ -301,6 +317,8 @@ def serve(path, host: str = "127.0.0.1", port: int = 8765, open_browser: bool = 
         pass
     finally:
         srv.server_close()
+        if srv.preparing is not None:  # not left mid-read at exit (it may hold h5py's lock, which exit needs)
+            srv.preparing.join(timeout=60)
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
     print("warpmag view: stopped", flush=True)

@@ -1,14 +1,16 @@
 // warpmag viewer: plain WebGL2, no libraries, nothing fetched from outside the local server.
 //
-// Every filing is one instance of a 4-vertex quad (filings.vert) whose fragment shader
-// ray-casts the ellipsoid (filings.frag): one instanced draw call for all filings, and camera
+// Every filing is one quad (two triangles, filings.vert) whose fragment shader ray-casts the
+// ellipsoid (filings.frag): one non-instanced draw call for all filings, the vertex shader
+// fetching the filing's data from textures (filings.vert says why not instancing), and camera
 // motion costs no per-filing work on the CPU (only uniforms change). Frames arrive as compact
 // binary (/api/frame/K, laid out as warpmag/viewer/frames.py says), are cached here, and are
 // uploaded to the GPU once when shown.
 //
 // URL parameters: view=top|oblique (the offline renderer's cameras), width, height (a fixed
 // drawing buffer, e.g. to compare with `warpmag render`), frame, color=iron|alignment|inplane|field,
-// lines=1, points=1 (small filings as point sprites, filings.vert says when), or an explicit camera eye=x,y,z&target=x,y,z&up=x,y,z&fov=DEG (or ortho=HEIGHT_M).
+// lines=1, points=1 (small filings as point sprites, filings.vert says when), quads=rect (axis-aligned
+// quads instead of quads along the silhouette's axes), texshift=K (data textures 2^K texels wide), or an explicit camera eye=x,y,z&target=x,y,z&up=x,y,z&fov=DEG (or ortho=HEIGHT_M).
 
 "use strict";
 
@@ -32,8 +34,9 @@ function rotate(v, axis, ang) { // Rodrigues
 const V = {
   ready: false, shownFrame: -1, frames: 0, particles: 0, scene: null, camera: null, home: null,
   colorMode: params.get("color") || "iron", show: { filings: true, scene: true, lines: params.get("lines") === "1" },
-  glErrors: [], errors: [], firstFrameMs: null, lastDrawMs: null, cacheBytes: 0,
+  glErrors: [], errors: [], firstFrameMs: null, lastDrawMs: null, cacheBytes: 0, indexCount: 0,
   playing: false, fps: 8, follow: true, forceQuads: params.get("points") !== "1",
+  orientedQuads: params.get("quads") !== "rect",
 };
 window.warpmagViewer = V;
 const cache = new Map(); // frame index -> {header, buf}
@@ -112,6 +115,10 @@ async function program(vsName, fsName, common, defines = "") {
 
 const P = {}; // programs
 const B = {}; // buffers
+const T = {}; // textures of the filings' data, one texel a filing (filings.vert: TEX_SHIFT)
+const TEX_SHIFT = Math.min(12, Math.max(0, Math.trunc(Number(params.get("texshift") || 11)) || 0)); // ?texshift=K: 2^K wide (tests)
+const TEX_W = 1 << TEX_SHIFT;
+const TEX_UNITS = ["pos", "quat", "axes", "value"];
 let filingsVAO = null, primsVAO = null, linesVAO = null, emptyVAO = null;
 let lineRuns = []; // [first, count] per field line
 let lineZ = 0;
@@ -130,17 +137,31 @@ const CUBE = new Float32Array([
 async function initGL() {
   if (!gl) throw new Error("this browser has no WebGL2");
   const common = await loadShader("common.glsl");
+  const tex = `#define TEX_SHIFT ${TEX_SHIFT}\n`;
   const [f, fp, pr, bg, ln] = await Promise.all([
-    program("filings.vert", "filings.frag", common),
-    program("filings.vert", "filings.frag", common, "#define POINTS 1\n"),
+    program("filings.vert", "filings.frag", common, tex),
+    V.forceQuads ? null : program("filings.vert", "filings.frag", common, tex + "#define POINTS 1\n"), // only for ?points=1
     program("prims.vert", "prims.frag", common),
     program("background.vert", "background.frag", common),
     program("lines.vert", "lines.frag", common),
   ]);
   Object.assign(P, { filings: f, filingPoints: fp, prims: pr, background: bg, lines: ln });
+  for (const prog of [f, fp].filter(Boolean)) { // texture units of the filings' data (bindFilingTextures)
+    gl.useProgram(prog.p);
+    TEX_UNITS.forEach((name, unit) => gl.uniform1i(prog.u[`u_${name}Tex`], unit));
+  }
+  gl.useProgram(null);
   V.pointLimit = gl.getParameter(gl.ALIASED_POINT_SIZE_RANGE)[1];
-  for (const name of ["pos", "quat", "axes", "alignment", "inplane", "field", "cube", "lines"]) B[name] = gl.createBuffer();
-  filingsVAO = gl.createVertexArray();
+  for (const name of ["cube", "lines", "index"]) B[name] = gl.createBuffer();
+  for (const name of ["pos", "quat", "axes", "alignment", "inplane", "field"]) {
+    T[name] = gl.createTexture();
+    gl.bindTexture(gl.TEXTURE_2D, T[name]);
+    gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MIN_FILTER, gl.NEAREST);
+    gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MAG_FILTER, gl.NEAREST);
+    gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_WRAP_S, gl.CLAMP_TO_EDGE);
+    gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_WRAP_T, gl.CLAMP_TO_EDGE);
+  }
+  filingsVAO = gl.createVertexArray(); // no attributes: filings.vert pulls from the textures
   primsVAO = gl.createVertexArray();
   gl.bindVertexArray(primsVAO);
   gl.bindBuffer(gl.ARRAY_BUFFER, B.cube);
@@ -153,26 +174,34 @@ async function initGL() {
   checkGL("set-up");
 }
 
-function bindFilingAttributes() {
-  const h = shownHeader;
-  gl.bindVertexArray(filingsVAO);
-  const attr = (loc, buf, comps, type) => {
-    gl.bindBuffer(gl.ARRAY_BUFFER, buf);
-    gl.enableVertexAttribArray(loc);
-    gl.vertexAttribPointer(loc, comps, type, false, 0, 0);
-    gl.vertexAttribDivisor(loc, 1);
-  };
-  attr(0, B.pos, 3, gl.FLOAT);
-  attr(1, B.quat, 4, h.sections.orientation.dtype === "f16" ? gl.HALF_FLOAT : gl.FLOAT);
-  attr(2, B.axes, 3, gl.FLOAT);
-  if (V.colorMode === "iron") {
-    gl.disableVertexAttribArray(3);
-    gl.vertexAttrib1f(3, 0);
-  } else {
-    const s = h.sections[V.colorMode];
-    attr(3, B[V.colorMode], 1, s.dtype === "f16" ? gl.HALF_FLOAT : gl.FLOAT);
-  }
-  gl.bindVertexArray(null);
+// n values of `comps` components (float32 or float16) into a TEX_W-wide texture, row by row
+function uploadTexture(tex, data, n, comps, f16) {
+  const [internal, format] = {
+    1: [f16 ? gl.R16F : gl.R32F, gl.RED], 3: [f16 ? gl.RGB16F : gl.RGB32F, gl.RGB], 4: [f16 ? gl.RGBA16F : gl.RGBA32F, gl.RGBA],
+  }[comps];
+  const type = f16 ? gl.HALF_FLOAT : gl.FLOAT;
+  const full = Math.floor(n / TEX_W), rest = n - full * TEX_W;
+  gl.bindTexture(gl.TEXTURE_2D, tex);
+  gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
+  gl.texImage2D(gl.TEXTURE_2D, 0, internal, TEX_W, Math.max(1, full + (rest > 0)), 0, format, type, null);
+  if (full) gl.texSubImage2D(gl.TEXTURE_2D, 0, 0, 0, TEX_W, full, format, type, data, 0);
+  if (rest) gl.texSubImage2D(gl.TEXTURE_2D, 0, 0, full, rest, 1, format, type, data, full * TEX_W * comps);
+  gl.bindTexture(gl.TEXTURE_2D, null);
+}
+
+function sectionTexture(e, name, tex) {
+  const s = e.header.sections[name], n = e.header.count, f16 = s.dtype === "f16";
+  const data = f16 ? new Uint16Array(e.buf, s.offset, s.components * n) : new Float32Array(e.buf, s.offset, s.components * n);
+  uploadTexture(tex, data, n, s.components, f16);
+}
+
+function bindFilingTextures() {
+  const tex = { pos: T.pos, quat: T.quat, axes: T.axes, value: V.colorMode === "iron" ? T.alignment : T[V.colorMode] };
+  TEX_UNITS.forEach((name, unit) => {
+    gl.activeTexture(gl.TEXTURE0 + unit);
+    gl.bindTexture(gl.TEXTURE_2D, tex[name]);
+  });
+  gl.activeTexture(gl.TEXTURE0);
 }
 
 // ---- camera --------------------------------------------------------------------------------
@@ -300,7 +329,6 @@ function draw() {
     gl.disable(gl.CULL_FACE);
   }
 
-  // filings: one instanced draw
   // filings: points for the small ones, quads for the large (filings.vert says why), each one
   // draw of all filings; the quad pass only when the camera is close enough for a large one
   if (V.show.filings && shownHeader && shownHeader.count > 0) {
@@ -320,8 +348,9 @@ function draw() {
       gl.uniform3fv(u.u_cmap, V.scene.colormap.flat());
       gl.uniform1i(u.u_split, split && !V.forceQuads ? 1 : 0);
       gl.uniform1f(u.u_pointMax, pointMax);
-      if (prog === P.filingPoints) gl.drawArraysInstanced(gl.POINTS, 0, 1, shownHeader.count);
-      else gl.drawArraysInstanced(gl.TRIANGLE_STRIP, 0, 4, shownHeader.count);
+      gl.uniform1i(u.u_oriented, V.orientedQuads ? 1 : 0);
+      if (prog === P.filingPoints) gl.drawArrays(gl.POINTS, 0, shownHeader.count);
+      else gl.drawElements(gl.TRIANGLES, 6 * shownHeader.count, gl.UNSIGNED_INT, 0);
     }
     V.lastPasses = passes.length;
   }
@@ -356,7 +385,7 @@ function parseFrame(buf) {
   return header;
 }
 
-async function fetchFrame(k) {
+async function fetchFrame(k) { // k < 0 counts from the end
   if (cache.has(k)) {
     const e = cache.get(k);
     cache.delete(k);
@@ -365,7 +394,7 @@ async function fetchFrame(k) {
   }
   const buf = await getBinary(`/api/frame/${k}`);
   const e = { header: parseFrame(buf), buf };
-  cache.set(k, e);
+  cache.set(e.header.frame, e);
   V.cacheBytes += buf.byteLength;
   while (V.cacheBytes > CACHE_LIMIT && cache.size > 1) {
     const [oldK, old] = cache.entries().next().value;
@@ -376,17 +405,28 @@ async function fetchFrame(k) {
 }
 
 function upload(e) {
-  const h = e.header;
-  const n = h.count;
   for (const name of ["position", "orientation", "alignment", "inplane", "field"]) {
-    const s = h.sections[name];
-    const size = (s.dtype === "f16" ? 2 : 4) * s.components * n;
-    gl.bindBuffer(gl.ARRAY_BUFFER, B[name === "position" ? "pos" : name === "orientation" ? "quat" : name]);
-    gl.bufferData(gl.ARRAY_BUFFER, new Uint8Array(e.buf, s.offset, size), gl.DYNAMIC_DRAW);
+    sectionTexture(e, name, T[name === "position" ? "pos" : name === "orientation" ? "quat" : name]);
   }
-  shownHeader = h;
-  bindFilingAttributes();
+  shownHeader = e.header;
+  quadIndices(shownHeader.count);
+  bindFilingTextures();
   checkGL("upload");
+}
+
+// the quads' triangles (4 i + (0, 1, 2), 4 i + (2, 1, 3)) for at least n filings
+function quadIndices(n) {
+  if (V.indexCount >= n) return;
+  const idx = new Uint32Array(6 * n);
+  for (let i = 0; i < n; i++) {
+    const b = 4 * i, o = 6 * i;
+    idx[o] = b; idx[o + 1] = b + 1; idx[o + 2] = b + 2; idx[o + 3] = b + 2; idx[o + 4] = b + 1; idx[o + 5] = b + 3;
+  }
+  gl.bindVertexArray(filingsVAO);
+  gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, B.index);
+  gl.bufferData(gl.ELEMENT_ARRAY_BUFFER, idx, gl.STATIC_DRAW);
+  gl.bindVertexArray(null);
+  V.indexCount = n;
 }
 
 let showToken = 0;
@@ -452,7 +492,7 @@ V.setColor = (mode) => {
   if (!["iron", "alignment", "inplane", "field"].includes(mode)) throw new Error(`colour '${mode}': allowed iron, alignment, inplane, field`);
   V.colorMode = mode;
   $("color").value = mode;
-  if (shownHeader) bindFilingAttributes();
+  if (shownHeader) bindFilingTextures();
   updateLegend();
   draw();
 };
@@ -651,33 +691,38 @@ async function start() {
   if (V.fill) { $("stage").classList.add("fill"); sizeCanvas(); }
   else { canvas.width = Number(w); canvas.height = Number(h); }
   const frameWanted = params.has("frame") ? Number(params.get("frame")) : null;
-  // the scene, the semi-axes, the shaders and the first frame travel in parallel
+  const mark = (name) => { V.timing[name] = Math.round(performance.now()); };
+  V.timing = { start: Math.round(t0) };
+  // the scene, the camera, the semi-axes, the shaders and the first frame (the last one unless
+  // the URL names one: /api/frame/-1 needs no frame count) travel in parallel
   const sceneP = getJSON("/api/scene");
+  const firstP = fetchFrame(frameWanted != null ? frameWanted : -1);
+  const eye = numbers("eye", 3), target = numbers("target", 3), up = numbers("up", 3);
+  const view = params.get("view") || "top";
+  const camP = eye && target ? null : getJSON(`/api/camera?view=${encodeURIComponent(view)}&width=${canvas.width}&height=${canvas.height}`);
   const axesP = getBinary("/api/axes");
   const glP = initGL();
-  for (const pr of [axesP, glP]) pr.catch(() => {}); // awaited below; no "unhandled" report meanwhile
+  for (const pr of [firstP, camP, axesP, glP]) if (pr) pr.catch(() => {}); // awaited below; no "unhandled" report meanwhile
+  glP.then(() => mark("shaders"), () => {});
+  firstP.then(() => mark("frame"), () => {});
   const scene = await sceneP;
+  mark("scene");
   V.scene = scene;
   V.frames = scene.frames;
   V.particles = scene.particles;
   if (V.frames === 0) status("the trajectory holds no frames yet; waiting for the run to write one");
-  const first = V.frames > 0 ? fetchFrame(frameWanted != null ? frameWanted : V.frames - 1) : null;
-  if (first) first.catch(() => {});
+  const first = V.frames > 0 ? firstP : null;
   for (const pr of scene.prims) pr.linear = srgbToLinear(pr.color);
-  const eye = numbers("eye", 3), target = numbers("target", 3), up = numbers("up", 3);
   if (eye && target) {
     const fov = params.get("fov"), ortho = params.get("ortho");
     V.camera = { position: eye, target, up: up || [0, 0, 1], fov_deg: ortho ? null : Number(fov || 30), ortho_height: ortho ? Number(ortho) : null, width: canvas.width, height: canvas.height };
-  } else {
-    const view = params.get("view") || "top";
-    V.camera = await getJSON(`/api/camera?view=${encodeURIComponent(view)}&width=${canvas.width}&height=${canvas.height}`);
-  }
+  } else V.camera = await camP;
   V.home = JSON.parse(JSON.stringify(V.camera));
   const axes = new Float32Array(await axesP);
   V.maxAxis = axes.reduce((m, x) => Math.max(m, x), 0);
   await glP;
-  gl.bindBuffer(gl.ARRAY_BUFFER, B.axes);
-  gl.bufferData(gl.ARRAY_BUFFER, axes, gl.STATIC_DRAW);
+  uploadTexture(T.axes, axes, axes.length / 3, 3, false);
+  quadIndices(V.particles);
   $("timeline").max = String(Math.max(V.frames - 1, 0));
   $("color").value = V.colorMode;
   $("show-lines").checked = V.show.lines;
@@ -686,6 +731,7 @@ async function start() {
   if (first) {
     const e = await first;
     upload(e);
+    mark("upload");
     V.shownFrame = e.header.frame;
     $("timeline").value = String(e.header.frame);
     updateLabels();
