@@ -137,8 +137,8 @@ def bench_every(k, args):
     spent = [0.0]  # time in the fresh reference evaluations, left out of ms/step
     original = stage.eval
 
-    def wrapped(model, state):
-        original(model, state)
+    def wrapped(model, state, control=None):
+        original(model, state, control)
         step = state.step
         if step not in record:
             return

@@ -565,3 +565,50 @@ def _field_points_kernel(kinds: tuple):
 
 eval_field_points = field_points_kernel(ALL_KINDS)
 """The field kernel for any mix of sources (what ``field_points_kernel`` specialises)."""
+
+
+@wp.kernel(enable_backward=False)
+def animate_source_records(
+    # Control:
+    key_source: wp.array[wp.int32],
+    key_offset: wp.array[wp.int32],
+    key_time: wp.array[wp.float64],
+    key_record: wp.array[wp.float64],
+    dt: wp.float64,
+    # State in:
+    clock: wp.array[wp.int32],
+    # Control out:
+    source_data: wp.array[wp.float32],
+):
+    """The records of the keyframed sources at the step on ``clock``: one thread per keyframed source.
+
+    Source ``key_source[a]`` has the keyframes ``key_offset[a]`` to ``key_offset[a + 1] - 1`` (at
+    least two), at the strictly increasing times ``key_time`` [s], each a whole record of
+    ``SOURCE_STRIDE`` floats in ``key_record``. At t = clock dt its record is the linear
+    interpolation of the two keyframes around t, in float64; before the first keyframe and after
+    the last the record holds. A slot that two keyframes share is copied, not interpolated, so the
+    static part of a record stays the float32 value of the static pack bit for bit.
+    """
+    a = wp.tid()
+    t = wp.float64(clock[0]) * dt
+    first = key_offset[a]
+    last = key_offset[a + 1] - 1
+    j = first
+    w = wp.float64(0.0)
+    if t >= key_time[last]:
+        j = last - 1
+        w = wp.float64(1.0)
+    elif t > key_time[first]:
+        while key_time[j + 1] <= t:
+            j += 1
+        w = (t - key_time[j]) / (key_time[j + 1] - key_time[j])
+    base = key_source[a] * SOURCE_STRIDE
+    r0 = j * SOURCE_STRIDE
+    r1 = (j + 1) * SOURCE_STRIDE
+    for s in range(SOURCE_STRIDE):
+        v0 = key_record[r0 + s]
+        v1 = key_record[r1 + s]
+        v = v0
+        if v1 != v0:
+            v = (wp.float64(1.0) - w) * v0 + w * v1
+        source_data[base + s] = wp.float32(v)

@@ -177,3 +177,9 @@ def apply_mass_scale(
     i = wp.tid()
     mass_eff[i] = particle_mass[i] * mass_scale[i]
     inertia_eff[i] = particle_inertia[i] * mass_scale[i]
+
+
+@wp.kernel
+def advance_clock(clock: wp.array[wp.int32]):
+    """The device's step counter (read by time-dependent kernels inside captured graphs)."""
+    clock[0] = clock[0] + 1

@@ -61,12 +61,6 @@ def plate_motion(t: float, plate_z: float, amplitude: float, omega: float, start
 
 
 @wp.kernel
-def advance_clock(clock: wp.array[wp.int32]):
-    """The device's step counter (read by time-dependent kernels inside captured graphs)."""
-    clock[0] = clock[0] + 1
-
-
-@wp.kernel
 def eval_plate_contact(
     # Model:
     particle_axes: wp.array[wp.vec3],

@@ -87,7 +87,7 @@ SMOKE = [
     Smoke("tools/binned_alignment.py", ["{input}"], positive=("filings", "median_deg", "p90_deg"), min_rows=2, sections=("fidelity", "empty_cell_share"),
           needs="solenoid_trajectory", device_meta=False, table=False),
     Smoke("tools/pile_overlaps.py", ["{input}", "--frame", "0"], positive=("pairs", "median_c", "p90_c", "max_c"), min_rows=2, needs="touching_trajectory", table=False),
-    Smoke("tools/ptxas_resources.py", ["--ptxas", "{input}", "--modules", "plate"], positive=("registers", "warps_per_sm"), min_rows=2, sections=("notes",),
+    Smoke("tools/ptxas_resources.py", ["--ptxas", "{input}", "--modules", "plate", "integrate"], positive=("registers", "warps_per_sm"), min_rows=2, sections=("notes",),
           needs="fake_ptxas", device_meta=False),
 ]
 
@@ -103,6 +103,7 @@ COVERED_OTHERWISE = {
     "tools/plot_speed_error.py": "writes a PNG: test_plot_speed_error",
     "tools/solenoid_variant.py": "writes a scene file: test_solenoid_variant",
     "tools/device_resplit.sh": "splits a wheel bundle: test_device_resplit",
+    "tools/import_graph.py": "writes docs/import-graph.svg: tests/test_layering.py::test_import_graph_picture",
     "tools/viewer_load_time.py": "needs headless Chromium and a large run: tests/test_viewer.py drives the same page and its load path",
 }
 

@@ -30,10 +30,8 @@ PACKAGES = {"warpmag": ROOT / "warpmag", "warpmag.kernels": ROOT / "kernels", "w
 IO_MODULES = ("warpmag.io_h5md", "warpmag.io_usd", "warpmag.io_export")
 # third-party packages a module may need that the test environment may lack
 OPTIONAL = ("pxr", "gsd", "ovito", "mpi4py", "imageio_ffmpeg")
-# cycles known and not yet removed (each with why it is harmless for now): `warpmag bench
-# --scaling` imports warpmag.bench_scaling lazily, which imports the driver's helpers
-# (_provenance, scaled_scene, stage_times) lazily back
-KNOWN_CYCLES = [["warpmag.bench", "warpmag.bench_scaling"]]
+# cycles known and not yet removed (each with why it is harmless for now): none
+KNOWN_CYCLES: list[list[str]] = []
 
 
 def _modules() -> dict[str, Path]:
@@ -180,3 +178,19 @@ def test_each_module_imports_alone_in_a_fresh_interpreter():
     assert failed == []
     if skipped:
         pytest.skip(f"optional packages missing for: {skipped}")
+
+
+def test_import_graph_picture(tmp_path):
+    """tools/import_graph.py draws every module (docs/import-graph.svg is its output) and
+    refuses a graph with a cycle."""
+    sys.path.insert(0, str(ROOT))
+    from tools import import_graph as ig
+
+    out = tmp_path / "g.svg"
+    assert ig.main(["--out", str(out)]) == 0
+    text = out.read_text()
+    missing = [n for n in import_graph() if not n.endswith("__main__") and f">{n.replace('warpmag.', '')}<" not in text]
+    assert missing == []
+    assert ig.levels({"a": {"b"}, "b": set()}) == {"a": 1, "b": 0}
+    with pytest.raises(SystemExit, match="cycle"):
+        ig.levels({"a": {"b"}, "b": {"a"}})

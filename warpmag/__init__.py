@@ -22,7 +22,8 @@ import warp as _wp
 if not _os.environ.get("WARPMAG_VERBOSE"):
     _wp.config.log_level = _wp.LOG_WARNING
 
+from .control import Control  # noqa: E402
 from .scene import Scene, SceneError, load_scene  # noqa: E402
 from .simulation import DeviceError, Simulation, SimulationError, resolve_device  # noqa: E402
 
-__all__ = ["Scene", "SceneError", "load_scene", "Simulation", "SimulationError", "DeviceError", "resolve_device", "__version__"]
+__all__ = ["Scene", "SceneError", "load_scene", "Control", "Simulation", "SimulationError", "DeviceError", "resolve_device", "__version__"]

@@ -8,14 +8,14 @@ alone on the same state (so they sum to about the step time).
 from __future__ import annotations
 
 import json
-import platform
 import re
-import subprocess
 import sys
 import time
 from dataclasses import asdict, dataclass, field
 
 import warp as wp
+
+from .bench_common import _provenance, scaled_scene, stage_times  # noqa: F401 (the driver's helpers, also imported from here)
 
 CASES = [
     ("bar_magnet", 6000, 200),
@@ -39,46 +39,6 @@ class BenchResult:
     particle_steps_per_s: float
     stages_ms: dict = field(default_factory=dict)
     provenance: dict = field(default_factory=dict)
-
-
-def _provenance(device: str) -> dict:
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5).stdout.strip()
-    except (OSError, subprocess.TimeoutExpired):
-        commit = ""
-    return {"commit": commit, "warp": wp.config.version, "device": wp.get_device(device).name, "python": platform.python_version(), "precision": "float32 (rotation float64)"}
-
-
-def scaled_scene(name: str, particles: int, overrides: dict | None = None):
-    """Scene ``name`` with its plate and strewing region scaled by sqrt(particles / count), so
-    that ``particles`` filings lie at the scene's own density (per area of plate): the
-    large-N cases (``bar_magnet_1e6``) are the shipped scene grown, and the same call with
-    fewer particles gives a small plate at the same density (tests of the large cases)."""
-    from .scene import load_scene
-
-    s0 = load_scene(name)
-    k = (particles / s0.particles.count) ** 0.5
-    ov = dict(overrides or {})
-    ov.setdefault("plate.size", [s0.plate.size[0] * k, s0.plate.size[1] * k])
-    if s0.strew.x:
-        ov.setdefault("strew.x", [s0.strew.x[0] * k, s0.strew.x[1] * k])
-    if s0.strew.y:
-        ov.setdefault("strew.y", [s0.strew.y[0] * k, s0.strew.y[1] * k])
-    return load_scene(name, overrides=ov)
-
-
-def stage_times(sim, reps: int) -> dict[str, float]:
-    """ms per call of each stage run alone ``reps`` times on the simulation's current state."""
-    device = sim.device
-    out = {}
-    for stage in sim.solver.stages:
-        wp.synchronize_device(device)
-        t0 = time.perf_counter()
-        for _ in range(reps):
-            stage.eval(sim.model, sim.wp_state)
-        wp.synchronize_device(device)
-        out[stage.name] = (time.perf_counter() - t0) / reps * 1e3
-    return out
 
 
 def run_case(case: str, scene_name: str, particles: int, steps: int, device: str, seed: int = 0, overrides: dict | None = None) -> BenchResult:

@@ -166,7 +166,7 @@ def kernel_times(sim, reps: int) -> dict[str, float]:
 
 def run_scaling_case(n: int, device: str, steps: int = 50, seed: int = 0, density: float = 1.0, scene_name: str = "bar_magnet", order: str = "shuffled", sort_every: int = 0) -> dict:
     """Build the layer of ``n`` filings, time the step, its stages and kernels, account bytes."""
-    from .bench import _provenance, scaled_scene, stage_times
+    from .bench_common import _provenance, scaled_scene, stage_times
     from .simulation import Simulation
 
     scene = scaled_scene(scene_name, n, {"simulation.sort_every": int(sort_every)})

@@ -11,7 +11,7 @@ from .kernels import ellipsoid as kell
 from .mass_scaling import contact_masses
 from .rotation import quat_z_to as _quat_z_to
 
-__all__ = ["hash_grid_dims", "ContactStage", "ColliderStage", "CONTACT_METHODS", "collider_arrays", "build_collider_stage"]
+__all__ = ["hash_grid_dims", "ContactStage", "ColliderStage", "CONTACT_METHODS", "collider_arrays", "build_contact_stage", "build_collider_stage"]
 
 CONTACT_METHODS = {"descent": kell.CONTACT_METHOD_DESCENT, "perram_wertheim": kell.CONTACT_METHOD_PW, "depth": kell.CONTACT_METHOD_DEPTH}
 
@@ -67,6 +67,7 @@ class ContactStage:
 
     name = "contacts"
     capturable = True
+    uses_clock = False
     scaling = None
     """The solver's ``MassScaling`` (``None``: the model's masses)."""
     history_slots = 16
@@ -85,6 +86,9 @@ class ContactStage:
         self.cell = 2.0 * self.a_max
         cfg = model.scene.contact
         self.method = CONTACT_METHODS[cfg.method]
+        self.pw_iter_max = int(cfg.pw_iter_max)
+        self.newton_iter_max = int(cfg.newton_iter_max)
+        self.descent_iter_max = int(cfg.descent_iter_max)
         self.grid_dims = hash_grid_dims(model.scene.plate.size, self.cell)
         self.grid = wp.HashGrid(*self.grid_dims, device=dev)
         if n:
@@ -206,7 +210,6 @@ class ContactStage:
     def launch(self, model, state, method: int | None = None):
         """The contact kernel on the current grid (the second half of :meth:`eval`)."""
         n = model.particle_count
-        cfg = model.scene.contact
         masses, track = contact_masses(model, self.scaling)
         common = [
             self.grid.id,
@@ -215,9 +218,9 @@ class ContactStage:
             *masses,
             model.material,
             self.method if method is None else int(method),
-            cfg.pw_iter_max,
-            cfg.newton_iter_max,
-            cfg.descent_iter_max,
+            self.pw_iter_max,
+            self.newton_iter_max,
+            self.descent_iter_max,
             state.particle_pos,
             state.particle_quat,
             state.particle_vel,
@@ -280,9 +283,18 @@ class ContactStage:
             device=model.device,
         )
 
-    def eval(self, model, state):
+    def eval(self, model, state, control=None):
+        """Add the contact forces and torques (``control`` is not read: contacts do not depend on time)."""
         self.build_grid(state)
         self.launch(model, state)
+
+
+def build_contact_stage(model, control=None) -> ContactStage | None:
+    """The particle-particle contact stage, or ``None`` when the scene switches contacts off or
+    the run has fewer than two particles."""
+    if not model.scene.physics.contacts or model.run_particle_count <= 1:
+        return None
+    return ContactStage(model)
 
 
 def collider_arrays(scene) -> dict[str, np.ndarray]:
@@ -344,6 +356,7 @@ class ColliderStage:
 
     name = "colliders"
     capturable = True
+    uses_clock = False
     scaling = None
     """The solver's ``MassScaling`` (``None``: the model's masses)."""
 
@@ -356,11 +369,19 @@ class ColliderStage:
         self.size = wp.array(arrays["size"], dtype=wp.vec3, device=dev)
         self.contact_count = wp.zeros(model.particle_count, dtype=wp.int32, device=dev)
 
+    def persistent_arrays(self) -> dict[str, wp.array]:
+        """None: the colliders keep no state from step to step."""
+        return {}
+
     def particle_arrays(self) -> dict[str, wp.array]:
         """Arrays whose first axis is the particle (permuted when the particles are sorted)."""
         return {"contact_count": self.contact_count}
 
-    def eval(self, model, state):
+    def particle_index_arrays(self) -> dict[str, wp.array]:
+        """None: no lists of particle indices."""
+        return {}
+
+    def eval(self, model, state, control=None):
         masses, track = contact_masses(model, self.scaling)
         wp.launch(
             kcol.eval_collider_contact,
@@ -384,7 +405,7 @@ class ColliderStage:
         )
 
 
-def build_collider_stage(model) -> ColliderStage | None:
+def build_collider_stage(model, control=None) -> ColliderStage | None:
     """The collider stage of ``model``'s scene, or ``None`` when it has no colliders (and no wire
     colliders) or no particles."""
     arrays = collider_arrays(model.scene)

@@ -52,7 +52,7 @@ from warpmag.kernels import fields as _kf
 from .constants import MU_0
 from .primitives import Primitive
 from .rotation import quat_rotate, quat_to_matrix, quat_z_to
-from .schema import FiniteFloat, PositiveFloat, Quat, Strict, Vec3, nonzero
+from .schema import FiniteFloat, NonNegFloat, PositiveFloat, Quat, Strict, Vec3, nonzero
 
 SOURCE_STRIDE = _kf.SOURCE_STRIDE
 """Number of float32 slots per source record in :attr:`DeviceField.source_data`."""
@@ -347,6 +347,60 @@ def _cuboid_core_z(p, half):
 # ----------------------------------------------------------------------------------------------
 
 
+def _keyframed_schema(cls) -> tuple[type[Strict], type[Strict]]:
+    """``(Keyframe, Schema)`` for a source class: the table of one keyframe (``t`` and the
+    class's ``keyframe_keys``, each optional, typed as in the source's table) and the source's
+    table with the optional ``keyframes`` list added."""
+    import typing
+
+    from pydantic import create_model
+
+    hints = typing.get_type_hints(cls.Schema, include_extras=True)
+    base = cls.Schema.model_fields
+    keys = cls.keyframe_keys
+    fields = {"t": (NonNegFloat, Field(description="Time of the keyframe [s] since the start of the run (step x dt)."))}
+    for k in keys:
+        fields[k] = (hints[k] | None, Field(default=None, description=f"{base[k].description} (at time t)"))
+    keyframe = create_model(f"{cls.__name__}Keyframe", __base__=Strict, __module__=cls.__module__, **fields)
+    keyframe.__doc__ = f"One keyframe of a {cls.type_name} source: its time and values of {', '.join(keys)}."
+
+    def check(v):
+        return None if v is None else check_keyframes(v, keys)
+
+    doc = (
+        f"Keyframes `[{{t = 0.0, {keys[0]} = ...}}, {{t = ..., {keys[0]} = ...}}, ...]`: at least two, each a time `t` [s] "
+        f"since the start of the run (strictly increasing) and the same keys among {', '.join(keys)}. Those keys then "
+        "follow the keyframes during the run, linearly in time between two, holding the first keyframe's values before "
+        "it and the last's after it; the table's own values of them are what the scene is drawn with."
+    )
+    schema = create_model(
+        cls.Schema.__name__,
+        __base__=cls.Schema,
+        __module__=cls.__module__,
+        __validators__={"_keyframes": field_validator("keyframes")(check)},
+        keyframes=(list[keyframe] | None, Field(default=None, description=doc)),
+    )
+    schema.__doc__ = cls.Schema.__doc__
+    return keyframe, schema
+
+
+def check_keyframes(frames: list, keys: tuple[str, ...]) -> list:
+    """``frames`` (validated keyframe tables) unchanged, or ValueError naming what is wrong:
+    fewer than two, times not strictly increasing, no key to change, or not the same keys in each."""
+    if len(frames) < 2:
+        raise ValueError(f"give at least two keyframes (got {len(frames)}); a value that does not change is set by the key itself")
+    for i in range(1, len(frames)):
+        if not frames[i].t > frames[i - 1].t:
+            raise ValueError(f"keyframe times must increase strictly: keyframes[{i}].t = {frames[i].t} is not after keyframes[{i - 1}].t = {frames[i - 1].t}")
+    given = [tuple(k for k in keys if getattr(f, k) is not None) for f in frames]
+    if not given[0]:
+        raise ValueError(f"keyframes[0] gives no key to change besides t; allowed keys: {', '.join(keys)}")
+    for i, g in enumerate(given[1:], 1):
+        if g != given[0]:
+            raise ValueError(f"every keyframe must give the same keys: keyframes[0] gives {', '.join(given[0])}, keyframes[{i}] gives {', '.join(g) or 'none'}")
+    return frames
+
+
 class Source(abc.ABC):
     """Base class of a static field source: ``field`` [T] and ``gradient`` [T/m] at points [m].
 
@@ -361,7 +415,11 @@ class Source(abc.ABC):
     * ``record_layout``: the attribute names whose values, concatenated, make its device record
       (at most ``SOURCE_STRIDE`` floats, read in this order by its device function);
     * ``_eval``: its float64 host field and gradient (the reference for the device);
-    * ``primitives``: how the renderer and the USD exporter draw it.
+    * ``primitives``: how the renderer and the USD exporter draw it;
+    * ``keyframe_keys``: the keys a scene may change over time with ``keyframes`` (only keys
+      whose record slots are affine in them, so that interpolating the records interpolates the
+      keys); registering the class adds the optional ``keyframes`` list to its ``Schema`` and
+      sets ``Keyframe``, the table of one keyframe (``t`` and those keys).
 
     docs/user-guide.md ("Adding a field source") walks through adding one.
     """
@@ -370,6 +428,8 @@ class Source(abc.ABC):
     type_name: ClassVar[str | None] = None
     Schema: ClassVar[type[Strict]]
     record_layout: ClassVar[tuple[str, ...]] = ()
+    keyframe_keys: ClassVar[tuple[str, ...]] = ()
+    Keyframe: ClassVar[type[Strict] | None] = None
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
@@ -381,12 +441,15 @@ class Source(abc.ABC):
         tag = cls.Schema.model_fields["type"].annotation.__args__[0]
         if tag != name:
             raise TypeError(f"{cls.__name__}.Schema's type tag {tag!r} differs from type_name {name!r}")
+        if cls.keyframe_keys:
+            cls.Keyframe, cls.Schema = _keyframed_schema(cls)
         SOURCE_CLASSES[name] = cls
 
     @classmethod
     def from_schema(cls, spec: Strict) -> Source:
-        """Build from a validated scene table (an instance of ``cls.Schema``)."""
-        return cls(**spec.model_dump(exclude={"type"}))
+        """Build from a validated scene table (an instance of ``cls.Schema``), as it is at no
+        particular time: the table's own values, its keyframes left out (see :class:`KeyframeTrack`)."""
+        return cls(**spec.model_dump(exclude={"type", "keyframes"}))
 
     def field(self, points) -> np.ndarray:
         """Flux density B [T] at ``points`` (N, 3) [m]; returns (N, 3) float64."""
@@ -445,6 +508,7 @@ class CuboidMagnet(Source):
     rotation: np.ndarray
     kind = _kf.KIND_CUBOID
     type_name = "cuboid"
+    keyframe_keys = ("center", "polarization")
     record_layout = ("center", "rotation", "half_dimensions", "polarization")
 
     class Schema(Strict):
@@ -516,6 +580,7 @@ class CylinderMagnet(Source):
     polarization: float
     kind = _kf.KIND_SHEET
     type_name = "cylinder"
+    keyframe_keys = ("center", "polarization")
     record_layout = ("center", "axis", "radius", "half_height", "polarization")
 
     class Schema(Strict):
@@ -579,6 +644,7 @@ class CurrentLoop(Source):
     current: float
     kind = _kf.KIND_LOOP
     type_name = "loop"
+    keyframe_keys = ("center", "current")
     record_layout = ("center", "normal", "radius", "current")
 
     class Schema(Strict):
@@ -640,6 +706,7 @@ class Solenoid(Source):
     current: float
     kind = _kf.KIND_SHEET
     type_name = "solenoid"
+    keyframe_keys = ("center", "current")
     record_layout = ("center", "axis", "radius", "half_length", "sheet_b0")
 
     class Schema(Strict):
@@ -717,6 +784,7 @@ class Wire(Source):
     radius: float
     kind = _kf.KIND_WIRE
     type_name = "wire"
+    keyframe_keys = ("current",)  # the ends stay: they are also the wire's capsule collider
     record_layout = ("start", "end", "current")
 
     class Schema(Strict):
@@ -800,6 +868,7 @@ class Dipole(Source):
     moment: np.ndarray
     kind = _kf.KIND_DIPOLE
     type_name = "dipole"
+    keyframe_keys = ("center", "moment")
     record_layout = ("center", "moment")
 
     class Schema(Strict):
@@ -852,6 +921,7 @@ class UniformField(Source):
     B: np.ndarray
     kind = _kf.KIND_UNIFORM
     type_name = "uniform"
+    keyframe_keys = ("B",)
     record_layout = ("B",)
 
     class Schema(Strict):
@@ -885,6 +955,7 @@ class MagnetizedSphere(Source):
     polarization: np.ndarray
     kind = _kf.KIND_SPHERE
     type_name = "sphere"
+    keyframe_keys = ("center", "polarization")
     record_layout = ("center", "polarization", "radius")
 
     class Schema(Strict):
@@ -927,14 +998,70 @@ class MagnetizedSphere(Source):
         return [Primitive("sphere", self.center, (0.0, 0.0, 0.0, 1.0), (self.radius,), "magnet", _pole(self.polarization))]
 
 
-class Superposition(Source):
-    """Sum of sources; empty means B = 0. ``to_device`` packs it for kernels."""
+# ----------------------------------------------------------------------------------------------
+# keyframes: sources that move or change over time
+# ----------------------------------------------------------------------------------------------
 
-    def __init__(self, sources=()):
+
+class KeyframeTrack:
+    """A source's keyframes: its values of some keys at increasing times, linear in between.
+
+    Args:
+        cls: the source class.
+        params: the source's own keys (its scene table without ``type`` and ``keyframes``).
+        frames: the keyframes, each a dict with ``t`` [s] and the same keyed values.
+
+    Attributes:
+        times: (K,) float64 [s].
+        keys: the keys the keyframes set.
+        records: (K, ``SOURCE_STRIDE``) float64, the source's device record at each keyframe.
+    """
+
+    def __init__(self, cls: type[Source], params: dict, frames: list[dict]):
+        self.cls = cls
+        self.params = dict(params)
+        self.keys = tuple(k for k in cls.keyframe_keys if frames[0].get(k) is not None)
+        self.times = np.array([float(f["t"]) for f in frames], dtype=np.float64)
+        self.values = {k: np.array([np.atleast_1d(np.asarray(f[k], dtype=np.float64)) for f in frames]) for k in self.keys}
+        self.records = np.zeros((len(frames), SOURCE_STRIDE), dtype=np.float64)
+        for i, f in enumerate(frames):
+            rec = cls(**{**self.params, **{k: f[k] for k in self.keys}})._record()
+            self.records[i, : rec.size] = rec
+
+    def values_at(self, t: float) -> dict:
+        """The keyed values at time ``t`` [s] (float64, ``np.interp``: held outside the keyframes)."""
+        out = {}
+        for k, v in self.values.items():
+            x = np.array([np.interp(float(t), self.times, v[:, c]) for c in range(v.shape[1])])
+            out[k] = float(x[0]) if np.ndim(self.params.get(k)) == 0 else x
+        return out
+
+    def source_at(self, t: float) -> Source:
+        """The source as it is at time ``t`` [s] (host float64)."""
+        return self.cls(**{**self.params, **self.values_at(t)})
+
+
+class Superposition(Source):
+    """Sum of sources; empty means B = 0. ``to_device`` packs it for kernels.
+
+    ``tracks`` maps a source's index (in :meth:`sources` order) to its :class:`KeyframeTrack`:
+    those sources change over time (:meth:`at_time` on the host; on the device the records are
+    rewritten each step from the keyframes, :class:`DeviceKeyframes`). The sources themselves
+    are the ones given (for a keyframed source, the table's own values).
+    """
+
+    def __init__(self, sources=(), tracks: dict[int, KeyframeTrack] | None = None):
         flat: list[Source] = []
         for s in sources:
             flat.extend(s.sources())
         self._sources = flat
+        self.tracks = dict(tracks or {})
+        if any(not 0 <= i < len(flat) for i in self.tracks):
+            raise ValueError(f"keyframe tracks of sources {sorted(self.tracks)} for {len(flat)} sources")
+
+    def at_time(self, t: float) -> Superposition:
+        """The sources as they are at time ``t`` [s] (host float64; without tracks, the same sources)."""
+        return Superposition([self.tracks[i].source_at(t) if i in self.tracks else s for i, s in enumerate(self._sources)])
 
     def sources(self) -> list[Source]:
         return list(self._sources)
@@ -992,6 +1119,9 @@ class DeviceField:
         self.kernel = field_points_kernel(kinds)
         """B and G at points for this superposition's source kinds only (launch it with
         ``source_kind, source_data, source_count, points`` -> ``field, gradient``)."""
+        tracks = getattr(superposition, "tracks", {})
+        self.keyframes = DeviceKeyframes(tracks, self.device) if tracks else None
+        """The keyframed sources' :class:`DeviceKeyframes` (``None``: a static field)."""
 
     def evaluate(self, points) -> tuple[np.ndarray, np.ndarray]:
         """Evaluate B (N, 3) [T] and G (N, 3, 3) [T/m] at ``points`` (N, 3) [m] on the device (float32)."""
@@ -1009,6 +1139,46 @@ class DeviceField:
             device=self.device,
         )
         return b.numpy().astype(np.float64), g.numpy().astype(np.float64)
+
+
+class DeviceKeyframes:
+    """The keyframes of a superposition's time-dependent sources on a device.
+
+    :meth:`animate` writes those sources' records in a :class:`DeviceField`'s ``source_data`` for
+    the step on a device step counter (``kernels.fields.animate_source_records``: one launch,
+    one thread per keyframed source, no host read), so a captured CUDA graph replays it.
+
+    Attributes:
+        source_count: number of keyframed sources.
+        key_source: int32 (A,), each keyframed source's index in the superposition.
+        key_offset: int32 (A + 1,), source a's keyframes are ``key_offset[a]`` to ``key_offset[a + 1] - 1``.
+        key_time: float64 (sum K,) [s].
+        key_record: float64 (sum K x ``SOURCE_STRIDE``,), each keyframe's whole record.
+    """
+
+    def __init__(self, tracks: dict[int, KeyframeTrack], device):
+        import warp as wp
+
+        order = sorted(tracks)
+        self.device = wp.get_device(device)
+        self.source_count = len(order)
+        counts = [len(tracks[i].times) for i in order]
+        self.key_source = wp.array(np.asarray(order, dtype=np.int32), dtype=wp.int32, device=self.device)
+        self.key_offset = wp.array(np.concatenate([[0], np.cumsum(counts)]).astype(np.int32), dtype=wp.int32, device=self.device)
+        self.key_time = wp.array(np.concatenate([tracks[i].times for i in order]), dtype=wp.float64, device=self.device)
+        self.key_record = wp.array(np.concatenate([tracks[i].records.reshape(-1) for i in order]), dtype=wp.float64, device=self.device)
+
+    def animate(self, field: DeviceField, clock, dt: float):
+        """Write the keyframed sources' records of ``field`` for time ``clock[0] * dt`` [s]."""
+        import warp as wp
+
+        wp.launch(
+            _kf.animate_source_records,
+            dim=self.source_count,
+            inputs=[self.key_source, self.key_offset, self.key_time, self.key_record, wp.float64(dt), clock],
+            outputs=[field.source_data],
+            device=self.device,
+        )
 
 
 def source_from_config(kind: str, params: dict) -> Source:

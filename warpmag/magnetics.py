@@ -2,6 +2,7 @@
 
 Per step::
 
+    sources       <- keyframes at t = clock dt                (one kernel; only with keyframes)
     B_ext, G_ext  <- sources at the particle centres         (one kernel, all sources)
     repeat sweeps (every ``update_every`` steps):
         B_dip, G_dip <- other particles' dipoles              (near field + optional far field;
@@ -30,8 +31,9 @@ class MagneticStage:
 
     Args:
         model: The model (particles, plate, scene).
-        device_field: The scene's sources on the model's device (``Superposition.to_device``).
-        config: The scene's ``[magnetics]`` section.
+        control: The run's :class:`~warpmag.control.Control` (its applied field), the one
+            ``eval`` reads when it is given none.
+        config: The scene's ``[magnetics]`` section (read here, at build time, not in ``eval``).
 
     Attributes:
         capturable: True when ``eval`` launches kernels only (no host read or copy), so the
@@ -45,13 +47,21 @@ class MagneticStage:
     """
 
     name = "magnetics"
+    uses_clock = False
+    """The applied field's time dependence is the control's (``Control.time_dependent``)."""
 
-    def __init__(self, model, device_field, config):
+    def __init__(self, model, control, config):
         from .dipole import DipoleInteractions
 
         self.model = model
-        self.field = device_field
+        self.control = control
         self.config = config
+        p = model.scene.particles
+        self.saturation_magnetization = float(p.saturation_magnetization)
+        self.susceptibility = float(p.susceptibility)
+        self.relaxation = float(config.relaxation)
+        self.sweeps = int(config.sweeps)
+        self.update_every = int(config.update_every)
         n = model.particle_count
         dev = model.device
         axes = model.semi_axes_np
@@ -64,7 +74,7 @@ class MagneticStage:
         # the orientation each stored moment was set at (zero: not yet set; update_moments)
         self.moment_quat = wp.zeros(n, dtype=wp.quat, device=dev)
         self.use_dip = bool(config.dipole) and model.run_particle_count > 1
-        self.model_kind = kmag.MODEL_SATURATED if model.scene.particles.magnetization == "saturated" else kmag.MODEL_SOFT
+        self.model_kind = kmag.MODEL_SATURATED if p.magnetization == "saturated" else kmag.MODEL_SOFT
         self.domain = None
         if self.use_dip:
             # default: 4 largest semi-axes for the 3x3x3 block, and cells that keep the block's
@@ -102,18 +112,22 @@ class MagneticStage:
         self.capturable = (not self.use_dip) or (self.dipoles.capturable and config.update_every == 1)
         self._calls = 0
 
+    @property
+    def field(self):
+        """The applied field of the stage's own control (``DeviceField``)."""
+        return self.control.field
+
     def _sweep(self, model, state, b_dip):
-        p = model.scene.particles
         wp.launch(
             kmag.update_moments,
             dim=model.particle_count,
             inputs=[
                 model.particle_axes,
                 self.demag,
-                p.saturation_magnetization,
-                p.susceptibility,
+                self.saturation_magnetization,
+                self.susceptibility,
                 self.model_kind,
-                self.config.relaxation,
+                self.relaxation,
                 state.particle_quat,
                 self.b_ext,
                 b_dip,
@@ -143,27 +157,35 @@ class MagneticStage:
             out.update(self.dipoles.particle_arrays())
         return out
 
-    def eval(self, model, state):
+    def particle_index_arrays(self) -> dict:
+        """None: the stage keeps no lists of particle indices."""
+        return {}
+
+    def eval(self, model, state, control=None):
         """Add the magnetic forces and torques to ``state.particle_f`` / ``particle_tau``.
 
-        Updates ``state.particle_moment`` (``sweeps`` Jacobi sweeps every ``update_every``
-        calls). Launches only: the hash grid and cell sort are built once per call, on the
-        step's positions, and reused by every sweep.
+        ``control`` (default: the stage's own) gives the applied field; its keyframed sources
+        are first set to the step on ``state.clock`` (``Control.apply_field``; nothing for a
+        static field). Updates ``state.particle_moment`` (``sweeps`` Jacobi sweeps every
+        ``update_every`` calls). Launches only: the hash grid and cell sort are built once per
+        call, on the step's positions, and reused by every sweep.
         """
         n = model.particle_count
         dev = model.device
-        cfg = self.config
+        control = self.control if control is None else control
+        field = control.field
+        control.apply_field(state.clock)
         wp.launch(
-            self.field.kernel,
+            field.kernel,
             dim=n,
-            inputs=[self.field.source_kind, self.field.source_data, self.field.source_count, state.particle_pos],
+            inputs=[field.source_kind, field.source_data, field.source_count, state.particle_pos],
             outputs=[self.b_ext, self.g_ext],
             device=dev,
         )
         if self.use_dip:
             self.dipoles.bind(state.particle_pos)
-        if self._calls % cfg.update_every == 0:
-            for _ in range(cfg.sweeps if self.use_dip else 1):
+        if self._calls % self.update_every == 0:
+            for _ in range(self.sweeps if self.use_dip else 1):
                 if self.charges:
                     self._update_offsets(model, state)
                 b_dip = self.dipoles.evaluate(state.particle_moment, want_grad=False)[0] if self.use_dip else self._b_dip
@@ -276,9 +298,16 @@ def magnetic_domain(model, cell_size: float) -> tuple[np.ndarray, np.ndarray]:
     return np.array([-hx, -hy, z0 - cell_size]), np.array([hx, hy, top])
 
 
-def build_magnetic_stage(model) -> MagneticStage | None:
-    """The stage for ``model``'s scene, or ``None`` when the scene has no magnetism to model."""
+def build_magnetic_stage(model, control=None) -> MagneticStage | None:
+    """The stage for ``model``'s scene, or ``None`` when the scene has no magnetism to model.
+
+    ``control``: the run's :class:`~warpmag.control.Control` (default: one made from the scene,
+    with its time step)."""
     scene = model.scene
     if not scene.physics.magnetism or not scene.sources or model.particle_count == 0:
         return None
-    return MagneticStage(model, scene.field.to_device(model.device), scene.magnetics)
+    if control is None:
+        from .control import Control
+
+        control = Control.from_model(model, scene.simulation.dt)
+    return MagneticStage(model, control, scene.magnetics)

@@ -93,9 +93,10 @@ class Counted:
     floor: float  # the |B| below which a filing is not counted [T]
 
 
-def counted_filings(positions, semi_axes, scene, field_floor: float = 0.05) -> Counted:
+def counted_filings(positions, semi_axes, scene, field_floor: float = 0.05, time: float | None = None) -> Counted:
     """The metric's selection: filings on the plate (not through it, not risen or piled more than four
-    major semi-axes above it) where |B| >= ``field_floor`` times the median |B| over them."""
+    major semi-axes above it) where |B| >= ``field_floor`` times the median |B| over them (the
+    field at ``time`` [s] for a scene with keyframes; ``None``: the scene's static field)."""
     pos = np.asarray(positions, dtype=np.float64)
     axes = np.asarray(semi_axes, dtype=np.float64)
     finite = np.all(np.isfinite(pos), axis=1)
@@ -106,7 +107,7 @@ def counted_filings(positions, semi_axes, scene, field_floor: float = 0.05) -> C
         below = inside & (pos[:, 2] < z0)  # through the plate (past its edge they just fall: "off")
         on = inside & ~below & (pos[:, 2] < z0 + 4.0 * axes[:, 0])
     on_index = np.nonzero(on)[0]
-    b = scene.field.field(pos[on_index]) if on_index.size else np.zeros((0, 3))
+    b = _field_at(scene, time).field(pos[on_index]) if on_index.size else np.zeros((0, 3))
     bn = np.linalg.norm(b, axis=1)
     median = float(np.median(bn)) if on_index.size else 0.0
     floor = field_floor * median
@@ -114,8 +115,14 @@ def counted_filings(positions, semi_axes, scene, field_floor: float = 0.05) -> C
     return Counted(inside, below, on, on_index[keep], b[keep], on_index, floor)
 
 
-def fidelity(positions, orientations, semi_axes, scene, field_floor: float = 0.05, chain_cone_deg: float = 30.0, touch_tol: float = 0.02) -> Fidelity:
-    """Fidelity metrics of one frame (numpy inputs; the field comes from ``scene.field``).
+def _field_at(scene, time: float | None):
+    """The scene's applied field (``warpmag.fields.Superposition``), as it is at ``time`` [s] when given."""
+    return scene.field if time is None else scene.field.at_time(time)
+
+
+def fidelity(positions, orientations, semi_axes, scene, field_floor: float = 0.05, chain_cone_deg: float = 30.0, touch_tol: float = 0.02, time: float | None = None) -> Fidelity:
+    """Fidelity metrics of one frame (numpy inputs; the field comes from ``scene.field``, at
+    ``time`` [s] when given: sources with keyframes move or change).
 
     ``touch_tol`` inflates each ellipsoid by this fraction of its minor axis for the touching
     test, so resting neighbours whose contact overlap is sub-micrometre count as touching.
@@ -124,7 +131,7 @@ def fidelity(positions, orientations, semi_axes, scene, field_floor: float = 0.0
     quat = np.asarray(orientations, dtype=np.float64)
     axes = np.asarray(semi_axes, dtype=np.float64)
     finite = np.all(np.isfinite(pos), axis=1) & np.all(np.isfinite(quat), axis=1)
-    sel = counted_filings(np.where(finite[:, None], pos, np.nan), axes, scene, field_floor)
+    sel = counted_filings(np.where(finite[:, None], pos, np.nan), axes, scene, field_floor, time)
     median = p90 = median_ip = p90_ip = float("nan")
     chain = 0.0
     counted = int(sel.index.size)
@@ -139,7 +146,7 @@ def fidelity(positions, orientations, semi_axes, scene, field_floor: float = 0.0
             median_ip = float(np.median(ang_ip))
             p90_ip = float(np.percentile(ang_ip, 90))
     if sel.on_index.size:
-        chain = _chain_contacts(pos[sel.on_index], quat[sel.on_index], axes[sel.on_index], scene, chain_cone_deg, touch_tol)
+        chain = _chain_contacts(pos[sel.on_index], quat[sel.on_index], axes[sel.on_index], scene, chain_cone_deg, touch_tol, time)
     above = sel.inside & ~sel.below & ~sel.on
     return Fidelity(
         median, p90, counted, chain, int(sel.on.sum()), int(sel.below.sum()), int((finite & ~sel.inside).sum()), int((~finite).sum()),
@@ -147,7 +154,7 @@ def fidelity(positions, orientations, semi_axes, scene, field_floor: float = 0.0
     )  # fmt: skip
 
 
-def _chain_contacts(pos, quat, axes, scene, cone_deg, touch_tol) -> float:
+def _chain_contacts(pos, quat, axes, scene, cone_deg, touch_tol, time=None) -> float:
     from .geometry import ellipsoid_separated
 
     n = len(pos)
@@ -168,7 +175,7 @@ def _chain_contacts(pos, quat, axes, scene, cone_deg, touch_tol) -> float:
     if i.size == 0:
         return 0.0
     r = pos[j] - pos[i]
-    b = scene.field.field(0.5 * (pos[i] + pos[j]))
+    b = _field_at(scene, time).field(0.5 * (pos[i] + pos[j]))
     c = np.abs(np.einsum("ij,ij->i", r, b)) / np.maximum(np.linalg.norm(r, axis=1) * np.linalg.norm(b, axis=1), 1e-300)
     along = c >= np.cos(np.radians(cone_deg))
     return 2.0 * float(along.sum()) / n

@@ -11,15 +11,16 @@ from .mass_scaling import contact_masses
 from .model import Model
 from .state import State
 
-__all__ = ["PlateStage"]
+__all__ = ["PlateStage", "build_plate_stage"]
 
 
 class PlateStage:
     """Contact of every particle with the plate's top surface, tapped when the scene says so.
 
     Tapping (``[tapping] amplitude > 0``) vibrates the plate vertically; the plate's phase comes
-    from the state's device step counter ``state.clock``, which this stage advances once per
-    step, so captured graphs replay it correctly. Without tapping neither is launched.
+    from the state's device step counter ``state.clock`` (advanced once per step by the solver
+    when a stage ``uses_clock``, as this one does with tapping), so captured graphs replay it
+    correctly. The scene's tapping and time step are read once, here.
     """
 
     name = "plate"
@@ -30,10 +31,27 @@ class PlateStage:
     def __init__(self, model: Model):
         tap = model.scene.tapping
         self.tapping = tap.amplitude > 0.0
+        self.uses_clock = self.tapping
         self.omega = 2.0 * math.pi * tap.frequency
+        self.amplitude = float(tap.amplitude) if self.tapping else 0.0
+        self.start = float(tap.start)
+        self.stop = float(tap.stop)
+        self.dt = float(model.scene.simulation.dt)
 
-    def eval(self, model: Model, state: State):
-        tap = model.scene.tapping
+    def persistent_arrays(self) -> dict:
+        """None: the plate's motion is a function of the step."""
+        return {}
+
+    def particle_arrays(self) -> dict:
+        """None."""
+        return {}
+
+    def particle_index_arrays(self) -> dict:
+        """None."""
+        return {}
+
+    def eval(self, model: Model, state: State, control=None):
+        """Add the plate's contact forces and torques (``control`` is not read)."""
         masses, track = contact_masses(model, self.scaling)
         wp.launch(
             kplate.eval_plate_contact,
@@ -45,11 +63,11 @@ class PlateStage:
                 model.plate_half,
                 model.material,
                 state.clock,
-                model.scene.simulation.dt,
-                tap.amplitude if self.tapping else 0.0,
+                self.dt,
+                self.amplitude,
                 self.omega,
-                tap.start,
-                tap.stop,
+                self.start,
+                self.stop,
                 state.particle_pos,
                 state.particle_quat,
                 state.particle_vel,
@@ -58,5 +76,8 @@ class PlateStage:
             outputs=[state.particle_f, state.particle_tau, *track],
             device=model.device,
         )
-        if self.tapping:
-            wp.launch(kplate.advance_clock, dim=1, inputs=[], outputs=[state.clock], device=model.device)
+
+
+def build_plate_stage(model: Model, control=None) -> PlateStage | None:
+    """The plate stage, or ``None`` when the scene switches the plate off."""
+    return PlateStage(model) if model.scene.physics.plate else None

@@ -352,7 +352,13 @@ class Scene(_Strict):
         """The scene's applied field: the superposition of its sources (``warpmag.fields``)."""
         from . import fields
 
-        return fields.Superposition([SOURCE_CLASSES[s.type].from_schema(s) for s in self.sources])
+        tracks = {}
+        for i, s in enumerate(self.sources):
+            frames = getattr(s, "keyframes", None)
+            if frames:
+                cls = SOURCE_CLASSES[s.type]
+                tracks[i] = fields.KeyframeTrack(cls, s.model_dump(exclude={"type", "keyframes"}), [f.model_dump() for f in frames])
+        return fields.Superposition([SOURCE_CLASSES[s.type].from_schema(s) for s in self.sources], tracks)
 
     @model_validator(mode="after")
     def _check(self):
@@ -414,6 +420,8 @@ def _format_errors(err: ValidationError, path: str, data: dict) -> str:
                 src = _lookup(data, clean[:2])
                 t = src.get("type") if isinstance(src, dict) else None
                 cls = _source_class(t) if clean[0] == "sources" else _collider_class(t)
+                if clean[0] == "sources" and len(clean) >= 5 and clean[2] == "keyframes" and cls is not None:
+                    cls = SOURCE_CLASSES[t].Keyframe  # a key of one keyframe
                 if cls is not None:
                     allowed = [k for k in cls.model_fields]
             else:
@@ -558,6 +566,8 @@ _SECTION_DOCS = {
 
 
 def _type_name(ann) -> str:
+    if "Keyframe" in str(ann):
+        return "array of tables or none"
     if ann == LengthSpec:
         return "length or [min, max]"
     if ann == (Range | None):

@@ -388,7 +388,7 @@ class Simulation:
         from .metrics import fidelity
 
         snap = snap or self.state
-        return fidelity(snap.positions, snap.orientations, snap.semi_axes, self.scene)
+        return fidelity(snap.positions, snap.orientations, snap.semi_axes, self.scene, time=snap.time)
 
     def _write(self, writer: WriterH5MD, out_dir: Path, run_info: dict, checkpoint: bool, snap: Snapshot | None = None):
         """Write the current state (or ``snap``, gathered with its ``stage_arrays`` for a

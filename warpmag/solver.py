@@ -1,14 +1,20 @@
 """The time step: one kernel launch per enabled physics stage, in a fixed order.
 
-``SolverSoftDEM.step(state)`` reads as a table of contents::
+``SolverSoftDEM.step(state, control)`` reads as a table of contents::
 
     clear_wrench            f = tau = 0
-    stage.eval(...)         each enabled force stage adds its forces and torques, in order:
-                              magnetics   (magnetize; field torque m x B and force grad(m.B))
+    stage.eval(...)         each enabled force stage adds its forces and torques, in the order
+                            of warpmag.stages.STAGES:
+                              magnetics   (keyframed sources set to the step's time; magnetize;
+                                           field torque m x B and force grad(m.B))
                               contacts    (particle-particle)
                               colliders   (static capsules, cylinders, boxes; wires as capsules)
-                              plate       (ellipsoid-plane contact)
+                              plate       (ellipsoid-plane contact, tapping)
     integrate_rigid         v, x, omega, q (quaternion renormalised)
+    advance_clock           state.clock += 1 (only when something depends on time: tapping, keyframes)
+
+The :class:`~warpmag.control.Control` (default: the solver's own, made from the scene) holds
+what changes during the run: the applied field and its keyframes.
 
 With ``[contact] mass_scaling`` the integrator is ``integrate_rigid_scaled`` and the contact
 stages read the scaled masses (:class:`MassScaling`); without it neither is built.
@@ -25,21 +31,32 @@ import math
 import numpy as np
 import warp as wp
 
+from .control import Control
 from .kernels import integrate as kint
 from .mass_scaling import MassScaling, contact_masses  # noqa: F401  (re-exported: imported from here too)
 from .model import Model
 from .plate import PlateStage  # noqa: F401  (re-exported)
+from .stages import Stage, build_stages
 from .state import State
 
 __all__ = ["SolverSoftDEM", "PlateStage", "MassScaling", "contact_masses"]
 
 
 class SolverSoftDEM:
-    """Soft-particle molecular dynamics of rigid ellipsoids with a fixed time step ``dt`` [s]."""
+    """Soft-particle molecular dynamics of rigid ellipsoids with a fixed time step ``dt`` [s].
 
-    def __init__(self, model: Model, dt: float, stages: list | None = None):
+    Args:
+        model: the model.
+        dt: time step [s].
+        stages: the force stages (default: ``warpmag.stages.build_stages``, the scene's).
+        control: the run's :class:`~warpmag.control.Control` (default: made from the scene,
+            with ``dt``); :meth:`step` reads it unless given another.
+    """
+
+    def __init__(self, model: Model, dt: float, stages: list[Stage] | None = None, control: Control | None = None):
         self.model = model
         self.dt = float(dt)
+        self.control = Control.from_model(model, self.dt) if control is None else control
         sim = model.scene.simulation
         drag = model.scene.physics.drag
         # per-step velocity factors exp(-rate dt)
@@ -50,24 +67,10 @@ class SolverSoftDEM:
         self.angular_rate_dt = sim.angular_drag * self.dt if drag else 0.0
         self.scaling = MassScaling(model) if model.scene.contact.mass_scaling and model.particle_count else None
         if stages is None:
-            from .magnetics import build_magnetic_stage
-
-            stages = []
-            mag = build_magnetic_stage(model)
-            if mag is not None:
-                stages.append(mag)
-            if model.scene.physics.contacts and model.run_particle_count > 1:
-                from .contacts import ContactStage
-
-                stages.append(ContactStage(model))
-            from .contacts import build_collider_stage
-
-            col = build_collider_stage(model)  # None without colliders (or wires): no stage, no cost
-            if col is not None:
-                stages.append(col)
-            if model.scene.physics.plate:
-                stages.append(PlateStage(model))
+            stages = build_stages(model, self.control)
         self.stages = stages
+        self.uses_clock = any(getattr(s, "uses_clock", False) for s in stages)
+        """Whether a stage reads ``state.clock`` (the control's keyframes are checked per step)."""
         for stage in stages:
             if hasattr(stage, "scaling"):
                 stage.scaling = self.scaling
@@ -130,14 +133,18 @@ class SolverSoftDEM:
             self.scaling.scale.assign(wp.array(src, dtype=float, device=self.scaling.scale.device))
             self.scaling.apply(self.model)
 
-    def step(self, state: State):
-        """Advance ``state`` by one time step (launches only; no host synchronisation)."""
+    def step(self, state: State, control: Control | None = None):
+        """Advance ``state`` by one time step (launches only; no host synchronisation).
+
+        ``control``: what changes during the run (default: the solver's :attr:`control`); the
+        step's time is ``state.clock * dt``, on the device."""
         model = self.model
+        control = self.control if control is None else control
         n = model.particle_count
         if n:
             wp.launch(kint.clear_wrench, dim=n, inputs=[], outputs=[state.particle_f, state.particle_tau], device=model.device)
             for stage in self.stages:
-                stage.eval(model, state)
+                stage.eval(model, state, control)
             if self.scaling is not None:
                 sc = self.scaling
                 wp.launch(
@@ -175,6 +182,8 @@ class SolverSoftDEM:
                     outputs=[state.particle_pos, state.particle_quat, state.particle_vel, state.particle_omega],
                     device=model.device,
                 )
+            if self.uses_clock or control.time_dependent:
+                wp.launch(kint.advance_clock, dim=1, inputs=[], outputs=[state.clock], device=model.device)
         state.step += 1
         state.time = state.step * self.dt
 
