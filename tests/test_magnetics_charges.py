@@ -125,7 +125,7 @@ def test_touching_side_by_side_needles_force_is_bounded(device, model):
     m = np.array([[1e-6, 0, 0]] * 2)
     st.particle_moment.assign(m.astype(np.float32))
     stage = next(s for s in sim.solver.stages if s.name == "magnetics")
-    stage.config = stage.config.model_copy(update={"update_every": 10**9})  # keep the given moments
+    stage.update_every = 10**9  # keep the given moments (resolved from the scene when the stage was built)
     stage._calls = 1
     st.particle_f.zero_()
     stage.eval(sim.model, st)

@@ -14,7 +14,8 @@ The ghost width in columns comes from the scene (``ghost_columns``): the contact
 near field's (sweeps + 1) blocks, because a sweep's moment at a particle needs its block's
 moments of the sweep before. Each particle's forces are summed in the order a single-rank run
 sums them (:mod:`warpmag.distributed.local`), so a K-rank run repeats the single-rank trajectory
-bit for bit on one kind of device, for every K and every decomposition; the load balancer
+bit for bit on one kind of device, for every K and every decomposition (on CUDA: the single-rank
+run launched step by step, not in captured graphs; docs/distributed.md); the load balancer
 (recursive coordinate bisection of the measured per-column cost every ``balance_every`` steps)
 therefore changes the speed only.
 
