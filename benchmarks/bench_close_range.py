@@ -4,7 +4,7 @@ Command: python benchmarks/bench_close_range.py --device cpu [--random 200] [--j
 
 Models (``warpmag.kernels.dipole_charges``, run as Warp kernels): point dipole, charge pair
 (+-Q at +-l along m, l² = 3 (a² - b²)/5 for an axial moment), softened dipole (eps = kappa
-sqrt(l_i² + l_j²)). Reference: ``warpmag.magnet_reference.pair_force_torque_reference``
+sqrt(l_i² + l_j²)). Reference: ``warpmag.reference.magnets.pair_force_torque_reference``
 (surface-charge quadrature with the closed-form field of the other body, float64, refined until
 F changes by < 1e-8 between resolutions). Also printed: the
 n-pair Gauss line-charge model (numpy, spheroids only) that the charge pair is the n = 1 case of,
@@ -27,7 +27,7 @@ from scipy.special import roots_jacobi
 
 if not __package__:  # run as a file (python benchmarks/<name>.py): the repository root on the path
     sys.path.append(str(Path(__file__).resolve().parents[1]))
-import warpmag.magnet_reference as mr  # noqa: E402
+import warpmag.reference.magnets as mr  # noqa: E402
 from benchmarks import harness  # noqa: E402
 
 Q0 = np.array([0.0, 0.0, 0.0, 1.0])
@@ -181,7 +181,7 @@ def timing(device, n_pairs, repeat, rng):
     v = mr.ellipsoid_volume(ax[0]) * M_ABS
     mi, mj = v * mr.quat_to_matrix(qi)[:, :, 0], v * mr.quat_to_matrix(qj)[:, :, 0]
     pi, pj = rng.normal(size=(n_pairs, 3)) * 2e-3, np.zeros((n_pairs, 3))
-    from warpmag.kernels import dipole_charges as kc
+    from warpmag.kernels import reference as kref
 
     arrs = []
     for a, dt in ((pi, wp.vec3), (qi, wp.quat), (ax, wp.vec3), (mi, wp.vec3), (pj, wp.vec3), (qj, wp.quat), (ax, wp.vec3), (mj, wp.vec3)):
@@ -191,7 +191,7 @@ def timing(device, n_pairs, repeat, rng):
     out = {}
     for name, model, kappa in MODELS:
         args = dict(dim=n_pairs, inputs=[mr.PAIR_MODELS[model], kappa, *arrs], outputs=[fo, to], device=device)
-        out[name] = harness.time_call(lambda args=args: wp.launch(kc.eval_pair_model, **args), device, repeat=repeat, warmup=1, stat="median") / n_pairs
+        out[name] = harness.time_call(lambda args=args: wp.launch(kref.eval_pair_model, **args), device, repeat=repeat, warmup=1, stat="median") / n_pairs
     return out
 
 

@@ -2,7 +2,7 @@
 
 Command: python benchmarks/bench_dipole.py --device cpu --n 2000 5000 [--json out.json]
 
-For each N the particles form a plate-like layer (``warpmag.dipole.sample_plate_layer``: jittered
+For each N the particles form a plate-like layer (``warpmag.reference.samples.sample_plate_layer``: jittered
 square lattice of pitch ``--spacing``, slab 0.2 pitch thick, moments along a smooth field). Each
 method runs once untimed (JIT, allocation), then ``--repeat`` timed evaluations of
 ``DipoleInteractions.forces`` with per-stage device synchronisation. Errors are relative RMS of
@@ -23,7 +23,8 @@ if not __package__:  # run as a file (python benchmarks/<name>.py): the reposito
 from benchmarks import harness  # noqa: E402
 from benchmarks.dipole_layer import plate_layer, time_forces  # noqa: E402
 from benchmarks.harness import rel_rms as _rel_rms  # noqa: E402
-from warpmag.dipole import DipoleInteractions, dipole_fields_all_pairs  # noqa: E402
+from warpmag.dipole import DipoleInteractions  # noqa: E402
+from warpmag.reference.dipole_sums import dipole_fields_all_pairs  # noqa: E402
 
 METHODS = (
     ("near only", dict(far_field="none")),

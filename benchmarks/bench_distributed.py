@@ -3,6 +3,7 @@
     python benchmarks/bench_distributed.py --device cpu --ranks 1 2 4 --n 2000 --steps 20
     python benchmarks/bench_distributed.py --weak --n 1000 ...        # n filings per rank
     python benchmarks/bench_distributed.py --far fft ...              # with the far field
+    python benchmarks/bench_distributed.py --from-run out/wires/trajectory.h5 --ranks 2 4 8   # RCB against METIS
 
 Each case starts ``mpiexec -n K`` on this script (``--worker``), which steps a scene scaled to
 N filings (``warpmag.bench.scaled_scene``: the scene's own density) as a settled layer
@@ -66,7 +67,7 @@ def metis_compare(dec, cost: np.ndarray, cols_of_particles: np.ndarray) -> dict:
                     ew.append(int(counts[i, j] + counts[a, b]) + 1)
             xadj.append(len(adj))
     vw = [int(v) + 1 for v in np.rint(cost).reshape(-1)]
-    _, parts = pymetis.part_graph(k, xadj=xadj, adjncy=adj, eweights=ew, vweights=vw)
+    _, parts = pymetis.part_graph(k, adjacency=pymetis.CSRAdjacency(xadj, adj), eweights=ew, vweights=vw)
     metis_owner = np.asarray(parts).reshape(nx, ny)
 
     def quality(owner):
@@ -85,6 +86,40 @@ def metis_compare(dec, cost: np.ndarray, cols_of_particles: np.ndarray) -> dict:
     rcb_imb, rcb_ghosts = quality(dec.owner_map())
     m_imb, m_ghosts = quality(metis_owner)
     return {"rcb_imbalance": rcb_imb, "rcb_ghosts": rcb_ghosts, "metis_imbalance": m_imb, "metis_ghosts": m_ghosts}
+
+
+def partition_compare(trajectory: str, ranks: list[int], device: str) -> list[dict]:
+    """RCB against METIS on a run's last frame (no MPI): the particles' cost measured by one
+    single-rank step from that frame, per column of the scene's decomposition, cut for each K."""
+    import warp as wp
+
+    wp.config.quiet = True
+    from warpmag.distributed.decomposition import Decomposition
+    from warpmag.distributed.local import LocalProblem
+    from warpmag.distributed.simulation import ghost_columns
+    from warpmag.io_h5md import read_h5md_frame, read_scene
+    from warpmag.state import Snapshot
+
+    scene = read_scene(trajectory)
+    pos, quat, axes, step, _ = read_h5md_frame(trajectory, -1)
+    pos, quat, axes = (np.asarray(a, dtype=np.float64) for a in (pos, quat, axes))
+    z = np.zeros_like(pos)
+    snap = Snapshot(step, 0.0, pos, quat, z, z, z, axes)
+    prob = LocalProblem.from_snapshot(scene, snap, np.arange(len(pos)), device, float(axes[:, 0].max()), len(pos))
+    prob.step()
+    cell, ghost = ghost_columns(prob)
+    cost = prob.costs()
+    rows = []
+    for k in ranks:
+        dec = Decomposition.for_plate(scene.plate.size, cell, k, ghost)
+        cols = dec.columns(pos)
+        hist = dec.histogram(cols, cost)
+        dec = dec.rebalanced(np.rint(hist).astype(np.int64))
+        row = {"ranks": k, "n": len(pos), "frame_step": step, "columns": list(dec.shape), "ghost_cells": ghost,
+               "uniform_imbalance": Decomposition.for_plate(scene.plate.size, cell, k, ghost).imbalance(hist)}
+        row.update(metis_compare(dec, hist, cols))
+        rows.append(row)
+    return rows
 
 
 def worker(args) -> int:
@@ -160,11 +195,20 @@ def main(argv=None) -> int:
     p.add_argument("--scene", default="bar_magnet")
     p.add_argument("--far", default="none", choices=["none", "cells", "fft"], help="the far field (default: none, the shipped scenes' setting)")
     p.add_argument("--balance-every", type=int, default=10)
+    p.add_argument("--from-run", metavar="TRAJECTORY", help="compare RCB with METIS on this run's last frame for each --ranks (no MPI)")
     p.add_argument("--worker", help=argparse_hidden())
     args = p.parse_args(argv)
     if args.worker:
         return worker(args)
     device = harness.setup(args)
+    if args.from_run:
+        rows = partition_compare(args.from_run, args.ranks, device)
+        cols = [harness.Column("ranks", "ranks", "d"), harness.Column("N", "n", ",d"), harness.Column("equal areas", "uniform_imbalance", ".2f"),
+                harness.Column("RCB imb", "rcb_imbalance", ".2f"), harness.Column("RCB ghosts", "rcb_ghosts", ",d"),
+                harness.Column("METIS imb", "metis_imbalance", ".2f"), harness.Column("METIS ghosts", "metis_ghosts", ",d")]
+        harness.print_table(rows, cols, title=f"partitions of the measured cost, {args.from_run} (last frame)")
+        harness.write_json(args.json, rows, harness.provenance(device, args))
+        return 0
     mpiexec = shutil.which("mpiexec", path=str(Path(sys.executable).parent)) or shutil.which("mpiexec")
     if mpiexec is None:
         print("bench_distributed: no mpiexec (pip install 'warpmag[mpi]')", file=sys.stderr)

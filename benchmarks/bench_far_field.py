@@ -6,7 +6,7 @@ Commands:
     python benchmarks/bench_far_field.py every --device cpu --particles 3000 --k 1 2 5 10 20
     python benchmarks/bench_far_field.py diagnose --n 2000 --sample 400
 
-``speed``: for each N the particles form a plate-like layer (``warpmag.dipole.sample_plate_layer``,
+``speed``: for each N the particles form a plate-like layer (``warpmag.reference.samples.sample_plate_layer``,
 jittered square lattice of pitch ``--spacing``, slab 0.2 pitch thick, moments along a smooth
 field), cell size ``--cell`` pitches. Methods: near field only; ``"cells"`` and ``"fft"`` far
 field at ``far_order`` 1, 2 and 3. Each runs once untimed (JIT, allocation), then ``--repeat``
@@ -48,7 +48,9 @@ if not __package__:  # run as a file (python benchmarks/<name>.py): the reposito
 from benchmarks import harness  # noqa: E402
 from benchmarks.dipole_layer import plate_layer, time_forces  # noqa: E402
 from benchmarks.harness import rel_rms as _rel_rms  # noqa: E402
-from warpmag.dipole import DipoleInteractions, dipole_fields_direct, sample_plate_layer  # noqa: E402
+from warpmag.dipole import DipoleInteractions  # noqa: E402
+from warpmag.reference.dipole_sums import dipole_fields_direct  # noqa: E402
+from warpmag.reference.samples import sample_plate_layer  # noqa: E402
 
 METHODS = (
     ("near only", dict(far_field="none")),

@@ -3,7 +3,7 @@
 Command: python benchmarks/bench_magnetics.py --device cpu --n 2000 5000 10000 [--json out.json]
 
 For each N the particles (soft iron needles 0.5 x 0.1 x 0.1 mm, random in-plane directions) sit
-in a plate-like layer (``warpmag.dipole.sample_plate_layer``, pitch ``--spacing``) over a
+in a plate-like layer (``warpmag.reference.samples.sample_plate_layer``, pitch ``--spacing``) over a
 cuboid magnet, built through ``warpmag.Simulation.from_arrays``. The stage runs one untimed
 step (JIT, allocation), then ``--repeat`` timed evaluations of its parts, each bracketed by
 ``wp.synchronize_device``:
@@ -32,7 +32,8 @@ if not __package__:  # run as a file (python benchmarks/<name>.py): the reposito
 import warpmag  # noqa: E402
 from benchmarks import harness  # noqa: E402
 from benchmarks.harness import rel_rms as _rel_rms  # noqa: E402
-from warpmag.dipole import dipole_fields_direct, sample_plate_layer
+from warpmag.reference.dipole_sums import dipole_fields_direct
+from warpmag.reference.samples import sample_plate_layer
 from warpmag.kernels import magnetic_forces as kmag
 from warpmag.scene import parse_scene
 

@@ -85,7 +85,7 @@ def run_case(kind: str, n: int, steps: int, repeat: int, device: str) -> dict:
     )
     t_stage = harness.time_call(lambda: stage.eval(model, state), device, repeat=repeat, stat="median")
     axes = sim.model.semi_axes_np
-    z = sim.state.positions[:, 2]
+    z = sim.snapshot().positions[:, 2]
     return {
         "case": kind,
         "n": n,

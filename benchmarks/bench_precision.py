@@ -31,7 +31,7 @@ if not __package__:  # run as a file (python benchmarks/NAME.py): the repository
     sys.path.append(str(Path(__file__).resolve().parents[1]))
 from benchmarks import harness  # noqa: E402
 from tests.test_geometry import SHAPES, _held_out, random_quat  # noqa: E402  (the held-out set's one definition)
-from warpmag import magnet_reference as mr  # noqa: E402
+from warpmag.reference import magnets as mr  # noqa: E402
 from warpmag.geometry import ellipsoid_overlap  # noqa: E402
 from warpmag.kernels import dipole_charges as kc  # noqa: E402
 from warpmag.kernels import ellipsoid as ke  # noqa: E402

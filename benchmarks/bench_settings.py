@@ -85,7 +85,7 @@ def main(argv=None) -> int:
             sim.step(steps - 5)
         wall = t.seconds
         fid = sim.fidelity()
-        st = sim.state
+        st = sim.snapshot()
         _, _, rel = touching_overlaps(st.positions.astype(np.float64), st.orientations.astype(np.float64), st.semi_axes.astype(np.float64))
         ovl = float(np.percentile(rel, 90)) if len(rel) else 0.0
         row = {"setting": name, "overrides": ov, "steps": steps, "wall_s": wall, "ms_per_step": wall / (steps - 5) * 1e3, "overlap_p90_c": ovl, **fid.as_dict()}

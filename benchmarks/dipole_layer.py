@@ -1,6 +1,6 @@
 """The plate layer on which bench_dipole.py and bench_far_field.py time the dipole interactions.
 
-``plate_layer``: ``warpmag.dipole.sample_plate_layer`` (jittered square lattice, slab 0.2 pitch
+``plate_layer``: ``warpmag.reference.samples.sample_plate_layer`` (jittered square lattice, slab 0.2 pitch
 thick, moments along a smooth field) rounded to float32, on the device, with the float64 O(N^2)
 field and force at a sample of the particles. ``time_forces``: ``DipoleInteractions.forces``
 after one untimed call (JIT, allocation), with its per-stage times.
@@ -30,7 +30,8 @@ class Layer:
 
 
 def plate_layer(n: int, spacing: float, sample: int, device, rng: np.random.Generator) -> Layer:
-    from warpmag.dipole import dipole_fields_direct, dipole_forces_direct, sample_plate_layer
+    from warpmag.reference.dipole_sums import dipole_fields_direct, dipole_forces_direct
+    from warpmag.reference.samples import sample_plate_layer
 
     x, m = sample_plate_layer(n, spacing, rng)
     x = x.astype(np.float32).astype(np.float64)

@@ -272,7 +272,7 @@ def dipole_cells_adjacent(a: wp.vec3i, b: wp.vec3i, block: int):
 
 
 # ---------------------------------------------------------------------------------------------
-# Near field (hash grid gather) and the all-pairs reference
+# Near field (hash grid gather)
 # ---------------------------------------------------------------------------------------------
 
 
@@ -358,41 +358,6 @@ def eval_dipole_near(
     field_out[i] = wp.vec3(b)
     field_grad_out[i] = wp.mat33(g)
     neighbor_count_out[i] = count
-
-
-@wp.kernel
-def eval_dipole_all_pairs(
-    # State in:
-    particle_pos: wp.array[wp.vec3],
-    particle_moment: wp.array[wp.vec3],
-    particle_count: int,
-    # out:
-    field_out: wp.array[wp.vec3],
-    field_grad_out: wp.array[wp.mat33],
-    force_out: wp.array[wp.vec3],
-    torque_out: wp.array[wp.vec3],
-):
-    """O(N^2) reference: field, gradient, and pair-summed force and torque on every particle."""
-    i = wp.tid()
-    x_i = particle_pos[i]
-    m_i = particle_moment[i]
-    b = wp.vec3d(0.0)
-    g = wp.mat33d(0.0)
-    f = wp.vec3d(0.0)
-    t = wp.vec3d(0.0)
-    for j in range(particle_count):
-        if j == i:
-            continue
-        r = x_i - particle_pos[j]
-        m_j = particle_moment[j]
-        b += wp.vec3d(dipole_field(m_j, r))
-        g += wp.mat33d(dipole_field_gradient(m_j, r))
-        f += wp.vec3d(dipole_pair_force(m_i, m_j, r))
-        t += wp.vec3d(dipole_pair_torque(m_i, m_j, r))
-    field_out[i] = wp.vec3(b)
-    field_grad_out[i] = wp.mat33(g)
-    force_out[i] = wp.vec3(f)
-    torque_out[i] = wp.vec3(t)
 
 
 @wp.kernel

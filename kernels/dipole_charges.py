@@ -65,8 +65,6 @@ The softened dipole does not cancel and stays float32, normalising first as ``ke
 
 import warp as wp
 
-from warpmag.kernels import dipole as kdip
-
 wp.set_module_options({"enable_backward": False})
 
 from warpmag.kernels.math import MU_0_OVER_4PI as MU0_OVER_4PI  # noqa: E402  mu0 / (4 pi) [T·m/A]
@@ -445,44 +443,3 @@ def compute_charge_offsets(
     """Charge-pair half-separation d [m] of every particle (charge Q = |m| / (2 |d|))."""
     i = wp.tid()
     charge_offset_out[i] = charge_pair_offset(particle_moment[i], particle_quat[i], particle_axes[i])
-
-
-@wp.kernel
-def eval_pair_model(
-    # Model switch:
-    model: int,
-    kappa: float,
-    # Body i:
-    pos_i: wp.array[wp.vec3],
-    quat_i: wp.array[wp.quat],
-    axes_i: wp.array[wp.vec3],
-    moment_i: wp.array[wp.vec3],
-    # Body j:
-    pos_j: wp.array[wp.vec3],
-    quat_j: wp.array[wp.quat],
-    axes_j: wp.array[wp.vec3],
-    moment_j: wp.array[wp.vec3],
-    # out:
-    force_out: wp.array[wp.vec3],
-    torque_out: wp.array[wp.vec3],
-):
-    """Force on i [N] and torque on i [N·m] for a batch of independent pairs (i_k, j_k), one model.
-
-    ``model``: MODEL_POINT_DIPOLE, MODEL_CHARGE_PAIR or MODEL_SOFTENED_DIPOLE (softening
-    eps = kappa sqrt(l_i² + l_j²)); uniform across the launch.
-    """
-    k = wp.tid()
-    r = pos_i[k] - pos_j[k]
-    m_i = moment_i[k]
-    m_j = moment_j[k]
-    if model == MODEL_CHARGE_PAIR:
-        f, t = charge_pair_force_torque(r, m_i, quat_i[k], axes_i[k], m_j, quat_j[k], axes_j[k])
-        force_out[k] = f
-        torque_out[k] = t
-    elif model == MODEL_SOFTENED_DIPOLE:
-        eps = softening_length(quat_i[k], axes_i[k], m_i, quat_j[k], axes_j[k], m_j, kappa)
-        force_out[k] = softened_dipole_pair_force(m_i, m_j, r, eps)
-        torque_out[k] = softened_dipole_pair_torque(m_i, m_j, r, eps)
-    else:
-        force_out[k] = kdip.dipole_pair_force(m_i, m_j, r)
-        torque_out[k] = kdip.dipole_pair_torque(m_i, m_j, r)

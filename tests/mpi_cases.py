@@ -117,7 +117,7 @@ def main():
             "touching": np.asarray(int(con.contact_count.numpy().sum()) if con is not None else 0),
             "near": np.asarray(int(mag.dipoles.neighbor_count.numpy().sum()) if mag is not None and mag.dipoles is not None else 0),
         }
-    snap = sim.state
+    snap = sim.snapshot()
     if comm is None or comm.Get_rank() == 0:
         save(a.out, snap, extra)
     return 0

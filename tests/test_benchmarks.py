@@ -55,6 +55,8 @@ class Smoke:
 SMOKE = [
     Smoke("benchmarks/bench_distributed.py", ["--ranks", "1", "2", "--n", "150", "--steps", "2", "--balance-every", "1"],
           positive=("ms_per_step", "compute_ms", "exchange_ms"), min_rows=2),
+    Smoke("benchmarks/bench_distributed.py", ["--from-run", "{input}", "--ranks", "2", "3"],
+          positive=("rcb_imbalance", "uniform_imbalance"), min_rows=2, needs="touching_trajectory"),
     Smoke("benchmarks/bench_step.py", ["--device", "cpu", "-f", "^bar_magnet$|four_wires", "--scale", "0.002", "--steps", "3"],
           positive=("step_ms", "steps_per_s", "particle_steps_per_s", "jit_s"), min_rows=2, json_flag="--output"),
     Smoke("benchmarks/bench_fields.py", ["--n", "200", "--repeats", "1"], positive=("time_ms", "ns_per_item"), finite=("err_med", "err_max"), min_rows=9),

@@ -68,7 +68,7 @@ def make_scene(dt=5e-6, gravity=(0.0, 0.0, 0.0), drag=0.0, e=0.3, mu=0.0, mu_r=0
 
 def kinetic_energy(sim) -> float:
     """Translational plus rotational kinetic energy [J], float64."""
-    st = sim.state
+    st = sim.snapshot()
     _, m, inertia = ellipsoid_mass_properties(st.semi_axes, sim.scene.particles.density)
     v = st.velocities.astype(np.float64)
     q = st.orientations.astype(np.float64)
@@ -104,7 +104,7 @@ def test_sphere_head_on_restitution(device, e):
     e_star = scene.contact.youngs_modulus / (2 * (1 - scene.contact.poisson_ratio**2))
     t_c = 2.87 * ((0.5 * m[0]) ** 2 / (0.5 * r * e_star**2 * 2 * v0)) ** 0.2
     sim.step(int(3 * t_c / dt))
-    st = sim.state
+    st = sim.snapshot()
     assert stage_wrench(sim, "contacts")[0].any() == False  # noqa: E712 (separated again)
     e_meas = (st.velocities[1, 0] - st.velocities[0, 0]) / (2 * v0)
     # t_c / dt ~ 110 steps: symplectic Euler's error over the contact is O((pi dt / t_c)^2) ~ 1e-3,
@@ -168,7 +168,7 @@ def test_deep_overlap_pushes_apart_without_explosion(device, kind):
     vmax = 0.0
     for _ in range(100):
         sim.step(20)
-        vmax = max(vmax, float(np.linalg.norm(sim.state.velocities, axis=1).max()))
+        vmax = max(vmax, float(np.linalg.norm(sim.snapshot().velocities, axis=1).max()))
         if not stage_wrench(sim, "contacts")[0].any():
             break
     assert not stage_wrench(sim, "contacts")[0].any(), "still overlapping"
@@ -176,7 +176,7 @@ def test_deep_overlap_pushes_apart_without_explosion(device, kind):
     ENERGY_BOUND_SLACK = 1.02  # float32 rounding and the O((omega dt)^2) error of the explicit step
     assert kinetic_energy(sim) <= ENERGY_BOUND_SLACK * u0, (kinetic_energy(sim), u0)
     assert vmax <= np.sqrt(2 * ENERGY_BOUND_SLACK * u0 / m[0]), (vmax, np.sqrt(2 * u0 / m[0]))
-    assert sim.state.positions[1, 2] - sim.state.positions[0, 2] > pos[1][2]  # pushed apart along z
+    assert sim.snapshot().positions[1, 2] - sim.snapshot().positions[0, 2] > pos[1][2]  # pushed apart along z
 
 
 def test_concentric_centres_give_finite_force(device):
@@ -195,7 +195,7 @@ def test_concentric_centres_give_finite_force(device):
     np.testing.assert_array_equal(f[0], -f[1])
     # a few steps later the pair is still finite
     sim.step(20)
-    assert np.all(np.isfinite(sim.state.positions)) and np.all(np.isfinite(sim.state.velocities))
+    assert np.all(np.isfinite(sim.snapshot().positions)) and np.all(np.isfinite(sim.snapshot().velocities))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -214,7 +214,7 @@ def _pile(device, count, steps):
     _, m, _ = ellipsoid_mass_properties(sim.model.semi_axes_np, scene.particles.density)
 
     def energy():
-        return kinetic_energy(sim) + float(np.sum(m * 9.81 * (sim.state.positions[:, 2].astype(np.float64) - scene.plate.z)))
+        return kinetic_energy(sim) + float(np.sum(m * 9.81 * (sim.snapshot().positions[:, 2].astype(np.float64) - scene.plate.z)))
 
     trace = [energy()]
     for _ in range(steps // 100):
@@ -224,7 +224,7 @@ def _pile(device, count, steps):
 
 
 def _check_pile(sim, trace):
-    st = sim.state
+    st = sim.snapshot()
     axes = st.semi_axes
     # lowest point of each ellipsoid: z - |M^T e_z|
     ez_body = quat_rotate_np(st.orientations.astype(np.float64) * [-1, -1, -1, 1], np.array([[0.0, 0.0, 1.0]]))
@@ -415,9 +415,9 @@ def test_collider_depth_matches_float64_reference(device, kind):
 def _needle_rest_check(sim, axes, scene, coord, surface):
     """Compare the settled centre coordinate with the analytic Hertz rest position."""
     sim.step(5000)
-    before = float(sim.state.positions[0, coord])
+    before = float(sim.snapshot().positions[0, coord])
     sim.step(1000)
-    x = float(sim.state.positions[0, coord])
+    x = float(sim.snapshot().positions[0, coord])
     _, mass, _ = ellipsoid_mass_properties(axes[None], scene.particles.density)
     e_star = scene.contact.youngs_modulus / (2 * (1 - scene.contact.poisson_ratio**2))
     r_pole = axes[0] * axes[1] / axes[2]  # Gaussian curvature radius at the c-pole; flat collider side
@@ -490,7 +490,7 @@ def test_pair_forces_antisymmetric_and_torques_balanced(device):
     scene = make_scene(e=0.3, mu=0.5, mu_r=0.1)
     sim = warpmag.Simulation.from_arrays(scene, pos, q, axes, device=device, velocities=vel, angular_velocities=omega)
     f, t = stage_wrench(sim, "contacts")
-    st = sim.state
+    st = sim.snapshot()
     touching = np.linalg.norm(f[0::2], axis=1) > 0
     assert touching.sum() >= 20
     # canonical pair order: both threads compute the same bits
@@ -508,7 +508,7 @@ def test_runs_repeat_bit_for_bit(device):
 
     def run():
         sim, _ = _pile(device, 60, 300)
-        st = sim.state
+        st = sim.snapshot()
         return st.positions, st.orientations, st.velocities, st.angular_velocities
 
     for a, b in zip(run(), run()):
@@ -550,7 +550,7 @@ def test_two_pass_pairs_equal_the_one_kernel_gather(device):
     for _ in range(6):
         for sim in sims:
             sim.step(500)
-        a, b = sims[0].state, sims[1].state
+        a, b = sims[0].snapshot(), sims[1].snapshot()
         np.testing.assert_array_equal(a.positions, b.positions)
         np.testing.assert_array_equal(a.angular_velocities, b.angular_velocities)
     st = sims[0].solver.stages[0]
@@ -616,7 +616,7 @@ def test_short_contact_lists_grow_before_the_first_step(device, monkeypatch):
     assert stage32.growth_log == [] and stage2.growth_log  # the short lists grew, the long ones did not
     assert stage2.neighbor_slots > 2 and stage2.neighbor_slots >= stage2._neighbor_count.numpy().max()
     assert stage2.pair_slots >= stage2._owned_count.numpy().max() > 1
-    a, b = runs[32][0].state, runs[2][0].state
+    a, b = runs[32][0].snapshot(), runs[2][0].snapshot()
     np.testing.assert_array_equal(a.positions, b.positions)
     np.testing.assert_array_equal(a.angular_velocities, b.angular_velocities)
 

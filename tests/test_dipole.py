@@ -5,13 +5,9 @@ import numpy as np
 import pytest
 import warp as wp
 
-from warpmag.dipole import (
-    DipoleInteractions,
-    dipole_fields_all_pairs,
-    dipole_fields_direct,
-    dipole_forces_direct,
-    sample_plate_layer,
-)
+from warpmag.dipole import DipoleInteractions
+from warpmag.reference.dipole_sums import dipole_fields_all_pairs, dipole_fields_direct, dipole_forces_direct
+from warpmag.reference.samples import sample_plate_layer
 from warpmag.kernels import dipole as kd
 
 K = 1.0e-7  # mu0 / (4 pi) [T·m/A]
@@ -399,7 +395,7 @@ def test_fft_far_field_equals_direct_lattice(device):
 
 def test_direct_reference_in_small_chunks_is_the_same_sum(monkeypatch):
     """The O(N^2) reference gives the same field when large N forces fewer rows per chunk."""
-    import warpmag.dipole as wd
+    import warpmag.reference.dipole_sums as wd
 
     rng = np.random.default_rng(5)
     x = rng.uniform(-1e-3, 1e-3, (300, 3))

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-import warpmag.magnet_reference as mr
+import warpmag.reference.magnets as mr
 from warpmag.kernels import dipole as kd
 from warpmag.kernels import dipole_charges as kc
 from warpmag.particles import demag_factors

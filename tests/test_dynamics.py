@@ -24,7 +24,7 @@ def test_free_fall_matches_symplectic_euler(device):
     sim = warpmag.Simulation.from_arrays(scene, [[0.0, 0.0, 0.1]], [[0, 0, 0, 1]], [AXES], device=device, velocities=[[0.01, 0.0, 0.2]])
     n = 500
     sim.step(n)
-    st = sim.state
+    st = sim.snapshot()
     dt, g = 1e-4, -9.81
     z_ref = 0.1 + 0.2 * n * dt + g * dt * dt * n * (n + 1) / 2
     x_ref = 0.01 * n * dt
@@ -44,9 +44,9 @@ def test_ellipsoid_comes_to_rest_on_plate(device, axis_down):
     h = AXES[axis_down]
     sim = warpmag.Simulation.from_arrays(scene, [[0.001, -0.002, h + 50e-6]], [q], [AXES], device=device)
     sim.step(5000)
-    z_before = float(sim.state.positions[0, 2])
+    z_before = float(sim.snapshot().positions[0, 2])
     sim.step(1000)
-    st = sim.state
+    st = sim.snapshot()
     # analytic rest overlap: m g = 4/3 E* sqrt(R) delta^(3/2), R = Gaussian curvature radius at the pole
     _, mass, _ = ellipsoid_mass_properties(AXES[None], scene.particles.density)
     e_star = scene.contact.youngs_modulus / (2 * (1 - scene.contact.poisson_ratio**2))
@@ -80,7 +80,7 @@ def test_free_asymmetric_top_conserves_energy_and_momentum(device):
     sim = warpmag.Simulation.from_arrays(scene, [[0, 0, 0]], [q0], [axes], device=device, angular_velocities=[w_world])
 
     def invariants():
-        st = sim.state
+        st = sim.snapshot()
         q = st.orientations[0].astype(np.float64)
         w = st.angular_velocities[0].astype(np.float64)
         wb = quat_rotate_np((q * [-1, -1, -1, 1])[None], w[None])[0]
@@ -97,7 +97,7 @@ def test_free_asymmetric_top_conserves_energy_and_momentum(device):
         worst_l = max(worst_l, np.linalg.norm(l - l0) / np.linalg.norm(l0))
         worst_q = max(worst_q, abs(qn - 1.0))
     # the body really tumbled (angular velocity in the world frame is not constant)
-    assert np.linalg.norm(sim.state.angular_velocities[0] - w_world) > 0.1 * np.linalg.norm(w_world)
+    assert np.linalg.norm(sim.snapshot().angular_velocities[0] - w_world) > 0.1 * np.linalg.norm(w_world)
     assert worst_e < 1e-5, worst_e
     assert worst_l < 1e-5, worst_l
     assert worst_q < 1e-6, worst_q
@@ -113,7 +113,7 @@ def test_torque_free_symmetric_top_precesses_at_analytic_rate(device):
     sim = warpmag.Simulation.from_arrays(scene, [[0, 0, 0]], [[0, 0, 0, 1]], [axes], device=device, angular_velocities=[w_body])
     n = 2000
     sim.step(n)
-    st = sim.state
+    st = sim.snapshot()
     q = st.orientations[0].astype(np.float64)
     wb = quat_rotate_np((q * [-1, -1, -1, 1])[None], st.angular_velocities[0][None].astype(np.float64))[0]
     # Euler's equations: the transverse body components rotate at Omega = (I_sym - I_perp)/I_perp * w_sym

@@ -7,12 +7,9 @@ import pytest
 import warp as wp
 
 import warpmag
-from warpmag.dipole import (
-    DipoleInteractions,
-    dipole_fields_direct,
-    dipole_forces_direct,
-    sample_plate_layer,
-)
+from warpmag.dipole import DipoleInteractions
+from warpmag.reference.dipole_sums import dipole_fields_direct, dipole_forces_direct
+from warpmag.reference.samples import sample_plate_layer
 from warpmag.kernels import dipole as kd
 from warpmag.scene import SceneError, parse_scene
 
@@ -68,7 +65,7 @@ def _field_np(m, r):
 def _derivative_tensors(r):
     """k d^n(1/|r|) for n = 2, 3, 4 as full tensors (..., 3, ..., 3), by explicit index sums.
 
-    An independent construction from warpmag.dipole's FFT helper (which builds single
+    An independent construction from warpmag.reference.far_field_fft's helper (which builds single
     components); T2 m is the dipole field, T3 m its gradient, T4 m its second derivatives.
     """
     d = np.linalg.norm(r, axis=-1)

@@ -229,7 +229,7 @@ def test_checkpoint_write_on_a_full_filesystem_keeps_the_old_ones(tmp_path):
         pytest.skip("cannot mount a tmpfs here")
     try:
         sim = warpmag.Simulation(_scene(), particles=N, device="cpu", seed=2)
-        snap = sim.state
+        snap = sim.snapshot()
         info = sim.run_info(STEPS, FRAMES)
         save_checkpoint(mnt / "checkpoint.h5", snap, info, sim.scene.text)
         before = (mnt / "checkpoint.h5").read_bytes()

@@ -538,7 +538,7 @@ def test_sphere_scene_validates_runs_renders_and_exports(tmp_path):
             parse_scene(SPHERE_SCENE.replace(bad, key))
     sim = Simulation(scene, device="cpu", seed=0)
     sim.run(steps=3, progress=False, out_dir=tmp_path, frames=1)
-    pos, mom = sim.state.positions.astype(np.float64), sim.state.moments.astype(np.float64)
+    pos, mom = sim.snapshot().positions.astype(np.float64), sim.snapshot().moments.astype(np.float64)
     b = src.field(pos)
     # soft iron in the sphere's field: every moment leans along the local field
     cos = np.sum(mom * b, axis=1) / (np.linalg.norm(mom, axis=1) * np.linalg.norm(b, axis=1))

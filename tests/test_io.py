@@ -33,7 +33,7 @@ def test_h5md_layout_and_round_trip(device, tmp_path):
         assert f["particles/filings/semi_axes"].shape == (N, 3)
         assert "[[sources]]" in f["parameters/scene"][()].decode()
     traj = read_trajectory(tmp_path / "trajectory.h5")
-    st = sim.state
+    st = sim.snapshot()
     np.testing.assert_array_equal(traj["position"][-1], st.positions)
     np.testing.assert_array_equal(traj["orientation"][-1], st.orientations)
     np.testing.assert_array_equal(traj["semi_axes"], st.semi_axes.astype(np.float32))
@@ -46,9 +46,9 @@ def test_same_seed_same_trajectory(device):
     a, b = _sim(device, seed=9), _sim(device, seed=9)
     a.step(60)
     b.step(60)
-    np.testing.assert_array_equal(a.state.positions, b.state.positions)
-    np.testing.assert_array_equal(a.state.orientations, b.state.orientations)
-    assert not np.array_equal(_sim(device, seed=10).state.positions, a.state.positions)
+    np.testing.assert_array_equal(a.snapshot().positions, b.snapshot().positions)
+    np.testing.assert_array_equal(a.snapshot().orientations, b.snapshot().orientations)
+    assert not np.array_equal(_sim(device, seed=10).snapshot().positions, a.snapshot().positions)
 
 
 def test_resume_gives_the_uninterrupted_trajectory(device, tmp_path):
@@ -89,7 +89,7 @@ def test_resume_after_a_crash_rewrites_the_frames_past_the_checkpoint(device, tm
 def test_nonfinite_state_is_reported(device, tmp_path):
     """Stop with a clear error naming the step when the state turns non-finite."""
     sim = _sim(device)
-    pos = sim.state.positions
+    pos = sim.snapshot().positions
     pos[3, 0] = np.nan
     sim.wp_state.particle_pos.assign(pos)
     with pytest.raises(warpmag.SimulationError, match="non-finite positions"):
@@ -224,7 +224,7 @@ def test_resume_with_the_device_fft_far_field_every_3_steps(device, tmp_path):
     ov_none = dict(ov, **{"magnetics.far_field": "none"})
     other = warpmag.Simulation(warpmag.load_scene("bar_magnet", overrides=ov_none), particles=N, device=device, seed=3)
     other.step(60)
-    assert not np.array_equal(other.state.moments, res.state.moments)
+    assert not np.array_equal(other.snapshot().moments, res.snapshot().moments)
 
 
 def _export_run(tmp_path):

@@ -31,7 +31,7 @@ def test_the_1e6_case_at_reduced_size_runs_within_its_default_capacities(device)
     contacts = sim.solver.stages[1]
     assert summary.contact_overflow == 0 and contacts.growth_log == []
     assert contacts.neighbor_slots == ContactStage.neighbor_slots and contacts.pair_slots == ContactStage.pair_slots
-    st = sim.state
+    st = sim.snapshot()
     assert np.all(np.isfinite(st.positions)) and np.all(np.isfinite(st.moments))
     assert np.abs(st.moments).max() > 0  # the magnetics stage ran
 

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import warp as wp
 
-from warpmag.dipole import DipoleInteractions, far_field_fft_lattice
+from warpmag.dipole import DipoleInteractions
+from warpmag.reference.far_field_fft import far_field_fft_lattice
 from warpmag.lattice_fft import lattice_spectra, padded_shape, term_table
 
 # float32 FFTs of a few thousand cells: round-off ~1e-6 of the largest value; 1e-5 leaves a
@@ -133,7 +134,7 @@ def test_device_fft_particles_outside_domain_get_no_far_field(device):
 
 
 def _layer(n, seed, spacing=1e-3):
-    from warpmag.dipole import sample_plate_layer
+    from warpmag.reference.samples import sample_plate_layer
 
     rng = np.random.default_rng(seed)
     x, m = sample_plate_layer(n, spacing, rng)
@@ -172,7 +173,7 @@ def test_near_block_2_beats_block_1_at_like_near_work(device):
     """The point of a wider block: with cells of 2 pitches (5x5x5 block, ~100 neighbours) the
     order-2 far field is several times more accurate than with cells of 4 pitches (3x3x3 block,
     ~150 neighbours), against the float64 O(N^2) sum."""
-    from warpmag.dipole import dipole_fields_direct
+    from warpmag.reference.dipole_sums import dipole_fields_direct
 
     x, m = _layer(3000, 5)
     ref, _ = dipole_fields_direct(x, m)

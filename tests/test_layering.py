@@ -8,7 +8,10 @@ inside a function: a lazy import closes a cycle as surely as an eager one), over
 * device code (``warpmag.kernels``) imports no host code: nothing of ``warpmag`` outside
   ``warpmag.kernels``;
 * the renderer (``warpmag.render``) imports no CLI;
-* the I/O modules (``io_h5md``, ``io_usd``, ``io_export``) import no renderer.
+* the I/O modules (``io_h5md``, ``io_usd``, ``io_export``) import no renderer;
+* no production module imports the references (``warpmag.reference``,
+  ``warpmag.kernels.reference``): only they, the benchmarks front (``warpmag.bench*``) and the CLI
+  may.
 
 And each module imports alone, in a fresh interpreter (an import that only works after another
 module was imported first is a hidden cycle or a missing import).
@@ -28,6 +31,9 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = {"warpmag": ROOT / "warpmag", "warpmag.kernels": ROOT / "kernels", "warpmag.render": ROOT / "render"}
 IO_MODULES = ("warpmag.io_h5md", "warpmag.io_usd", "warpmag.io_export")
+REFERENCE_MODULES = ("warpmag.reference", "warpmag.kernels.reference")
+# modules outside the production path, allowed to import the references
+NON_PRODUCTION = (*REFERENCE_MODULES, "warpmag.bench", "warpmag.cli")
 # third-party packages a module may need that the test environment may lack
 OPTIONAL = ("pxr", "gsd", "ovito", "mpi4py", "imageio_ffmpeg")
 # cycles known and not yet removed (each with why it is harmless for now): none
@@ -143,7 +149,8 @@ def test_no_import_cycles():
 
 
 def test_layering_rules():
-    """Kernels import no host code, the renderer no CLI, the I/O modules no renderer."""
+    """Kernels import no host code, the renderer no CLI, the I/O modules no renderer, production
+    modules no reference."""
     g = import_graph()
     bad = []
     for mod, deps in g.items():
@@ -154,7 +161,36 @@ def test_layering_rules():
                 bad.append(f"{mod} -> {d} (renderer importing the CLI)")
             if mod in IO_MODULES and d.startswith("warpmag.render"):
                 bad.append(f"{mod} -> {d} (I/O importing the renderer)")
+            if _is_reference(d) and not mod.startswith(NON_PRODUCTION):
+                bad.append(f"{mod} -> {d} (production importing a reference)")
     assert bad == []
+
+
+def _is_reference(name: str) -> bool:
+    return any(name == r or name.startswith(r + ".") for r in REFERENCE_MODULES)
+
+
+def test_the_references_are_seen_and_kept_apart():
+    """The graph sees the reference modules and their users, and none of them is production."""
+    g = import_graph()
+    assert "warpmag.kernels.reference" in g["warpmag.reference.dipole_sums"]
+    assert {"warpmag.reference.far_field_fft", "warpmag.reference.magnets", "warpmag.reference.samples"} <= set(g)
+    assert [m for m in g if _is_reference(m) and not m.startswith(NON_PRODUCTION)] == []
+
+
+def test_the_production_path_loads_no_reference_and_no_host_fft():
+    """Importing the simulation and the dipole stages loads no reference module and none of the
+    scipy the references use (``scipy.fft``, ``scipy.optimize``). Production does use
+    ``scipy.spatial`` (``cKDTree`` in ``strew`` and ``metrics``), so scipy itself is loaded."""
+    code = (
+        "import sys, warpmag.simulation, warpmag.dipole, warpmag.lattice_fft, warpmag.magnetics, warpmag.metrics\n"
+        "bad = sorted(m for m in sys.modules if m.startswith(('warpmag.reference', 'warpmag.kernels.reference',"
+        " 'scipy.fft', 'scipy.optimize')))\n"
+        "assert bad == [], bad\n"
+    )
+    env = dict(os.environ, WARPMAG_QUIET="1")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
+    assert r.returncode == 0, r.stderr
 
 
 def _import_alone(name: str) -> tuple[str, int, str]:

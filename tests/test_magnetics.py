@@ -441,7 +441,7 @@ def test_close_saturated_pair_energy_does_not_grow(device):
     inertia = sim.model.particle_inertia.numpy().astype(np.float64)
 
     def total(m0):
-        s = sim.state
+        s = sim.snapshot()
         kin = 0.5 * np.sum(mass[:, None] * s.velocities**2)
         for j in range(2):
             wb = quat_to_matrix(s.orientations[j]).T @ s.angular_velocities[j]
@@ -457,7 +457,7 @@ def test_close_saturated_pair_energy_does_not_grow(device):
         k, u, m = total(m)
         kins.append(k)
         errs.append(k + u - e0)
-        dists.append(np.linalg.norm(np.diff(sim.state.positions, axis=0)))
+        dists.append(np.linalg.norm(np.diff(sim.snapshot().positions, axis=0)))
     r_min = np.cbrt(np.prod(axes, axis=1)).sum()
     assert min(dists) < r_min  # the pair went through the softened core
     assert np.abs(errs).max() < PAIR_ENERGY_RTOL * max(kins)
@@ -496,7 +496,7 @@ def test_stage_is_capturable_and_matches_direct_sum(device, far_field, capturabl
     """Check the capture flag per far-field mode and the stage field against the float64 direct sum.
 
     Every mode is capturable on the fixed plate domain (the "fft" far field runs on the device)."""
-    from warpmag.dipole import dipole_fields_direct
+    from warpmag.reference.dipole_sums import dipole_fields_direct
 
     rng = np.random.default_rng(42)
     n = 60

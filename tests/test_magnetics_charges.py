@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import warpmag
-from warpmag.magnet_reference import charge_pair_field_np, charge_pair_force_torque_np, charge_pair_offset_np
+from warpmag.reference.magnets import charge_pair_field_np, charge_pair_force_torque_np, charge_pair_offset_np
 from warpmag.scene import parse_scene
 
 MU0 = 4e-7 * np.pi
@@ -64,7 +64,7 @@ def test_charge_model_forces_match_float64_reference(device):
     """Compute the pair's force and torque by the stage and by the float64 numpy charge model."""
     sim = _pair_sim(device)
     f, t, m = _eval(sim)
-    st = sim.state
+    st = sim.snapshot()
     pos, q, axes = st.positions.astype(np.float64), st.orientations.astype(np.float64), st.semi_axes
     d = np.array([charge_pair_offset_np(m[k], q[k], axes[k]) for k in range(2)])
     r = pos[0] - pos[1]
@@ -86,7 +86,7 @@ def test_charge_model_sweeps_use_the_charge_field(device):
 
     sim = _pair_sim(device, sweeps=8)
     _, _, m = _eval(sim)
-    st = sim.state
+    st = sim.snapshot()
     pos, q, axes = st.positions.astype(np.float64), st.orientations.astype(np.float64), st.semi_axes
     b_ext = np.array([0.01, 0.004, 0.002])
     nd = demag_factors(axes)

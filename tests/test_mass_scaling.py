@@ -46,17 +46,17 @@ def test_column_of_spheres_rests_at_the_hertz_overlaps(device):
     want = [_hertz_depth(scene, count * w, R)] + [_hertz_depth(scene, (count - k) * w, R / 2) for k in range(1, count)]
 
     def depths(sim):
-        z = sim.state.positions[:, 2].astype(np.float64)
+        z = sim.snapshot().positions[:, 2].astype(np.float64)
         return np.array([R - z[0]] + [2.0 * R - (z[k] - z[k - 1]) for k in range(1, count)])
 
     d_scaled, d_plain = depths(scaled), depths(plain)
     # float32 heights near 1e-3 m resolve 1e-10 m, 1e-4 of these overlaps (~1e-6 m)
     np.testing.assert_allclose(d_scaled, want, rtol=0.02)
     assert d_plain[0] > 1.5 * want[0], (d_plain, want)  # the cap is active at this step without scaling
-    assert np.linalg.norm(scaled.state.velocities) < 1e-4  # at rest
+    assert np.linalg.norm(scaled.snapshot().velocities) < 1e-4  # at rest
     s = scaled.solver.scaling.scale.numpy()
     assert s[0] > s[-1] > 1.0 and s.max() < scene.contact.max_mass_scale, s  # more load, more inertia
-    assert np.all(np.isfinite(scaled.state.positions))
+    assert np.all(np.isfinite(scaled.snapshot().positions))
 
 
 def test_free_particle_keeps_its_mass(device):
@@ -68,8 +68,8 @@ def test_free_particle_keeps_its_mass(device):
         sim = warpmag.Simulation.from_arrays(scene, [[0.0, 0.0, 0.1]], [[0, 0, 0, 1]], [[0.5e-3, 0.2e-3, 0.1e-3]], device=device, velocities=[[0.01, 0.0, 0.2]])
         sim.step(300)
         runs.append(sim)
-    np.testing.assert_array_equal(runs[0].state.positions, runs[1].state.positions)
-    np.testing.assert_array_equal(runs[0].state.velocities, runs[1].state.velocities)
+    np.testing.assert_array_equal(runs[0].snapshot().positions, runs[1].snapshot().positions)
+    np.testing.assert_array_equal(runs[0].snapshot().velocities, runs[1].snapshot().velocities)
     assert runs[1].solver.scaling.scale.numpy()[0] == 1.0
     assert runs[0].solver.scaling is None  # off: not built
 
@@ -119,8 +119,8 @@ def test_scaled_pile_is_the_same_in_both_contact_modes(device, steps):
         sim.step(steps)
         sims.append(sim)
     a, b = sims
-    np.testing.assert_array_equal(a.state.positions, b.state.positions)
-    np.testing.assert_array_equal(a.state.orientations, b.state.orientations)
+    np.testing.assert_array_equal(a.snapshot().positions, b.snapshot().positions)
+    np.testing.assert_array_equal(a.snapshot().orientations, b.snapshot().orientations)
     sa, sb = a.solver.scaling.scale.numpy(), b.solver.scaling.scale.numpy()
     np.testing.assert_array_equal(sa, sb)
     assert (sa > 1.0).sum() >= 10 and (sa == 1.0).sum() >= 1, np.sort(sa)[::10]

@@ -59,7 +59,7 @@ def test_a_sort_moves_every_per_particle_array_with_its_particle(device):
 
     keys = spread(c[:, 0]) | (spread(c[:, 1]) << 1)
     assert np.all(np.diff(keys) >= 0)
-    np.testing.assert_array_equal(sim.state.semi_axes, sim.model.semi_axes_np)
+    np.testing.assert_array_equal(sim.snapshot().semi_axes, sim.model.semi_axes_np)
     np.testing.assert_allclose(_by_id(sim, sim.model.particle_axes), sim.model.semi_axes_np, rtol=1e-6)
 
 
@@ -70,7 +70,7 @@ def test_sorted_runs_repeat_and_follow_the_unsorted_run_to_rounding(device):
     a, b, ref = _sim(device, 7), _sim(device, 7), _sim(device, 0)
     for s in (a, b, ref):
         s.step(60)
-    sa, sb, sr = a.state, b.state, ref.state
+    sa, sb, sr = a.snapshot(), b.snapshot(), ref.snapshot()
     assert a.solver._order.sorts == 9  # before steps 0, 7, ..., 56
     np.testing.assert_array_equal(sa.positions, sb.positions)
     np.testing.assert_array_equal(sa.moments, sb.moments)

@@ -20,7 +20,7 @@ def test_scene_runs_to_its_end(device, name):
     late = sim.fidelity()
     sim.run(progress=False)
     assert sim.wp_state.step == total
-    st = sim.state
+    st = sim.snapshot()
     for arr in (st.positions, st.orientations, st.velocities, st.angular_velocities, st.moments):
         assert np.all(np.isfinite(arr))
     end = sim.fidelity()

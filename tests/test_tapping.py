@@ -25,7 +25,7 @@ def test_filing_follows_or_leaves_a_vibrating_plate(device, accel_over_g):
     dt = 5e-6
     for _ in range(250):  # 250 x 20 steps = 25 ms: one cycle at 40 Hz
         sim.step(20)
-        st = sim.state
+        st = sim.snapshot()
         t = st.step * dt
         z_plate = amp * (1.0 - np.cos(w * t))
         gaps.append(float(st.positions[0, 2]) - AXES[2] - z_plate)
@@ -59,4 +59,4 @@ def test_tapping_clock_survives_resume(device, tmp_path):
     b.run(steps=400, progress=False, out_dir=tmp_path / "b", frames=4, stop_at=200)
     c = warpmag.Simulation.resume(tmp_path / "b", device=device)
     c.run(progress=False, out_dir=tmp_path / "b")
-    np.testing.assert_array_equal(a.state.positions, c.state.positions)
+    np.testing.assert_array_equal(a.snapshot().positions, c.snapshot().positions)

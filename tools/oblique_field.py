@@ -49,7 +49,7 @@ def main(argv=None):
         sim = warpmag.Simulation(scene, particles=args.particles, device=args.device, seed=args.seed)
         sim.run(progress=False)
         fi = sim.fidelity()
-        ex = quat_rotate_np(sim.state.orientations.astype(np.float64), np.broadcast_to([1.0, 0.0, 0.0], (args.particles, 3)))
+        ex = quat_rotate_np(sim.snapshot().orientations.astype(np.float64), np.broadcast_to([1.0, 0.0, 0.0], (args.particles, 3)))
         fel = np.degrees(np.arcsin(np.clip(np.abs(ex[:, 2]), 0.0, 1.0)))
         rows.append({"B_mT": bmt, "field_elevation_deg": args.elevation, "filing_elevation_median_deg": float(np.median(fel)), **fi.as_dict()})
     cols = [

@@ -5,7 +5,9 @@ Public API::
     scene = warpmag.load_scene("bar_magnet")          # or a path to a TOML scene file
     sim = warpmag.Simulation(scene, particles=None, device=None, seed=0)
     sim.run(steps, progress=True, out_dir="out/bar_magnet")
-    sim.state.positions, sim.state.orientations, sim.state.semi_axes, sim.state.moments
+    snap = sim.snapshot()                              # numpy copies, in particle-id order
+    snap.positions, snap.orientations, snap.semi_axes, snap.moments
+    sim.state                                          # the device State (Warp arrays)
 
 Units are SI; quaternions are (x, y, z, w), body to world; a particle's semi-axes (a, b, c),
 a >= b >= c, lie along body x, y, z. ``import warpmag`` does not import USD, MPI or the renderer.

@@ -5,7 +5,7 @@
 tables of terms; ``run`` turns the occupied cells' moments into their far field, gradient and
 (order >= 2) higher derivatives with device launches only, so the ``"fft"`` far field is
 graph-capturable with a fixed domain. The float64 host convolution
-(``warpmag.dipole.far_field_fft_lattice``) is its reference.
+(``warpmag.reference.far_field_fft.far_field_fft_lattice``) is its reference.
 
 Work per call: (sources + 1) / 2 forward and (outputs + 1) / 2 inverse complex 3-D FFTs on the
 padded lattice (two real components per complex grid): order 1: 2 + 5, order 2: 5 + 10,

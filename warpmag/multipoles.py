@@ -1,8 +1,8 @@
 """Cartesian multipole tensor helpers of the far field (host, NumPy): the symmetric index tables,
 their multiplicities, full tensors from distinct components, and the derivatives of 1/r.
 
-Shared by ``warpmag.dipole`` (its float64 FFT reference and the cell diagnostics) and
-``warpmag.lattice_fft`` (the device FFT's kernel spectra).
+Shared by ``warpmag.dipole`` (the cell diagnostics), ``warpmag.lattice_fft`` (the device FFT's
+kernel spectra) and ``warpmag.reference.far_field_fft`` (the float64 FFT reference).
 """
 
 from __future__ import annotations

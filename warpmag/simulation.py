@@ -6,6 +6,7 @@ import json
 import math
 import os
 import time as _time
+import weakref
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -94,7 +95,7 @@ class Simulation:
         >>> sim = warpmag.Simulation("bar_magnet", particles=50, device="cpu", seed=1)
         >>> sim.run(5, progress=False).steps
         5
-        >>> sim.state.positions.shape
+        >>> sim.snapshot().positions.shape
         (50, 3)
     """
 
@@ -118,6 +119,7 @@ class Simulation:
         n = len(_initial.positions)
         self.model = build_model(scene, _initial.semi_axes, self.device)
         self.wp_state = State(n, self.device)
+        """The device state, also :attr:`state` (the name before 0.2, kept)."""
         self.wp_state.assign(_initial.positions, _initial.orientations, _initial.velocities, _initial.angular_velocities, _initial.moments)
         self.solver = SolverSoftDEM(self.model, scene.simulation.dt)
         self.solver.restore_order(self.wp_state, _initial.stage_arrays)
@@ -200,8 +202,21 @@ class Simulation:
         return self.model.particle_count
 
     @property
-    def state(self) -> Snapshot:
-        """Numpy copies of the current state (positions, orientations, semi_axes, moments, ...)."""
+    def state(self) -> State:
+        """The device state (Warp arrays: ``particle_pos``, ``particle_quat``, ...), the one the
+        solver steps; :meth:`snapshot` gives numpy copies. ``wp_state`` is the same object.
+
+        Until 0.3 it also answers the :class:`~warpmag.state.Snapshot` names it answered before
+        0.2 (``sim.state.positions``, ``.orientations``, ``.velocities``, ``.angular_velocities``,
+        ``.moments``, ``.semi_axes``, ``.stage_arrays``) from :meth:`snapshot`, with a
+        ``DeprecationWarning``."""
+        state = self.wp_state
+        state._snapshot_source = weakref.WeakMethod(self.snapshot)
+        return state
+
+    def snapshot(self) -> Snapshot:
+        """Numpy copies of the current state (positions, orientations, semi_axes, moments, ...),
+        in particle-id order: one device-to-host copy per array."""
         return self.wp_state.snapshot(self.model.semi_axes_np)
 
     def step(self, steps: int = 1):
@@ -373,7 +388,7 @@ class Simulation:
             ) from None
 
     def _check_finite(self, snap: Snapshot | None = None) -> Snapshot:
-        snap = snap or self.state
+        snap = snap or self.snapshot()
         for name in ("positions", "orientations", "velocities", "angular_velocities", "moments"):
             a = getattr(snap, name)
             if not np.all(np.isfinite(a)):
@@ -387,7 +402,7 @@ class Simulation:
             return None
         from .metrics import fidelity
 
-        snap = snap or self.state
+        snap = snap or self.snapshot()
         return fidelity(snap.positions, snap.orientations, snap.semi_axes, self.scene, time=snap.time)
 
     def _write(self, writer: WriterH5MD, out_dir: Path, run_info: dict, checkpoint: bool, snap: Snapshot | None = None):

@@ -5,12 +5,18 @@ Shapes are (particle_count,). Orientation quaternions are (x, y, z, w), body to 
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 import warp as wp
 
 __all__ = ["State", "Snapshot"]
+
+STATE_DEPRECATION = "Simulation.state is the device State since 0.2; use Simulation.snapshot() for numpy copies"
+
+_SNAPSHOT_ONLY = frozenset(("positions", "orientations", "velocities", "angular_velocities", "moments", "semi_axes", "stage_arrays"))
+"""The :class:`Snapshot` fields a :class:`State` lacks (``step`` and ``time`` are on both)."""
 
 
 @dataclass
@@ -64,6 +70,21 @@ class State:
         """The step counter on the device, for time-dependent kernels inside captured graphs."""
         self.step = 0
         self.time = 0.0
+        self._snapshot_source = None
+        """Until 0.3: a weak reference to the owning simulation's ``snapshot`` method, which
+        answers the deprecated ``Snapshot`` names (``state.positions``, ...); set by
+        ``Simulation.state``."""
+
+    def __getattr__(self, name):
+        # reached only for names a State lacks: the Snapshot fields that Simulation.state had
+        # before it became the device state, answered from the owner's snapshot with a warning
+        if name in _SNAPSHOT_ONLY:
+            source = self.__dict__.get("_snapshot_source")
+            snapshot = source() if source is not None else None
+            if snapshot is not None:
+                warnings.warn(STATE_DEPRECATION, DeprecationWarning, stacklevel=2)
+                return getattr(snapshot(), name)
+        raise AttributeError(f"'{type(self).__name__}' object has no attribute '{name}'")
 
     def set_step(self, step: int, dt: float):
         """Set the host and device step counters (a new or resumed run)."""

@@ -97,7 +97,8 @@ class DistributedSimulation(Simulation):
     """A :class:`~warpmag.simulation.Simulation` whose particles are split over the ranks of ``comm``.
 
     Every rank constructs it with the same arguments (``mpiexec -n K warpmag run`` does);
-    ``run`` is collective. ``state`` gathers the whole state on every rank.
+    ``run`` and ``snapshot()`` are collective: ``snapshot()`` gathers the whole state on
+    every rank; ``state`` is this rank's local device state (its owned and ghost particles).
 
     Args:
         comm: the MPI communicator (``warpmag.distributed.world()``).
@@ -209,9 +210,10 @@ class DistributedSimulation(Simulation):
     def _writes_output(self) -> bool:
         return self.rank == 0
 
-    @property
-    def state(self) -> Snapshot:
-        """The whole state, gathered (collective: call it on every rank)."""
+    def snapshot(self) -> Snapshot:
+        """The whole state, gathered on every rank (collective: call it on every rank).
+
+        ``state`` (and ``wp_state``) is this rank's local device state."""
         snap = self._gather(with_stages=False)
         return self.comm.bcast(snap, root=0)
 
@@ -358,7 +360,7 @@ class DistributedSimulation(Simulation):
         return writer is not None
 
     def fidelity(self, snap: Snapshot | None = None):
-        return super().fidelity(snap if snap is not None else self.state)
+        return super().fidelity(snap if snap is not None else self.snapshot())
 
     def _dropped_candidates(self) -> int:
         return 0  # each step sizes its lists to its particles before it runs

@@ -33,7 +33,7 @@ which converges geometrically for periodic analytic integrands and beats Gauss-L
 
 Example:
     >>> import numpy as np
-    >>> from warpmag.magnet_reference import ellipsoid_pair_force_torque
+    >>> from warpmag.reference.magnets import ellipsoid_pair_force_torque
     >>> q = np.array([0.0, 0.0, 0.0, 1.0]); ax = np.array([5e-4, 1e-4, 1e-4]); M = np.array([1e5, 0, 0])
     >>> f, tau = ellipsoid_pair_force_torque([0, 0, 0], q, ax, M, [1e-3, 0, 0], q, ax, M)
     >>> bool(f[0] > 0.0)   # i sits behind j, head to tail: pulled towards +x
@@ -516,7 +516,7 @@ def pair_model_forces(
     """
     import warp as wp
 
-    from warpmag.kernels import dipole_charges as kc
+    from warpmag.kernels import reference as kref
 
     if model not in PAIR_MODELS:
         raise ValueError(f"model must be one of {tuple(PAIR_MODELS)}, got {model!r}")
@@ -532,7 +532,7 @@ def pair_model_forces(
     force = wp.zeros(n, dtype=wp.vec3, device=device)
     torque = wp.zeros(n, dtype=wp.vec3, device=device)
     wp.launch(
-        kc.eval_pair_model,
+        kref.eval_pair_model,
         dim=n,
         inputs=[PAIR_MODELS[model], float(kappa), *inputs],
         outputs=[force, torque],
