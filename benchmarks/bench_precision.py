@@ -30,7 +30,7 @@ import warp as wp
 if not __package__:  # run as a file (python benchmarks/NAME.py): the repository root on the path
     sys.path.append(str(Path(__file__).resolve().parents[1]))
 from benchmarks import harness  # noqa: E402
-from tests.test_geometry import SHAPES, _held_out, random_quat  # noqa: E402  (the held-out set's one definition)
+from tests.test_geometry import _held_out, needle_layer_pairs, shape_pairs  # noqa: E402  (the test sets' one definition)
 from warpmag.reference import magnets as mr  # noqa: E402
 from warpmag.geometry import ellipsoid_overlap  # noqa: E402
 from warpmag.kernels import dipole_charges as kc  # noqa: E402
@@ -40,27 +40,6 @@ wp.set_module_options({"enable_backward": False})
 
 
 # ----------------------------------------------------------------------------- separation
-
-
-def random_pairs(rng, n):
-    names = list(SHAPES)
-    ha = np.array([SHAPES[names[k % len(names)]] for k in range(n)])
-    hb = np.array([SHAPES[names[(k // len(names)) % len(names)]] for k in range(n)])
-    ca = rng.uniform(-1, 1, size=(n, 3))
-    cb = ca + rng.normal(size=(n, 3)) * (ha[:, :1] + hb[:, :1]) * 0.3
-    return [np.asarray(x, np.float32) for x in (ca, random_quat(rng, n), ha, cb, random_quat(rng, n), hb)]
-
-
-def layer_pairs(rng, nx=20, ny=60):
-    ix, iy = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
-    pos = np.stack([(ix.ravel() + 0.5 * (iy.ravel() % 2)) * 10 * 0.995, iy.ravel() * 2 * 0.995, np.ones(nx * ny)], 1) + 1000.0
-    ang = np.radians(rng.uniform(-10, 10, nx * ny))
-    quat = np.stack([np.zeros_like(ang), np.zeros_like(ang), np.sin(ang / 2), np.cos(ang / 2)], 1)
-    i, j = np.triu_indices(nx * ny, 1)
-    close = np.linalg.norm(pos[i] - pos[j], axis=1) < 10.0
-    i, j = i[close], j[close]
-    needle = np.tile([5.0, 1.0, 1.0], (len(i), 1))
-    return [np.asarray(x, np.float32) for x in (pos[i], quat[i], needle, pos[j], quat[j], needle)]
 
 
 @wp.kernel
@@ -77,7 +56,7 @@ def to_wp(pairs, device):
 
 def separation_rows(args, device, rng):
     rows = []
-    sets = {"random": random_pairs(rng, args.n), "layer": layer_pairs(rng)}
+    sets = {"random": shape_pairs(rng, args.n), "layer": needle_layer_pairs(rng)}
     sets["near-touching"], _, _, _ = _held_out(args.seed, [1e-4, 1e-5, 1e-6, -1e-6, -1e-5, -1e-4], n_per=max(args.n // 24, 10))
     for name, pairs in sets.items():
         n = len(pairs[0])

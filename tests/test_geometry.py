@@ -50,6 +50,31 @@ def _f32(*arrays):
     return [np.asarray(a, dtype=np.float32) for a in arrays]
 
 
+
+def shape_pairs(rng, n: int) -> list:
+    """``n`` pairs of the SHAPES (each combination in turn), random orientations, centres within
+    a fraction of their bounding radii: touching, overlapping and separate ones (float32)."""
+    names = list(SHAPES)
+    ha = np.array([SHAPES[names[k % len(names)]] for k in range(n)])
+    hb = np.array([SHAPES[names[(k // len(names)) % len(names)]] for k in range(n)])
+    ca = rng.uniform(-1, 1, size=(n, 3))
+    cb = ca + rng.normal(size=(n, 3)) * (ha[:, :1] + hb[:, :1]) * 0.3
+    return _f32(ca, random_quat(rng, n), ha, cb, random_quat(rng, n), hb)
+
+
+def needle_layer_pairs(rng, nx: int = 20, ny: int = 60) -> list:
+    """The candidate pairs of a flat layer of nx x ny 5:1 needles 0.995 of touching apart, turned
+    +-10 degrees, 1e3 minor axes from the origin (float32)."""
+    ix, iy = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+    pos = np.stack([(ix.ravel() + 0.5 * (iy.ravel() % 2)) * 10 * 0.995, iy.ravel() * 2 * 0.995, np.ones(nx * ny)], 1) + 1000.0
+    ang = np.radians(rng.uniform(-10, 10, nx * ny))
+    quat = np.stack([np.zeros_like(ang), np.zeros_like(ang), np.sin(ang / 2), np.cos(ang / 2)], 1)
+    i, j = np.triu_indices(nx * ny, 1)
+    close = np.linalg.norm(pos[i] - pos[j], axis=1) < 10.0
+    i, j = i[close], j[close]
+    needle = np.tile([5.0, 1.0, 1.0], (len(i), 1))
+    return _f32(pos[i], quat[i], needle, pos[j], quat[j], needle)
+
 def ref_axes_matrix(q, h):
     """M = R diag(h) in float64 (scipy quaternions are (x, y, z, w) like Warp's)."""
     return Rotation.from_quat(np.asarray(q, dtype=np.float64)).as_matrix() @ np.diag(np.asarray(h, dtype=np.float64))
@@ -906,25 +931,10 @@ def test_separation_filter_matches_float64(device):
     """The float32 filter decides only as the float64 test does, on random pairs, a settled layer's
     candidates and the held-out near-touching set; deferral counted."""
     rng = np.random.default_rng(43)
-    names = list(SHAPES)
-    n = 600
-    ha = np.array([SHAPES[names[k % len(names)]] for k in range(n)])
-    hb = np.array([SHAPES[names[(k // len(names)) % len(names)]] for k in range(n)])
-    ca = rng.uniform(-1, 1, size=(n, 3))
-    cb = ca + rng.normal(size=(n, 3)) * (ha[:, :1] + hb[:, :1]) * 0.3
-    random_pairs = _f32(ca, random_quat(rng, n), ha, cb, random_quat(rng, n), hb)
+    random_pairs = shape_pairs(rng, 600)
     # a flat layer of 5:1 needles 0.995 of touching apart, turned +-10 deg (bench_contacts' layer),
     # 1e3 minor axes from the origin: every pair within the bounding spheres
-    nx, ny = 12, 40
-    ix, iy = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
-    pos = np.stack([(ix.ravel() + 0.5 * (iy.ravel() % 2)) * 10 * 0.995, iy.ravel() * 2 * 0.995, np.ones(nx * ny)], 1) + 1000.0
-    ang = np.radians(rng.uniform(-10, 10, nx * ny))
-    quat = np.stack([np.zeros_like(ang), np.zeros_like(ang), np.sin(ang / 2), np.cos(ang / 2)], 1)
-    i, j = np.triu_indices(nx * ny, 1)
-    close = np.linalg.norm(pos[i] - pos[j], axis=1) < 10.0
-    i, j = i[close], j[close]
-    needle = np.tile([5.0, 1.0, 1.0], (len(i), 1))
-    layer = _f32(pos[i], quat[i], needle, pos[j], quat[j], needle)
+    layer = needle_layer_pairs(rng, 12, 40)
     near, ref, sigma, target = _held_out(41, [1e-4, 1e-5, 1e-6, -1e-6, -1e-5, -1e-4], n_per=20)
     deferred = {}
     for name, pairs in (("random", random_pairs), ("layer", layer), ("near", near)):

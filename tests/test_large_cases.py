@@ -103,3 +103,14 @@ def test_bench_scaling_reports_stages_memory_and_kernel_bytes(tmp_path, device):
     k = r["kernels"]
     assert "integrate_rigid" in k and k["integrate_rigid"]["launches_per_step"] == 1
     assert k["integrate_rigid"]["bytes_per_particle"] >= 6 * 12  # reads and writes pos, vel, omega at least
+
+
+def test_kernel_timing_records_match_their_kernels():
+    """The scaling benchmark pairs Warp's timing records with the kernels it counted bytes for:
+    a record is "forward kernel <key>_<hash>"; a key that is a prefix of another is not it."""
+    from warpmag.bench_scaling import _is_kernel
+
+    assert _is_kernel("forward kernel eval_charge_near_23cac049", "eval_charge_near")
+    assert _is_kernel("forward kernel pair_list_kernel__locals__eval_contact_pair_list_6d02633b", "pair_list_kernel__locals__eval_contact_pair_list")
+    assert not _is_kernel("forward kernel eval_charge_near_23cac049", "eval_charge")
+    assert not _is_kernel("builtin kernel compute_cell_offsets", "compute_cell_offsets")

@@ -164,6 +164,16 @@ def kernel_times(sim, reps: int) -> dict[str, float]:
     return dict(out)
 
 
+def _is_kernel(timing_name: str, kernel: str) -> bool:
+    """Whether a ``wp.timing_end`` record (``"forward kernel <key>_<hash>"``) is of ``kernel``
+    (the launched kernel's key, as :func:`launch_bytes` counts it)."""
+    name = timing_name.removeprefix("forward kernel ")
+    if name == timing_name:
+        return False  # a built-in kernel (sort, scan, hash grid)
+    stem, _, suffix = name.rpartition("_")
+    return stem == kernel and len(suffix) == 8 and all(c in "0123456789abcdef" for c in suffix)
+
+
 def run_scaling_case(n: int, device: str, steps: int = 50, seed: int = 0, density: float = 1.0, scene_name: str = "bar_magnet", order: str = "shuffled", sort_every: int = 0) -> dict:
     """Build the layer of ``n`` filings, time the step, its stages and kernels, account bytes."""
     from .bench_common import _provenance, scaled_scene, stage_times
@@ -211,14 +221,14 @@ def run_scaling_case(n: int, device: str, steps: int = 50, seed: int = 0, densit
     kernels = {}
     for name, r in kb.items():
         k = {"launches_per_step": r["launches"], "bytes_per_particle": r["bytes"] / n, "dense_bytes_per_particle": r["dense_bytes"] / n}
-        t = sum(v for key, v in kt.items() if key.startswith(name))
+        t = sum(v for key, v in kt.items() if _is_kernel(key, name))
         if t > 0:
             k["ms"] = t
             k["floor_ms"] = r["dense_bytes"] / bw * 1e3
             k["efficiency"] = k["floor_ms"] / t
         kernels[name] = k
     out["kernels"] = kernels
-    out["builtin_kernels_ms"] = {k: v for k, v in kt.items() if not any(k.startswith(name) for name in kb)}
+    out["builtin_kernels_ms"] = {k: v for k, v in kt.items() if not any(_is_kernel(k, name) for name in kb)}
     out["provenance"] = _provenance(device)
     return out
 

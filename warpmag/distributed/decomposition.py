@@ -16,6 +16,7 @@ integer histogram, so the partition needs no communication beyond that histogram
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -78,12 +79,17 @@ class Decomposition:
         c[:, 1] = np.clip(c[:, 1], 0, self.shape[1] - 1)
         return c
 
-    def owner_map(self) -> np.ndarray:
-        """(nx, ny) int32: the rank that owns each column."""
+    @functools.cached_property
+    def _owner_map(self) -> np.ndarray:
         out = np.full(self.shape, -1, dtype=np.int32)
         for r, (x0, x1, y0, y1) in enumerate(self.rects):
             out[x0:x1, y0:y1] = r
+        out.setflags(write=False)
         return out
+
+    def owner_map(self) -> np.ndarray:
+        """(nx, ny) int32, read-only: the rank that owns each column (built once per partition)."""
+        return self._owner_map
 
     def owners(self, cols: np.ndarray) -> np.ndarray:
         """The owning rank of each column (N, 2)."""
@@ -107,18 +113,6 @@ class Decomposition:
         loads = np.array([weights[x0:x1, y0:y1].sum() for x0, x1, y0, y1 in self.rects])
         mean = loads.mean()
         return float(loads.max() / mean) if mean > 0 else 1.0
-
-    def describe(self) -> list[str]:
-        """One line per rank: its columns and its part of the plate [m]."""
-        lines = []
-        for r, (x0, x1, y0, y1) in enumerate(self.rects):
-            ox, oy = self.origin
-            lines.append(
-                f"rank {r}: columns x {x0}..{x1 - 1}, y {y0}..{y1 - 1} "
-                f"(x {(ox + x0) * self.cell * 1e3:.1f}..{(ox + x1) * self.cell * 1e3:.1f} mm, "
-                f"y {(oy + y0) * self.cell * 1e3:.1f}..{(oy + y1) * self.cell * 1e3:.1f} mm)"
-            )
-        return lines
 
 
 def bisect(weights: np.ndarray, parts: int) -> np.ndarray:

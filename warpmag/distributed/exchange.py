@@ -26,9 +26,6 @@ class RecordLayout:
         self.sizes = [int(dt.itemsize * int(np.prod(shape, dtype=np.int64))) for _, dt, shape in self.fields]
         self.row_bytes = int(sum(self.sizes))
 
-    def names(self) -> list[str]:
-        return [k for k, _, _ in self.fields]
-
     def pack(self, records: dict) -> np.ndarray:
         """(n, row_bytes) uint8 rows of ``records`` (an empty dict: no rows)."""
         if not records or len(records["id"]) == 0:

@@ -98,24 +98,17 @@ class CellExchange:
             merged["_run_length"][-1] = total_outside
         m_all = m + (1 if total_outside else 0)
         d.reserve_cells(m_all)
-        for k, v in merged.items():
+        for k, v in merged.items():  # the first m_all cells; the rest of each array is not read
             arr = getattr(d, k)
-            full = arr.numpy().copy()
-            full[:m_all] = v
-            arr.assign(wp.array(full, dtype=arr.dtype, device=arr.device))
+            arr[:m_all].assign(wp.array(np.ascontiguousarray(v), dtype=arr.dtype, device=arr.device))
         d._run_count.assign(np.array([m_all], dtype=np.int32))
         # each particle's index into the merged list (its own run's key found there)
-        pci = d._particle_cell_index.numpy()
         n = d._positions.shape[0]
-        idx = pci[:n]
+        idx = d._particle_cell_index.numpy()[:n].copy()
         has = idx >= 0
         if has.any():
-            new = np.searchsorted(merged["_run_key"][:m], keys[idx[has]])
-            idx = idx.copy()
-            idx[has] = new
-            pci = pci.copy()
-            pci[:n] = idx
-            d._particle_cell_index.assign(wp.array(pci, dtype=wp.int32, device=d.device))
+            idx[has] = np.searchsorted(merged["_run_key"][:m], keys[idx[has]])
+            d._particle_cell_index[:n].assign(wp.array(idx, dtype=wp.int32, device=d.device))
 
 
 def cell_arrays(d) -> list[str]:
