@@ -54,6 +54,8 @@ def run_case(n: int, aspect: float, spread: float, device: str, repeat: int, see
     from warpmag.contacts import CONTACT_METHODS
     from warpmag.geometry import ellipsoid_overlap
     from warpmag.kernels import contact as kcontact
+    from warpmag.kernels import reference as kref
+    from warpmag.reference.contacts import one_kernel_launch
     from warpmag.scene import parse_scene
 
     rng = np.random.default_rng(seed)
@@ -76,7 +78,7 @@ def run_case(n: int, aspect: float, spread: float, device: str, repeat: int, see
 
     def broad(separation_test=0):
         wp.launch(
-            kcontact.count_contact_candidates,
+            kref.count_contact_candidates,
             dim=n,
             inputs=[stage.grid.id, stage.cell, model.particle_axes, separation_test, state.particle_pos, state.particle_quat],
             outputs=[cand, caps, sep],
@@ -90,15 +92,13 @@ def run_case(n: int, aspect: float, spread: float, device: str, repeat: int, see
     for name, code in CONTACT_METHODS.items():
         out[f"kernel_{name}_us"] = 1e6 * _time(lambda code=code: stage.launch(model, state, code), device, repeat)
     # the one-kernel variant (both particles of a pair evaluate it) for the default measure
-    stage.mode = "gather"
-    out["kernel_depth_onekernel_us"] = 1e6 * _time(lambda: stage.launch(model, state, CONTACT_METHODS["depth"]), device, repeat)
-    stage.mode = "pairs"
+    out["kernel_depth_onekernel_us"] = 1e6 * _time(lambda: one_kernel_launch(stage, model, state, CONTACT_METHODS["depth"]), device, repeat)
     out["touching_per_particle"] = float(stage.contact_count.numpy().mean())
     if wp.get_device(device).is_cuda:
         from tools.kernel_resources import kernel_resources
 
         out["kernel_resources"] = kernel_resources(
-            [kcontact.count_contact_candidates, kcontact.find_contact_candidates, kcontact.pair_list_kernel(CONTACT_METHODS['depth']), kcontact.pair_list_kernel(CONTACT_METHODS['depth'], True), kcontact.pair_list_kernel(CONTACT_METHODS['perram_wertheim']), kcontact.gather_contact_pair_list, kcontact.eval_contact_ellipsoid], device
+            [kref.count_contact_candidates, kcontact.find_contact_candidates, kcontact.pair_list_kernel(CONTACT_METHODS['depth']), kcontact.pair_list_kernel(CONTACT_METHODS['depth'], True), kcontact.pair_list_kernel(CONTACT_METHODS['perram_wertheim']), kcontact.gather_contact_pair_list, kref.eval_contact_ellipsoid], device
         )
 
     # touching pairs (host KD-tree over bounding spheres, then the narrow phase)

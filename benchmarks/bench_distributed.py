@@ -97,7 +97,7 @@ def partition_compare(trajectory: str, ranks: list[int], device: str) -> list[di
     from warpmag.distributed.decomposition import Decomposition
     from warpmag.distributed.local import LocalProblem
     from warpmag.distributed.simulation import ghost_columns
-    from warpmag.io_h5md import read_h5md_frame, read_scene
+    from warpmag.io.h5md import read_h5md_frame, read_scene
     from warpmag.state import Snapshot
 
     scene = read_scene(trajectory)

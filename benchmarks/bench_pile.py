@@ -64,7 +64,7 @@ def _shape_text(shapes):
 
 def run_case(kind: str, n: int, steps: int, repeat: int, device: str) -> dict:
     import warpmag
-    from warpmag.kernels import contact as kcontact
+    from warpmag.kernels import reference as kref
     from warpmag.scene import parse_scene
 
     half = 0.8e-3 * np.sqrt(n / 100)  # two to three layers of filings once they have landed
@@ -77,7 +77,7 @@ def run_case(kind: str, n: int, steps: int, repeat: int, device: str) -> dict:
     caps = wp.zeros(n, dtype=wp.int32, device=device)
     stage.build_grid(state)
     wp.launch(
-        kcontact.count_contact_candidates,
+        kref.count_contact_candidates,
         dim=n,
         inputs=[stage.grid.id, stage.cell, model.particle_axes, 0, state.particle_pos, state.particle_quat],
         outputs=[cand, caps, wp.zeros(n, dtype=wp.int32, device=device)],

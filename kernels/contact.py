@@ -1,11 +1,18 @@
-"""Particle-particle contact forces: hash-grid broad phase, exact narrow phase, shared contact law.
+"""Particle-particle contact forces: hash-grid broad phase, exact narrow phase per pair, gather.
 
-Each thread gathers the contacts of one particle i with every neighbour j found in the hash grid
-(no atomics: a run repeats bit for bit). Threads run in the grid's cell order
+The step finds each particle's candidates in the hash grid (``find_contact_candidates``: bounding
+spheres and the capsule prefilter), compacts the pairs each particle owns (partners of higher
+index) into one flat list (``compact_contact_pairs``), evaluates every pair once
+(``pair_list_kernel``: the narrow phase and the contact law) and lets each particle sum its
+touching pairs in its candidate order (``gather_contact_pair_list``: no atomics, so a run
+repeats bit for bit). Threads of the per-particle passes run in the grid's cell order
 (``hash_grid_point_id``), so that on a GPU neighbouring threads read neighbouring particles.
+The one-kernel variant in which both particles of a pair evaluate it
+(``warpmag.kernels.reference.eval_contact_ellipsoid``) is the pipeline's reference: the same
+forces bit for bit (tests/test_contacts.py).
 
-**Canonical pair order.** The i-thread and the j-thread both evaluate the pair, but always as
-(A, B) = (min(i, j), max(i, j)) with the same inputs, so both get bit-identical results and apply them with opposite signs:
+**Canonical pair order.** A pair is evaluated as (A, B) = (min(i, j), max(i, j)), and both
+particles apply its one result with opposite signs:
 F_ij = -F_ji exactly, and tau_i + tau_j + (x_i - x_j) x F_ij = 0 to float32 rounding of the
 cross products. Evaluating (i, j) in each thread's own order instead leaves the narrow phase's
 iteration tolerance in the balance (measured in benchmarks/bench_contacts.py).
@@ -41,7 +48,7 @@ from .contact_law import (
     inv_inertia_along,
     raise_scale_demand,
 )
-from .ellipsoid import CONTACT_METHOD_DEPTH, capsule_gap, ellipsoid_contact, ellipsoids_separated
+from .ellipsoid import CONTACT_METHOD_DEPTH, capsule_gap, ellipsoid_contact
 from .math import ellipsoid_gaussian_radius, safe_normalize
 
 wp.set_module_options({"enable_backward": False})
@@ -140,150 +147,6 @@ def stored_contact(
         if partner == j:
             return history_radius[i, k], history_normal[i, k]
     return 0.0, wp.vec3(0.0)
-
-
-@wp.kernel
-def eval_contact_ellipsoid(
-    # Model:
-    grid: wp.uint64,
-    query_radius: float,
-    particle_axes: wp.array[wp.vec3],
-    particle_mass: wp.array[float],
-    particle_inertia: wp.array[wp.vec3],
-    material: ContactMaterial,
-    method: int,
-    pw_iter_max: int,
-    newton_iter_max: int,
-    descent_iter_max: int,
-    # State in:
-    particle_pos: wp.array[wp.vec3],
-    particle_quat: wp.array[wp.quat],
-    particle_vel: wp.array[wp.vec3],
-    particle_omega: wp.array[wp.vec3],
-    history_partner: wp.array2d[wp.int32],
-    history_radius: wp.array2d[float],
-    history_normal: wp.array2d[wp.vec3],
-    # State out:
-    particle_f: wp.array[wp.vec3],
-    particle_tau: wp.array[wp.vec3],
-    contact_count: wp.array[wp.int32],
-    history_partner_out: wp.array2d[wp.int32],
-    history_radius_out: wp.array2d[float],
-    history_normal_out: wp.array2d[wp.vec3],
-    # Selective mass scaling (``track_scale``; the arrays are not read without it):
-    track_scale: bool,
-    mass_scale: wp.array[float],
-    scale_demand: wp.array[float],
-):
-    tid = wp.tid()
-    i = wp.hash_grid_point_id(grid, tid)
-    slots = history_partner.shape[1]
-    xi = particle_pos[i]
-    qi = particle_quat[i]
-    hi = particle_axes[i]
-    vi = particle_vel[i]
-    wi = particle_omega[i]
-    mi = particle_mass[i]
-    ii = particle_inertia[i]
-    f = wp.vec3(0.0)
-    t = wp.vec3(0.0)
-    count = int(0)
-    ratio_max = float(0.0)
-    query = wp.hash_grid_query(grid, xi, query_radius)
-    j = int(0)
-    while wp.hash_grid_query_next(query, j):
-        if j == i:
-            continue
-        xj = particle_pos[j]
-        hj = particle_axes[j]
-        if not bounding_spheres_overlap(xi, hi, xj, hj):
-            continue
-        # cold Perram-Wertheim start (a stored lambda per contact did not pay: docs/design/contacts.md)
-        lam0 = float(-1.0)
-        r_fixed, n_warm = stored_contact(history_partner, history_radius, history_normal, i, j)
-        # one call site for both orders: the i-thread and the j-thread run the same instructions
-        # on the same (A, B) inputs (two inlined copies may be contracted into FMAs differently)
-        a = wp.min(i, j)
-        b = wp.max(i, j)
-        touching, fa, ta, tb, lam, depth, r_eff, deep, n, ratio = pair_contact_wrench(
-            particle_pos[a], particle_quat[a], particle_axes[a], particle_vel[a], particle_omega[a], particle_mass[a], particle_inertia[a],
-            particle_pos[b], particle_quat[b], particle_axes[b], particle_vel[b], particle_omega[b], particle_mass[b], particle_inertia[b],
-            material, method, lam0, pw_iter_max, newton_iter_max, descent_iter_max, r_fixed, True, n_warm,
-        )  # fmt: skip
-        if touching:
-            if i == a:
-                f += fa
-                t += ta
-            else:
-                f -= fa
-                t += tb
-        if touching:
-            if count < slots:
-                history_partner_out[i, count] = j
-                history_radius_out[i, count] = r_eff
-                history_normal_out[i, count] = n
-            count += 1
-            ratio_max = wp.max(ratio_max, ratio)
-    for k in range(count, slots):
-        history_partner_out[i, k] = -1
-    particle_f[i] = particle_f[i] + f
-    particle_tau[i] = particle_tau[i] + t
-    contact_count[i] = count
-    raise_scale_demand(track_scale, mass_scale, scale_demand, i, ratio_max)
-
-
-@wp.kernel
-def count_contact_candidates(
-    # Model:
-    grid: wp.uint64,
-    query_radius: float,
-    particle_axes: wp.array[wp.vec3],
-    separation_test: int,
-    # State in:
-    particle_pos: wp.array[wp.vec3],
-    particle_quat: wp.array[wp.quat],
-    # Outputs:
-    candidate_count: wp.array[wp.int32],
-    capsule_count: wp.array[wp.int32],
-    overlap_count: wp.array[wp.int32],
-):
-    """Broad phase only (benchmark): neighbours within the bounding spheres, and those the capsule
-    prefilter keeps, per particle. Same loop as ``eval_contact_ellipsoid`` without the narrow phase.
-    With ``separation_test`` = 1 the separation test (float32 filter, float64 chain when undecided) also runs, once per pair (j > i),
-    and ``overlap_count`` counts the overlapping pairs i owns."""
-    tid = wp.tid()
-    i = wp.hash_grid_point_id(grid, tid)
-    xi = particle_pos[i]
-    qi = particle_quat[i]
-    hi = particle_axes[i]
-    n_sphere = int(0)
-    n_capsule = int(0)
-    n_overlap = int(0)
-    query = wp.hash_grid_query(grid, xi, query_radius)
-    j = int(0)
-    while wp.hash_grid_query_next(query, j):
-        if j == i:
-            continue
-        xj = particle_pos[j]
-        hj = particle_axes[j]
-        if not bounding_spheres_overlap(xi, hi, xj, hj):
-            continue
-        n_sphere += 1
-        qj = particle_quat[j]
-        gap, sa, sb = capsule_gap(xi, qi, hi, xj, qj, hj)
-        if gap <= 0.0:
-            n_capsule += 1
-            if separation_test != 0 and j > i:
-                if not ellipsoids_separated(xi, qi, hi, xj, qj, hj):
-                    n_overlap += 1
-    candidate_count[i] = n_sphere
-    capsule_count[i] = n_capsule
-    overlap_count[i] = n_overlap
-
-
-# ---------------------------------------------------------------------------------------------
-# Pair-list pipeline: candidates, a compacted list of pairs, one narrow phase per pair, a gather
-# ---------------------------------------------------------------------------------------------
 
 
 @wp.kernel
@@ -425,7 +288,7 @@ def pair_list_kernel(method: int, deep_pass: bool = False):
         deep_total: wp.array[wp.int32],
     ):
         """Pass 3: one thread per candidate pair (A, B) = (i, j > i): the narrow phase and the
-        contact law, exactly as ``eval_contact_ellipsoid`` evaluates it (same function, same
+        contact law, exactly as the reference ``eval_contact_ellipsoid`` evaluates it (same function, same
         inputs, R* from i's history). ``pair_radius`` is the contact's R*, 0 for a pair that
         does not touch; ``pair_ratio`` its stiffness ratio S_n / k_max. The deep pass reads its pairs from (``deep_slot``, ``deep_total``)."""
         p = wp.tid()
@@ -493,7 +356,7 @@ def gather_contact_pair_list(
     """Pass 4: each particle sums its touching pairs in its query order (no atomics).
 
     For a neighbour j > i the pair is in i's own slots, for j < i in j's (found by scanning
-    j's few slots for i); the sums run in the same order as in ``eval_contact_ellipsoid``, so the
+    j's few slots for i); the sums run in the same order as in the reference ``eval_contact_ellipsoid``, so the
     forces equal its forces bit for bit, and the touching partners with their R* go to the
     history lists for the next step. With ``track_scale`` the largest stiffness ratio of its
     contacts times ``mass_scale[i]`` raises ``scale_demand[i]``.

@@ -28,7 +28,7 @@ import functools
 
 import warp as wp
 
-from .dipole import vec10f, vec15f
+from .far_field import CellFields, CellSources, vec15f
 
 wp.set_module_options({"enable_backward": False})
 
@@ -119,51 +119,52 @@ SKIP = wp.constant(-1)  # no work for this thread (not due, or past the occupied
 OUTSIDE = wp.constant(-2)  # the run of particles outside the lattice
 
 
+@wp.struct
+class LatticeCells:
+    """The occupied cells as the far field's cell sort leaves them, and the padded grid they go
+    to: ``run_key`` (dense keys ix + nx (iy + ny iz), ascending; the run of particles outside
+    the lattice, key nx ny nz, last), ``run_count`` (the number of runs, one entry), ``due``
+    (the ``far_every`` flag), ``dims`` (nx, ny, nz) and ``padded`` (the padded grid's shape)."""
+
+    run_key: wp.array[wp.int32]
+    run_count: wp.array[wp.int32]
+    due: wp.array[wp.int32]
+    dims: wp.vec3i
+    padded: wp.vec3i
+
+
 @wp.func
-def occupied_cell_index(
-    t: int, run_key: wp.array[wp.int32], run_count: wp.array[wp.int32], due: wp.array[wp.int32], dims: wp.vec3i, padded: wp.vec3i
-) -> int:
+def occupied_cell_index(cells: LatticeCells, t: int) -> int:
     """Index in the padded grid of occupied cell ``t`` (dense key ix + nx (iy + ny iz)), or SKIP
     or OUTSIDE."""
-    if due[0] == 0 or t >= run_count[0]:
+    if cells.due[0] == 0 or t >= cells.run_count[0]:
         return SKIP
-    key = run_key[t]
+    key = cells.run_key[t]
+    dims = cells.dims
     if key >= dims[0] * dims[1] * dims[2]:
         return OUTSIDE
     ix = key % dims[0]
     rest = key // dims[0]
     iy = rest % dims[1]
     iz = rest // dims[1]
-    return ix + padded[0] * (iy + padded[1] * iz)
+    return ix + cells.padded[0] * (iy + cells.padded[1] * iz)
 
 
 @wp.kernel
-def scatter_lattice_sources(
-    run_key: wp.array[wp.int32],
-    run_count: wp.array[wp.int32],
-    due: wp.array[wp.int32],
-    dims: wp.vec3i,
-    padded: wp.vec3i,
-    order: int,
-    inv_h: float,
-    cell_moment: wp.array[wp.vec3],
-    cell_quad: wp.array[wp.mat33],
-    cell_oct: wp.array[vec10f],
-    grids: wp.array2d[wp.vec2f],
-):
+def scatter_lattice_sources(cells: LatticeCells, order: int, inv_h: float, sources: CellSources, grids: wp.array2d[wp.vec2f]):
     """Source components of every occupied cell into the grids: M (3), then Q's six distinct
     components 00 01 02 11 12 22 (order >= 2), then S's ten (order 3), in cell units (Q / h,
     S / h^2: the two components of a grid then have like magnitudes, and float32 round-off of
     the larger does not swamp the smaller)."""
     t = wp.tid()
-    idx = occupied_cell_index(t, run_key, run_count, due, dims, padded)
+    idx = occupied_cell_index(cells, t)
     if idx < 0:
         return
-    m = cell_moment[t]
+    m = sources.moment[t]
     for a in range(3):
         _put(grids, a, idx, m[a])
     if order >= 2:
-        q = cell_quad[t] * inv_h
+        q = sources.quad[t] * inv_h
         _put(grids, 3, idx, q[0, 0])
         _put(grids, 4, idx, q[0, 1])
         _put(grids, 5, idx, q[0, 2])
@@ -171,7 +172,7 @@ def scatter_lattice_sources(
         _put(grids, 7, idx, q[1, 2])
         _put(grids, 8, idx, q[2, 2])
     if order == 3:
-        s = cell_oct[t] * (inv_h * inv_h)
+        s = sources.oct[t] * (inv_h * inv_h)
         for c in range(10):
             _put(grids, 9 + c, idx, s[c])
 
@@ -233,49 +234,43 @@ def _get(out: wp.array2d[wp.vec2f], comp: int, idx: int) -> float:
 
 @wp.kernel
 def gather_lattice_outputs(
-    run_key: wp.array[wp.int32],
-    run_count: wp.array[wp.int32],
-    due: wp.array[wp.int32],
-    dims: wp.vec3i,
-    padded: wp.vec3i,
+    cells: LatticeCells,
     order: int,
     scale: wp.vec4,
     sym2_of: wp.array2d[wp.int32],
     sym3_of: wp.array3d[wp.int32],
     out: wp.array2d[wp.vec2f],
-    cell_field: wp.array[wp.vec3],
-    cell_grad: wp.array[wp.mat33],
-    cell_hess: wp.array2d[wp.mat33],
-    cell_d3: wp.array[vec15f],
+    fields: CellFields,
 ):
     """Outputs in the order B (3), G's six distinct components, H's ten, K's fifteen (the
-    sorted index tuples); ``sym2_of[a, d]`` / ``sym3_of[a, c, d]`` give a full index's place
-    among the distinct ones. ``scale[r - 1]`` turns a rank-r output from cell units to SI and
-    includes 1 / (lattice size), the inverse FFT's normalization."""
+    sorted index tuples) into ``fields`` (its ``pos`` is not read); ``sym2_of[a, d]`` /
+    ``sym3_of[a, c, d]`` give a full index's place among the distinct ones. ``scale[r - 1]``
+    turns a rank-r output from cell units to SI and includes 1 / (lattice size), the inverse
+    FFT's normalization."""
     t = wp.tid()
-    idx = occupied_cell_index(t, run_key, run_count, due, dims, padded)
+    idx = occupied_cell_index(cells, t)
     if idx == SKIP:
         return
     if idx == OUTSIDE:
         # the run of particles outside the lattice: no far field
-        cell_field[t] = wp.vec3()
-        cell_grad[t] = wp.mat33()
+        fields.field[t] = wp.vec3()
+        fields.grad[t] = wp.mat33()
         return
-    cell_field[t] = scale[0] * wp.vec3(_get(out, 0, idx), _get(out, 1, idx), _get(out, 2, idx))
+    fields.field[t] = scale[0] * wp.vec3(_get(out, 0, idx), _get(out, 1, idx), _get(out, 2, idx))
     g = wp.mat33()
     for a in range(3):
         for d in range(3):
             g[a, d] = scale[1] * _get(out, 3 + sym2_of[a, d], idx)
-    cell_grad[t] = g
+    fields.grad[t] = g
     if order >= 2:
         for c in range(3):
             h = wp.mat33()
             for a in range(3):
                 for d in range(3):
                     h[a, d] = scale[2] * _get(out, 9 + sym3_of[a, c, d], idx)
-            cell_hess[t, c] = h
+            fields.hess[t, c] = h
     if order == 3:
         k3 = vec15f()
         for c in range(15):
             k3[c] = scale[3] * _get(out, 19 + c, idx)
-        cell_d3[t] = k3
+        fields.d3[t] = k3

@@ -30,7 +30,7 @@ def render_trajectory_frame(traj, frame, camera="top", width=1024, height=None, 
         SceneError: the trajectory's stored scene does not validate.
     """
     from warpmag.drawing import read_h5md_scene
-    from warpmag.io_h5md import read_h5md_frame, read_scene
+    from warpmag.io.h5md import read_h5md_frame, read_scene
 
     pos, quat, axes, _, _ = read_h5md_frame(traj, frame)
     rscene = read_h5md_scene(traj)

@@ -570,7 +570,7 @@ def render_h5md_frame(h5_path, frame: int, camera: Camera | None = None, scene: 
     ``camera`` defaults to ``Camera.top_down`` of the plate at 1024 px wide.
     """
     from warpmag.drawing import read_h5md_scene
-    from warpmag.io_h5md import read_h5md_frame
+    from warpmag.io.h5md import read_h5md_frame
 
     pos, quat, axes, _, _ = read_h5md_frame(h5_path, frame)
     if scene is None:

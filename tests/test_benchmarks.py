@@ -106,6 +106,7 @@ COVERED_OTHERWISE = {
     "tools/solenoid_variant.py": "writes a scene file: test_solenoid_variant",
     "tools/device_resplit.sh": "splits a wheel bundle: test_device_resplit",
     "tools/import_graph.py": "writes docs/import-graph.svg: tests/test_layering.py::test_import_graph_picture",
+    "tools/graph_replay.py": "compares runs bit for bit: test_graph_replay_on_the_cpu_is_bit_exact",
     "tools/viewer_load_time.py": "needs headless Chromium and a large run: tests/test_viewer.py drives the same page and its load path",
 }
 
@@ -211,6 +212,21 @@ def test_module_form_runs(tmp_path):
     out = tmp_path / "fe.json"
     _run([sys.executable, "-m", "tools.field_elevation", "bar_magnet", "--points", "200", "--json", str(out)], cwd=ROOT)
     assert json.loads(out.read_text())["rows"][0]["scene"] == "bar_magnet"
+
+
+def test_graph_replay_on_the_cpu_is_bit_exact(tmp_path):
+    """tools/graph_replay.py on the CPU (no graphs): the block-stepped runs repeat each other and
+    equal the run stepped one by one, bit for bit, with the near field's grid shared or not."""
+    out = tmp_path / "gr.json"
+    args = ["--particles", "40", "--steps", "6", "--graph-steps", "3", "--json", str(out)]
+    args += ["-o", "strew.x=[-0.0315, -0.0285]", "-o", "strew.y=[-0.0015, 0.0015]"]
+    r = _run([sys.executable, str(ROOT / "tools/graph_replay.py"), *args], cwd=tmp_path)
+    assert "launched = graphs" in r.stdout
+    rows = json.loads(out.read_text())["rows"]
+    assert [row["grid"] for row in rows] == ["shared", "own"]
+    for row in rows:
+        assert row["particles"] == 40 and row["graphs_repeat"] and row["launched_equals_graphs"]
+        assert row["max_diff_m"] == 0.0 and row["first_different_block_end"] == -1
 
 
 # ------------------------------------------------------------------ tools that write files
@@ -400,3 +416,62 @@ def test_harness_helpers():
     a = p.parse_args(["--output", "o.json"])
     assert (a.json, a.device, a.cuda_events) == ("o.json", "cpu", False)
     assert not hasattr(harness.parser("t", device=False).parse_args([]), "device")
+
+
+# ------------------------------------------------------------------ tools/perf_table.py
+
+COVERED_OTHERWISE["tools/perf_table.py"] = "formats a benchmark's JSON: test_perf_table_prints_rows_and_provenance"
+
+
+def test_perf_table_prints_rows_and_provenance(tmp_path, capsys):
+    """tools/perf_table.py turns the step benchmark's JSON (the harness's layout, and warpmag bench's
+    list of rows) into the markdown rows of docs/performance.md's step tables, with each file's
+    provenance (date, device, commit, command)."""
+    from tools.perf_table import main
+
+    meta = {"commit": "0123456789abcdef0123456789abcdef01234567", "dirty": False, "device": "NVIDIA H100 80GB HBM3", "alias": "cuda:0",
+            "warp": "1.19.0", "date": "2026-12-22T06:50:00+00:00", "command": "bench_step.py --device cuda:0 --steps 100 --json step.json"}
+    rows = [
+        {"case": "bar_magnet", "scene": "bar_magnet", "particles": 6000, "steps": 100, "device_name": "NVIDIA H100 80GB HBM3", "step_ms": 0.823,
+         "particle_steps_per_s": 7.29e6, "stages_ms": {"magnetics": 0.297, "contacts": 0.201, "plate": 0.031}},
+        {"case": "four_wires", "scene": "four_wires", "particles": 100000, "steps": 100, "device_name": "NVIDIA H100 80GB HBM3", "step_ms": 5.249,
+         "particle_steps_per_s": 1.91e7, "stages_ms": {"magnetics": 5.835, "contacts": 0.389, "colliders": 0.031, "plate": 0.042}},
+    ]
+    step = tmp_path / "step.json"
+    step.write_text(json.dumps({"meta": meta, "rows": rows}))
+    assert main([str(step)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == "| date | device | commit | case | particles | ms / step | particle-steps / s | magnetics ms | contacts ms | plate ms | paper (Klein & Ertl) |"
+    assert out[1] == "| --- | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |"
+    assert out[2] == "| 2026-12-22 | NVIDIA H100 80GB HBM3 | 0123456 | bar_magnet | 6,000 | 0.823 | 7.29e6 | 0.297 | 0.201 | 0.031 | 600 ms / step on four Pentium 4 PCs (729x) |"
+    assert out[3] == "| 2026-12-22 | NVIDIA H100 80GB HBM3 | 0123456 | four_wires | 100,000 | 5.249 | 1.91e7 | 5.835 | 0.389 (+ colliders 0.031) | 0.042 | (no figure in the paper) |"
+    assert out[-1] == ("Provenance of `step.json`: 2026-12-22, NVIDIA H100 80GB HBM3 (Warp 1.19.0), commit 0123456, "
+                       "`bench_step.py --device cuda:0 --steps 100 --json step.json`.")
+
+    # warpmag bench --scaling --output: a list of rows, each with its own provenance (no date, no command)
+    prov = {"commit": "2ee6cf8", "warp": "1.19.0", "device": "NVIDIA H100 80GB HBM3"}
+    kernels = {"near_field_charge_wrench": {"launches_per_step": 1, "bytes_per_particle": 300.0, "dense_bytes_per_particle": 208.0, "ms": 2.16, "floor_ms": 0.069, "efficiency": 0.032}}
+    scaling = [
+        {"n": n, "scene": "bar_magnet", "density": 1.0, "order": "shuffled", "sort_every": k, "device": "NVIDIA H100 80GB HBM3", "step_ms": t,
+         "particle_steps_per_s": ps, "stages_ms": {"magnetics": m, "contacts": c, "plate": p}, "array_bytes_per_particle": 1924.0,
+         "copy_bandwidth_GBps": 3000.0, "kernels": kernels, "builtin_kernels_ms": {}, "provenance": prov}
+        for n, k, t, ps, m, c, p in [(1_000_000, 100, 8.99, 1.11e8, 2.31, 2.14, 0.065), (10_000_000, 0, 402.3, 2.49e7, 164.1, 32.7, 0.53)]
+    ]
+    sc = tmp_path / "scaling.json"
+    sc.write_text(json.dumps(scaling))
+    assert main([str(sc), "--no-header"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == "| 1,000,000, sorted every 100 steps | 8.990 | 1.11e8 | 2.310 | 2.140 | 0.065 | 2 ms (contacts 1.0, magnetics 0.8): **not met, 4.5x** |"
+    assert out[1] == "| 10,000,000 | 402.3 | 2.49e7 | 164.1 | 32.70 | 0.530 | 25 ms: **not met, 16x**; fits (1,924 B of arrays per filing, 19 GB) |"
+    assert out[-1] == "Provenance of `scaling.json`: date not recorded, NVIDIA H100 80GB HBM3 (Warp 1.19.0), commit 2ee6cf8, command not recorded."
+    assert main([str(sc), "--kernels"]) == 0
+    out = capsys.readouterr().out
+    assert "N = 1,000,000, sorted every 100 steps (copy bandwidth 3000 GB/s)" in out and "| `near_field_charge_wrench` | 1 | 2.160 | 208 | 0.069 | 3.2 % |" in out
+
+    # a JSON of another benchmark: one message, exit 2; the file form runs from any directory
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({"meta": meta, "rows": [{"n": 5, "time_ms": 1.0}]}))
+    assert main([str(other)]) == 2
+    assert "no rows of the step benchmark" in capsys.readouterr().err
+    r = _run([sys.executable, str(ROOT / "tools/perf_table.py"), str(step)], cwd=tmp_path)
+    assert "| bar_magnet | 6,000 | 0.823 |" in r.stdout and "commit 0123456" in r.stdout

@@ -9,7 +9,7 @@ import h5py
 import numpy as np
 
 from warpmag.cli import main
-from warpmag.io_h5md import read_trajectory
+from warpmag.io.h5md import read_trajectory
 
 
 def _run(args, capsys):

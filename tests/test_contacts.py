@@ -11,6 +11,7 @@ import warpmag
 from warpmag.contacts import ColliderStage, ContactStage
 from warpmag.kernels import colliders as kcol
 from warpmag.model import ellipsoid_mass_properties
+from warpmag.reference.contacts import use_one_kernel_contacts
 from warpmag.scene import parse_scene
 from warpmag.strew import quat_rotate_np
 
@@ -256,7 +257,7 @@ def test_contact_radius_is_kept_per_contact_and_survives_resume(device, tmp_path
     """R* is stored at first touch and kept; a checkpoint taken mid-contact resumes bit for bit."""
     import h5py
 
-    from warpmag.io_h5md import read_trajectory
+    from warpmag.io.h5md import read_trajectory
 
     probe = _bounce_pair(device)
     stage = probe.solver.stages[0]
@@ -532,7 +533,7 @@ def test_hash_grid_dims_cover_the_plate_and_do_not_change_the_forces(device):
     stage = sim.solver.stages[0]
     f_fit, t_fit = stage_wrench(sim, "contacts")
     assert stage.grid_dims == hash_grid_dims(sim.scene.plate.size, stage.cell)
-    stage.grid = wp.HashGrid(4, 4, 4, device=sim.device)  # every cell aliased many times
+    stage._own_grid = wp.HashGrid(4, 4, 4, device=sim.device)  # every cell aliased many times
     f_alias, t_alias = stage_wrench(sim, "contacts")
     assert np.abs(f_fit).max() > 0
     # same pairs, summed in another order: equal to float32 rounding of the sums
@@ -543,9 +544,10 @@ def test_hash_grid_dims_cover_the_plate_and_do_not_change_the_forces(device):
 def test_two_pass_pairs_equal_the_one_kernel_gather(device):
     """The two-pass kernels (each pair once, then a gather) give the one-kernel forces bit for bit, every step of a pile."""
     sims = []
-    for mode in ("pairs", "gather"):
+    for reference in (False, True):
         sim, _ = _pile(device, 150, 0)
-        sim.solver.stages[0].mode = mode
+        if reference:
+            use_one_kernel_contacts(sim.solver.stages[0])
         sims.append(sim)
     for _ in range(6):
         for sim in sims:
@@ -574,10 +576,10 @@ def test_deep_pairs_second_pass_equals_the_one_kernel_gather(device):
     deep = int(stage._deep_total.numpy()[0])
     touching = int(stage.contact_count.numpy().sum()) // 2
     assert 0 < deep < touching, (deep, touching)  # both passes have work
-    # the same step again from the same (warm) contact lists, once per mode
+    # the same step again from the same (warm) contact lists, by the pipeline and by the reference
     saved = {k: a.numpy().copy() for k, a in stage.persistent_arrays().items()}
     f_warm, t_warm = stage_wrench(sim, "contacts")
-    stage.mode = "gather"
+    use_one_kernel_contacts(stage)
     for k, a in stage.persistent_arrays().items():
         a.assign(saved[k])
     f_ref, t_ref = stage_wrench(sim, "contacts")
@@ -667,3 +669,34 @@ def test_list_capacity_refuses_int32_overflow():
     check_list_capacity(10_000_000, 32)  # the 1e7 case at the default sizes fits
     with pytest.raises(ValueError, match="exceeds the int32 index range"):
         check_list_capacity(100_000_000, 32)
+
+
+def test_contacts_share_the_magnetic_near_fields_grid(device):
+    """With the magnetic near field on, the contacts query its hash grid (one grid per step):
+    the same candidates, touching pairs and forces as on the stage's own grid (the sums of a
+    particle with three or more partners may run in another order: float32 rounding)."""
+    overrides = {"strew.x": [-0.0315, -0.0285], "strew.y": [-0.0015, 0.0015], "strew.height": [0.03e-3, 0.4e-3]}
+    sim = warpmag.Simulation(warpmag.load_scene("bar_magnet", overrides=overrides), particles=200, device=device, seed=0)
+    stages = {s.name: s for s in sim.solver.stages}
+    con, mag = stages["contacts"], stages["magnetics"]
+    assert con.grid_source is mag.dipoles and con._own_grid is None  # no grid of its own
+    assert con.grid is mag.dipoles.grid and mag.dipoles.cell_size > 1.5 * con.cell  # coarser cells
+    sim.step(80)
+    ws = sim.wp_state
+
+    def lists():
+        cnt = con._neighbor_count.numpy()
+        nb = con._neighbor.numpy()
+        return [sorted(nb[i, : cnt[i]]) for i in range(len(cnt))], con.contact_count.numpy().copy()
+
+    con.build_grid(ws)  # the shared grid over the current positions, as the step's magnetics builds it
+    f_sh, t_sh = stage_wrench(sim, "contacts")
+    nb_sh, touch_sh = lists()
+    con.grid_source, con._own_grid = None, wp.HashGrid(*con.grid_dims, device=sim.device)
+    f_own, t_own = stage_wrench(sim, "contacts")
+    nb_own, touch_own = lists()
+    assert nb_sh == nb_own
+    np.testing.assert_array_equal(touch_sh, touch_own)
+    assert touch_own.sum() > 20 and max(len(v) for v in nb_own) >= 3  # a pile, not a few pairs
+    np.testing.assert_allclose(f_sh, f_own, rtol=1e-5, atol=1e-6 * np.abs(f_own).max())
+    np.testing.assert_allclose(t_sh, t_own, rtol=1e-5, atol=1e-6 * np.abs(t_own).max())

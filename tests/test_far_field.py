@@ -11,6 +11,7 @@ from warpmag.dipole import DipoleInteractions
 from warpmag.reference.dipole_sums import dipole_fields_direct, dipole_forces_direct
 from warpmag.reference.samples import sample_plate_layer
 from warpmag.kernels import dipole as kd
+from warpmag.kernels import far_field as kf
 from warpmag.scene import SceneError, parse_scene
 
 K = 1.0e-7  # mu0 / (4 pi) [T·m/A]
@@ -242,7 +243,7 @@ def _eval_far_terms(
     g_dip_out: wp.array[wp.mat33],
 ):
     k = wp.tid()
-    b, g, h = kd.far_pair_order2(m[k], q[k], r[k])
+    b, g, h = kf.far_pair_order2(m[k], q[k], r[k])
     b_out[k] = b
     g_out[k] = g
     for c in range(10):
@@ -337,7 +338,7 @@ def test_far_pair_terms_match_finite_differences(device):
 def _eval_far_terms3(
     m: wp.array[wp.vec3],
     q: wp.array[wp.mat33],
-    so: wp.array[kd.vec10f],
+    so: wp.array[kf.vec10f],
     r: wp.array[wp.vec3],
     b_out: wp.array[wp.vec3],
     g_out: wp.array[wp.mat33],
@@ -345,7 +346,7 @@ def _eval_far_terms3(
     k_out: wp.array2d[wp.float64],
 ):
     i = wp.tid()
-    b, g, h, k = kd.far_pair_order3(m[i], q[i], so[i], r[i])
+    b, g, h, k = kf.far_pair_order3(m[i], q[i], so[i], r[i])
     b_out[i] = b
     g_out[i] = g
     for c in range(10):
@@ -383,7 +384,7 @@ def _far_terms3(m, q, so10, r, device):
         wp.zeros((n, 10), dtype=wp.float64, device=device),
         wp.zeros((n, 15), dtype=wp.float64, device=device),
     ]
-    so = wp.array(np.asarray(so10, dtype=np.float32), dtype=kd.vec10f, device=device)
+    so = wp.array(np.asarray(so10, dtype=np.float32), dtype=kf.vec10f, device=device)
     wp.launch(_eval_far_terms3, dim=n, inputs=[_wp(m, wp.vec3, device), _wp(q, wp.mat33, device), so, _wp(r, wp.vec3, device)], outputs=out, device=device)
     b, g, h10, k15 = (o.numpy().astype(np.float64) for o in out)
     return b, g, _sym_full(h10, _SYM3), _sym_full(k15, _SYM4)

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import warpmag
-from warpmag.io_h5md import CheckpointError, load_checkpoint, load_latest_checkpoint, read_trajectory
+from warpmag.io.h5md import CheckpointError, load_checkpoint, load_latest_checkpoint, read_trajectory
 
 N = 40
 STEPS, FRAMES = 60, 30
@@ -193,7 +193,7 @@ def test_full_disk_stops_cleanly_and_resume_works_once_space_is_back(tmp_path, r
     """A file-size limit (ulimit -f) that the trajectory reaches half-way: the run stops with one
     clear error, the frames before are intact and readable, and once the limit is gone the
     resumed run equals the uninterrupted one."""
-    from warpmag.io_h5md import WRITE_MARGIN
+    from warpmag.io.h5md import WRITE_MARGIN
 
     ref, _ = reference
     full = (ref / "trajectory.h5").stat().st_size
@@ -220,7 +220,7 @@ def test_full_disk_stops_cleanly_and_resume_works_once_space_is_back(tmp_path, r
 def test_checkpoint_write_on_a_full_filesystem_keeps_the_old_ones(tmp_path):
     """A checkpoint that does not fit on its disk: OSError before writing, no temporary file left,
     the earlier checkpoints unchanged (a tiny tmpfs where one can be mounted, else skipped)."""
-    from warpmag.io_h5md import save_checkpoint
+    from warpmag.io.h5md import save_checkpoint
 
     mnt = tmp_path / "mnt"
     mnt.mkdir()

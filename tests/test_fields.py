@@ -525,7 +525,7 @@ def test_sphere_scene_validates_runs_renders_and_exports(tmp_path):
 
     from warpmag import Simulation
     from warpmag.drawing import read_h5md_scene
-    from warpmag.io_usd import export_usd
+    from warpmag.io import export
     from warpmag.render import scene_primitives, splat
     from warpmag.render.frames import render_trajectory_frame
     from warpmag.scene import SceneError, parse_scene
@@ -550,7 +550,7 @@ def test_sphere_scene_validates_runs_renders_and_exports(tmp_path):
     assert prims["size"][k][0] == pytest.approx(0.004) and prims["pole"][k] == (0.0, 0.0, 1.0)
     img = render_trajectory_frame(traj, -1, "oblique", 64, None, "alignment", 1, False, "cpu")
     assert img.shape == (48, 64, 3) and img.std() > 0
-    stage = Usd.Stage.Open(str(export_usd(traj, tmp_path / "t.usda")))
+    stage = Usd.Stage.Open(str(export(traj, tmp_path / "t.usda")))
     body = stage.GetPrimAtPath("/World/Sources/sphere_0/Body")
     assert body.IsA(UsdGeom.Sphere) and UsdGeom.Sphere(body).GetRadiusAttr().Get() == pytest.approx(0.004)
     assert stage.GetPrimAtPath("/World/Sources/sphere_0/NorthArrow").IsValid()

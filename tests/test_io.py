@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import warpmag
-from warpmag.io_h5md import load_checkpoint, read_trajectory
+from warpmag.io.h5md import load_checkpoint, read_trajectory
 
 N = 60
 
@@ -145,7 +145,7 @@ def test_read_scene_returns_the_run_scene_or_names_the_file(device, tmp_path):
     """The scene stored in /parameters/scene comes back as the scene that ran, with the run's
     overrides (for the metric, the figures and the renderer's plate); a file without it raises a
     SceneError that names the file."""
-    from warpmag.io_h5md import read_scene
+    from warpmag.io.h5md import read_scene
     from warpmag.drawing import read_h5md_scene
 
     over = {"particles.count": 7, "plate.size": [0.15, 0.09]}
@@ -303,3 +303,111 @@ def test_vtk_export_reads_back_in_meshio(tmp_path):
         ex = quat_rotate_np(ref["orientation"][k].astype(np.float64), np.tile([1.0, 0, 0], (N, 1)))
         np.testing.assert_allclose(np.einsum("nij,nj->ni", t, ex), ex * ref["semi_axes"][:, :1], rtol=1e-4, atol=1e-9)
 
+
+
+@pytest.fixture
+def csv_format():
+    """A format defined outside warpmag/io/, the way a new file there defines one: one ``Writer``
+    subclass, nothing registered by hand (taken off the registry after the test)."""
+    from warpmag.io import FORMATS, Writer
+
+    class WriterCSV(Writer, format="csv", suffix=".csv"):
+        """Positions, one row per particle and frame: frame, step, id, x, y, z [m]."""
+
+        description = "spreadsheets"
+
+        def __init__(self, path, header):
+            super().__init__(path, header)
+            self._fh = open(self.path, "w")
+            self._fh.write("frame,step,id,x,y,z\n")
+
+        def write_frame(self, frame):
+            for i, (x, y, z) in enumerate(frame.positions.tolist()):
+                self._fh.write(f"{frame.index},{frame.step},{i},{x!r},{y!r},{z!r}\n")
+
+        def close(self):
+            self._fh.close()
+
+    yield WriterCSV
+    FORMATS.pop("csv")
+
+
+def test_a_new_writer_class_is_a_format_for_export_and_the_cli(tmp_path, csv_format, capsys, monkeypatch):
+    """A ``Writer`` subclass registers itself: ``export`` picks it by name or by suffix, the
+    CLI's ``export`` offers it in ``--format`` and by ``--out``'s extension, and the file holds
+    every frame's positions exactly."""
+    from warpmag.cli import main
+    from warpmag.io import FORMATS, export, format_of
+
+    assert FORMATS["csv"] is csv_format and format_of("a/b.CSV") == "csv"
+    traj, ref = _export_run(tmp_path)
+
+    def rows(path, frames):
+        assert open(path).readline() == "frame,step,id,x,y,z\n"
+        data = np.loadtxt(path, delimiter=",", skiprows=1)
+        assert list(np.unique(data[:, 0])) == frames and len(data) == len(frames) * N
+        return data
+
+    out = export(traj, tmp_path / "api.csv", frames=[0, -1])
+    rows(out, [0, 2])
+    assert sorted(p.name for p in tmp_path.glob("api*")) == ["api.csv"]  # written whole, then renamed
+    for path, argv in ((tmp_path / "by_suffix.csv", []), (tmp_path / "by_name.csv", ["--format", "csv"])):
+        assert main(["export", str(traj), "--out", str(path), "--quiet", *argv]) == 0
+        data = rows(path, [0, 1, 2])
+        for k in range(3):
+            mine = data[data[:, 0] == k]
+            assert set(mine[:, 1]) == {ref["step"][k]} and list(mine[:, 2]) == list(range(N))
+            np.testing.assert_array_equal(mine[:, 3:].astype(np.float32), ref["position"][k])
+    capsys.readouterr()
+    monkeypatch.setenv("COLUMNS", "1000")  # argparse's help on one line per option
+    with pytest.raises(SystemExit):
+        main(["export", "--help"])
+    usage = capsys.readouterr().out
+    assert ",csv}" in usage and ".csv (csv)" in usage
+
+
+def test_an_h5md_trajectory_exports_to_h5md(tmp_path):
+    """The run's own writer is a format too: chosen frames of a trajectory copied into a new one,
+    with its scene and settings."""
+    from warpmag.io import export
+    from warpmag.io.h5md import read_header, read_scene
+
+    traj, ref = _export_run(tmp_path)
+    copy = read_trajectory(export(traj, tmp_path / "copy.h5", frames=[0, 2]))
+    assert list(copy["step"]) == [ref["step"][0], ref["step"][2]] and copy["scene"] == ref["scene"]
+    for name in ("position", "orientation", "moment"):
+        np.testing.assert_array_equal(copy[name], ref[name][[0, 2]])
+    np.testing.assert_array_equal(copy["semi_axes"], ref["semi_axes"])
+    assert read_header(tmp_path / "copy.h5").run_info["seed"] == 4 and read_scene(tmp_path / "copy.h5").name == "bar_magnet"
+    with pytest.raises(ValueError, match="is the trajectory being exported"):
+        export(traj, traj)
+
+
+def test_the_io_package_loads_every_writer_and_no_optional_library(tmp_path):
+    """``import warpmag.io`` imports each of its modules (so each writer is registered) and
+    neither USD (``pxr``) nor ``gsd``; reading a frame needs neither."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    path = tmp_path / "t.h5"
+    with h5py.File(path, "w") as f:
+        for name, k in (("position", 3), ("orientation", 4)):
+            f[f"particles/filings/{name}/value"] = np.ones((1, 2, k), np.float32)
+            f[f"particles/filings/{name}/step"] = [0]
+            f[f"particles/filings/{name}/time"] = [0.0]
+        f["particles/filings/semi_axes"] = np.ones((2, 3), np.float32)
+    folder = Path(warpmag.__file__).parent / "io"
+    public = sorted(p.stem for p in folder.glob("*.py") if not p.stem.startswith("_"))
+    code = (
+        "import sys, warpmag.io.h5md\n"
+        f"assert warpmag.io.h5md.read_frame({str(path)!r}, 0).positions.shape == (2, 3)\n"
+        "print(sorted(m.rpartition('.')[2] for m in sys.modules if m.startswith('warpmag.io.')))\n"
+        "print(sorted(warpmag.io.FORMATS))\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('pxr', 'gsd')))\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    modules, formats, optional = r.stdout.strip().splitlines()
+    assert modules == str(public) and optional == "[]"
+    assert {"h5md", "usd", "gsd", "vtk"} <= set(eval(formats))

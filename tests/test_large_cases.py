@@ -103,6 +103,17 @@ def test_bench_scaling_reports_stages_memory_and_kernel_bytes(tmp_path, device):
     k = r["kernels"]
     assert "integrate_rigid" in k and k["integrate_rigid"]["launches_per_step"] == 1
     assert k["integrate_rigid"]["bytes_per_particle"] >= 6 * 12  # reads and writes pos, vel, omega at least
+    assert r["grids"] == "shared" and r["provenance"]["date"][:2] == "20" and "--scaling" in r["provenance"]["command"]
+    # two grids per step for comparison (bench --grids own): the same layer, the same touching pairs
+    out2 = tmp_path / "scaling_own.json"
+    try:
+        assert main(["--scaling", "--sizes", "600", "--steps", "2", "--device", device, "--grids", "own", "--output", str(out2)]) == 0
+    finally:
+        import warpmag.stages
+
+        warpmag.stages.SHARE_NEIGHBOR_GRID = True
+    (r2,) = json.loads(out2.read_text())
+    assert r2["grids"] == "own" and r2["touching_per_particle"] == r["touching_per_particle"]
 
 
 def test_kernel_timing_records_match_their_kernels():
@@ -110,7 +121,24 @@ def test_kernel_timing_records_match_their_kernels():
     a record is "forward kernel <key>_<hash>"; a key that is a prefix of another is not it."""
     from warpmag.bench_scaling import _is_kernel
 
-    assert _is_kernel("forward kernel eval_charge_near_23cac049", "eval_charge_near")
+    assert _is_kernel("forward kernel near_field_charge_55e5c2cd", "near_field_charge")
     assert _is_kernel("forward kernel pair_list_kernel__locals__eval_contact_pair_list_6d02633b", "pair_list_kernel__locals__eval_contact_pair_list")
-    assert not _is_kernel("forward kernel eval_charge_near_23cac049", "eval_charge")
+    assert not _is_kernel("forward kernel near_field_charge_wrench_0312a8c2", "near_field_charge")
     assert not _is_kernel("builtin kernel compute_cell_offsets", "compute_cell_offsets")
+
+
+def test_launch_bytes_count_the_arrays_of_struct_arguments():
+    """A kernel that takes its arrays in a struct (the far field's ``CellFields``) is charged
+    for them as for plain array arguments; fields left unset and scalars count nothing."""
+    import warp as wp
+
+    from warpmag.bench_scaling import launch_arrays
+    from warpmag.kernels.far_field import CellFields
+
+    pos = wp.zeros(4, dtype=wp.vec3, device="cpu")
+    hess = wp.zeros((4, 3), dtype=wp.mat33, device="cpu")
+    cells = CellFields()
+    cells.pos, cells.field, cells.hess = pos, pos, hess
+    assert [a.shape for a in launch_arrays(cells)] == [(4,), (4,), (4, 3)]
+    (only,) = launch_arrays(pos)
+    assert only is pos and launch_arrays(3) == [] and launch_arrays(wp.vec3i(1, 2, 3)) == []

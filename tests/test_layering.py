@@ -8,7 +8,7 @@ inside a function: a lazy import closes a cycle as surely as an eager one), over
 * device code (``warpmag.kernels``) imports no host code: nothing of ``warpmag`` outside
   ``warpmag.kernels``;
 * the renderer (``warpmag.render``) imports no CLI;
-* the I/O modules (``io_h5md``, ``io_usd``, ``io_export``) import no renderer;
+* the I/O package (``warpmag.io`` and its modules) imports no renderer;
 * no production module imports the references (``warpmag.reference``,
   ``warpmag.kernels.reference``): only they, the benchmarks front (``warpmag.bench*``) and the CLI
   may.
@@ -30,7 +30,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = {"warpmag": ROOT / "warpmag", "warpmag.kernels": ROOT / "kernels", "warpmag.render": ROOT / "render"}
-IO_MODULES = ("warpmag.io_h5md", "warpmag.io_usd", "warpmag.io_export")
+IO_PACKAGE = "warpmag.io"
 REFERENCE_MODULES = ("warpmag.reference", "warpmag.kernels.reference")
 # modules outside the production path, allowed to import the references
 NON_PRODUCTION = (*REFERENCE_MODULES, "warpmag.bench", "warpmag.cli")
@@ -140,6 +140,7 @@ def test_import_graph_reads_relative_and_lazy_imports():
     assert "warpmag.kernels.fields" in g["warpmag.fields"]  # `from warpmag.kernels import fields`
     assert "warpmag.render.frames" in g["warpmag.figures"]  # lazy, inside a function
     assert "warpmag.kernels.math" in g["warpmag.kernels.fields"]  # `from .math import ...`
+    assert "warpmag.io.writer" in g["warpmag.io.h5md"]  # the I/O package's modules are seen
 
 
 def test_no_import_cycles():
@@ -159,7 +160,7 @@ def test_layering_rules():
                 bad.append(f"{mod} -> {d} (device code importing host code)")
             if mod.startswith("warpmag.render") and d.startswith("warpmag.cli"):
                 bad.append(f"{mod} -> {d} (renderer importing the CLI)")
-            if mod in IO_MODULES and d.startswith("warpmag.render"):
+            if (mod == IO_PACKAGE or mod.startswith(IO_PACKAGE + ".")) and d.startswith("warpmag.render"):
                 bad.append(f"{mod} -> {d} (I/O importing the renderer)")
             if _is_reference(d) and not mod.startswith(NON_PRODUCTION):
                 bad.append(f"{mod} -> {d} (production importing a reference)")

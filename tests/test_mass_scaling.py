@@ -107,15 +107,18 @@ magnetism = false
 
 
 @pytest.mark.parametrize("steps", [1500])
-def test_scaled_pile_is_the_same_in_both_contact_modes(device, steps):
+def test_scaled_pile_is_the_same_by_the_pipeline_and_the_one_kernel_reference(device, steps):
     """A pile under 200 g with mass scaling: the pair-list pipeline and the one-kernel gather give
     the same trajectory and the same scales, bit for bit, and some filings are scaled."""
     from warpmag.scene import parse_scene
 
     sims = []
-    for mode in ("pairs", "gather"):
+    from warpmag.reference.contacts import use_one_kernel_contacts
+
+    for reference in (False, True):
         sim = warpmag.Simulation(parse_scene(PILE, path="<test>"), device=device, seed=5)
-        sim.solver.stages[0].mode = mode
+        if reference:
+            use_one_kernel_contacts(sim.solver.stages[0])
         sim.step(steps)
         sims.append(sim)
     a, b = sims
@@ -129,7 +132,7 @@ def test_scaled_pile_is_the_same_in_both_contact_modes(device, steps):
 def test_resume_restores_the_scales(device, tmp_path):
     """A resumed run with mass scaling repeats the uninterrupted one bit for bit (the scales are
     in the checkpoint)."""
-    from warpmag.io_h5md import read_trajectory
+    from warpmag.io.h5md import read_trajectory
 
     over = {"physics.magnetism": False, "contact.mass_scaling": True, "simulation.gravity": [0.0, 0.0, -3000.0]}
 

@@ -6,7 +6,7 @@ import pytest
 
 import warpmag
 from warpmag.bench import scaled_scene
-from warpmag.io_h5md import read_trajectory
+from warpmag.io.h5md import read_trajectory
 
 N = 300
 

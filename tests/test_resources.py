@@ -61,8 +61,11 @@ def test_device_estimate_matches_the_arrays_a_simulation_holds(name, overrides):
         e = estimate_memory(scene, n, "cpu")
         est.append(e.device_total - sum(e.device.get(k, 0) for k in GRID_PARTS))
         stages = {s.name: s for s in sim.solver.stages}
-        cells = int(np.prod(stages["contacts"].grid_dims))
-        assert e.device["contact hash grid"] - 24 * n == pytest.approx(8 * cells, rel=0.02)
+        if stages["contacts"].grid_source is None:
+            cells = int(np.prod(stages["contacts"].grid_dims))
+            assert e.device["contact hash grid"] - 24 * n == pytest.approx(8 * cells, rel=0.02)
+        else:  # the contacts query the near field's grid: no grid of their own, none estimated
+            assert "contact hash grid" not in e.device and stages["contacts"]._own_grid is None
         if "magnetics" in stages and stages["magnetics"].dipoles is not None:
             d = stages["magnetics"].dipoles
             assert e.device["dipole hash grid"] - 24 * n == pytest.approx(8 * int(np.prod(d._grid_dims)), rel=0.02)

@@ -7,8 +7,9 @@ from pxr import Usd, UsdGeom, UsdValidation
 from scipy.spatial.transform import Rotation
 
 from warpmag.drawing import RenderScene, read_h5md_scene
-from warpmag.io_h5md import h5md_frame_count, read_h5md_frame
-from warpmag.io_usd import WriterUSD, export_usd, warp_quats_to_usd
+from warpmag.io import Frame, Header, export
+from warpmag.io.h5md import h5md_frame_count, read_h5md_frame
+from warpmag.io.usd import WriterUSD, warp_quats_to_usd
 from warpmag.scene import parse_scene
 
 # quath stores half floats: 11-bit significand, so |q_k| <= 1 rounds within 2^-11.
@@ -114,7 +115,7 @@ def test_warp_quaternion_becomes_real_first():
 def test_export_usd_round_trip(trajectory, tmp_path, suffix):
     """Export H5MD to USD: valid stage, right time codes, samples equal to the H5MD frames."""
     path, pos, quat, axes, steps, times = trajectory
-    out = export_usd(path, tmp_path / f"traj{suffix}", fps=30.0)
+    out = export(path, tmp_path / f"traj{suffix}", fps=30.0)
     stage = Usd.Stage.Open(str(out))
     assert stage.GetRootLayer().GetFileFormat().formatId == ("usdc" if suffix == ".usdc" else "usda")
 
@@ -148,15 +149,15 @@ def test_export_usd_round_trip(trajectory, tmp_path, suffix):
 
 
 def test_writer_streams_frames_at_given_time_codes(tmp_path):
-    """Write frames one by one at chosen time codes and read exactly those samples back."""
+    """Write frames one by one, each at its index as time code, and read exactly those samples back."""
     rng = np.random.default_rng(42)
     axes = np.full((10, 3), 1e-4, np.float32)
     codes = [0.0, 2.0, 5.0]
     frames = [rng.normal(size=(10, 3)).astype(np.float32) for _ in codes]
     quats = Rotation.random(10, random_state=rng).as_quat()
-    with WriterUSD(tmp_path / "s.usdc", axes, RenderScene(), fps=24.0, save_every=2) as w:
+    with WriterUSD(tmp_path / "s.usdc", Header(axes), fps=24.0, save_every=2) as w:
         for tc, p in zip(codes, frames):
-            w.write_frame(tc, p, quats)
+            w.write_frame(Frame(index=int(tc), step=0, time=0.0, positions=p, orientations=quats, moments=np.zeros_like(p)))
     stage = Usd.Stage.Open(str(tmp_path / "s.usdc"))
     attr = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/Filings")).GetPositionsAttr()
     assert attr.GetTimeSamples() == codes

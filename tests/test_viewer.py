@@ -241,19 +241,20 @@ WRITER = textwrap.dedent(
     """
     import sys
     import numpy as np
-    from warpmag.io_h5md import WriterH5MD
+    from warpmag.io import Frame, Header
+    from warpmag.io.h5md import WriterH5MD
     from warpmag.state import Snapshot
     n = 50
     rng = np.random.default_rng(0)
     axes = np.tile([4e-4, 1e-4, 1e-4], (n, 1)).astype(np.float32)
-    w = WriterH5MD(sys.argv[1], axes, open(sys.argv[2]).read(), {"seed": 0})
+    w = WriterH5MD(sys.argv[1], Header(axes, open(sys.argv[2]).read(), {"seed": 0}))
     def frame(step):
         q = rng.normal(size=(n, 4)); q /= np.linalg.norm(q, axis=1, keepdims=True)
         pos = np.column_stack([rng.uniform(-5e-3, 5e-3, (n, 2)), np.full(n, 1e-4)])
         snap = Snapshot(positions=pos.astype(np.float32), orientations=q.astype(np.float32), moments=np.zeros((n, 3), np.float32),
                         velocities=np.zeros((n, 3), np.float32), angular_velocities=np.zeros((n, 3), np.float32),
                         semi_axes=axes, step=step, time=step * 1e-6)
-        w.write_frame(snap)
+        w.write_frame(Frame.from_snapshot(snap, w.frame_count))
         np.save(sys.argv[1] + f".{step}.npy", pos)
     frame(0)
     print("ready", flush=True)

@@ -16,8 +16,7 @@ def read_frame(trajectory, frame: int = -1):
     import warp as wp
 
     wp.config.log_level = wp.LOG_WARNING  # no greeting, no module-load lines
-    from warpmag.io_h5md import read_scene
-    from warpmag.io_h5md import read_h5md_frame
+    from warpmag.io.h5md import read_h5md_frame, read_scene
 
     scene = read_scene(trajectory)
     p, q, h, step, _ = read_h5md_frame(trajectory, frame)

@@ -12,7 +12,7 @@ a lying filing's centre): its median and the share under 0.5 and 1 mT. W is the 
 median filing (semi-axes 0.45, 0.08, 0.065 mm). ``--raise`` lifts both coils (the card's top is
 0.5 mm above their axis as shipped; 0.0005 puts the axis in the card's top).
 
-The figures of docs/performance.md ("The moments' lag made the bores' filings tumble",
+The figures of docs/performance-history.md (2026-12-14, "The moments' lag made the bores' filings tumble",
 "two_solenoids: the coils' current, the card's height and friction") come from it with the
 scene's 30 mm coils, shipped until 2026-12-15 (``python tools/solenoid_variant.py --length
 0.03 --gap 0.04 --turns 400 --plate 0.2 0.12 --out ts30.toml``, then ``--scene ts30.toml``);

@@ -23,7 +23,7 @@ PARTS = [  # (prefix, colour, legend)
     ("warpmag.render", "#dd8452", "render"),
     ("warpmag.viewer", "#937860", "viewer"),
     ("warpmag.distributed", "#8172b3", "distributed"),
-    ("warpmag.io_", "#55a868", "I/O"),
+    ("warpmag.io", "#55a868", "I/O"),
     ("warpmag.cli", "#c44e52", "CLI"),
     ("warpmag", "#8c8c8c", "host core (scene, model, stages, solver, simulation)"),
 ]

@@ -6,8 +6,8 @@ Every pair whose bounding spheres meet is measured with ``warpmag.geometry.ellip
 (the true penetration depth); a depth is given in minor semi-axes c of the thinner filing. Pairs
 are split by the distance of their midpoint from the nearest wire's axis where it meets the plate
 (a scene without wires reports every pair as "far"). Prints median / p90 / max near and the p90 /
-max far, the figures of docs/performance.md ("What throws the filings off", "Selective mass
-scaling").
+max far, the figures of docs/performance-history.md (2026-12-14, "What throws the filings off")
+and docs/performance.md ("Selective mass scaling and the time step").
 """
 
 from __future__ import annotations

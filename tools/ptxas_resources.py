@@ -12,7 +12,11 @@ warps runs latency-bound on its local-memory traffic before its arithmetic.
 Kernels built by factories are instantiated as the simulation does: the pair-list narrow phase
 ``kernels.contact.pair_list_kernel`` once per overlap measure (and its deep pass for "depth"), the
 tile FFT ``kernels.lattice_fft.fft_rows_kernel`` for the row lengths of ``--fft-sizes`` with the
-rows per block and block size that ``warpmag.lattice_fft`` launches them with.
+rows per block and block size that ``warpmag.lattice_fft`` launches them with. The near-field
+kernels (``kernels.near_field.near_field_kernel``, one per pair evaluator) are built when their
+module is imported and are listed under their own names (``near_field_dipole``, ...), as are
+the direct far-field kernels (``kernels.far_field``: ``eval_far_cells_direct``, ``_order2``,
+``_order3``, one per order from one factory).
 
 Same numbers as the driver: Warp passes no register limit to NVRTC and adds ``__launch_bounds__`` /
 ``__maxnreg__`` only where a kernel asks (none in warpmag); the PTX's ``.maxntid`` / ``.maxnreg``
@@ -61,8 +65,9 @@ MODULES = {
     "plate": "warpmag.kernels.plate",
     "integrate": "warpmag.kernels.integrate",
     "dipole": "warpmag.kernels.dipole",
+    "far_field": "warpmag.kernels.far_field",
     "dipole_charges": "warpmag.kernels.dipole_charges",
-    "near_charges": "warpmag.kernels.near_charges",
+    "near_field": "warpmag.kernels.near_field",
     "fields": "warpmag.kernels.fields",
     "magnetic_forces": "warpmag.kernels.magnetic_forces",
     "magnetize": "warpmag.kernels.magnetize",
@@ -145,7 +150,9 @@ def collect_targets(name: str, fft_sizes=(32, 64, 128)) -> list[Target]:
     by_module: dict[int, Target] = {}
     for k in _module_kernels(pymod):
         t = by_module.setdefault(id(k.module), Target(k.module))
-        t.labels[k.key] = k.func.__name__  # a module="unique" kernel's key carries a hash
+        # a module="unique" kernel's key carries a hash; a factory's kernel named by its factory
+        # (kernels.near_field: near_field_<evaluator>) shares its function's name with its siblings
+        t.labels[k.key] = k.key if "<locals>" in k.func.__qualname__ else k.func.__name__
         if k.func.__name__ in TILED_BLOCK_DIM:
             t.block_dim = TILED_BLOCK_DIM[k.func.__name__]
     return list(by_module.values()) + _factory_targets(name, pymod, fft_sizes)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import re
+import shlex
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -77,11 +78,16 @@ def main(argv=None) -> int:
     p.add_argument("--density", type=float, default=1.0, help="scaling cases: rows of chains per width, times the scene's density")
     p.add_argument("--order", choices=["shuffled", "rows"], default="shuffled", help="scaling cases: particle order in memory (shuffled: as strewn)")
     p.add_argument("--sort-every", type=int, default=0, help="scaling cases: sort the particles in memory every K steps (0: never)")
+    p.add_argument("--grids", choices=["shared", "own"], default="shared", help="contacts query the magnetic near field's hash grid (shared, as a run does) or build their own (own: two grids per step, for comparison)")
     p.add_argument("--format", choices=["human", "json"], default="human")
     p.add_argument("--output", "--json", dest="output", help="also write the JSON results here")
     a = p.parse_args(argv)
+    command = "warpmag bench " + shlex.join(sys.argv[1:] if argv is None else argv)  # in every result's provenance
     device = resolve_device(a.device)
     on_cpu = not wp.get_device(device).is_cuda
+    from . import stages
+
+    stages.SHARE_NEIGHBOR_GRID = a.grids == "shared"
     if a.scaling:
         from .bench_scaling import SIZES, print_table, run_scaling_case
 
@@ -91,6 +97,7 @@ def main(argv=None) -> int:
         results = []
         for n in sizes:
             results.append(run_scaling_case(n, device, steps=a.steps or (5 if on_cpu else 50), density=a.density, order=a.order, sort_every=a.sort_every))
+            results[-1]["provenance"]["command"] = command
             if a.output:  # written after every case: a later case that runs out of memory keeps the earlier ones
                 with open(a.output, "w") as f:
                     json.dump(results, f, indent=1)
@@ -110,6 +117,7 @@ def main(argv=None) -> int:
     results = []
     for case, n, steps in tqdm(cases, desc="bench", unit="case", disable=a.format != "human" or len(cases) < 2, leave=False):
         r = run_case(case, case, max(2, int(n * scale)), a.steps or steps, device)
+        r.provenance["command"] = command
         results.append(r)
         if a.format == "human":
             st = ", ".join(f"{k} {v:.3f}" for k, v in r.stages_ms.items())

@@ -4,19 +4,30 @@ of each stage run alone."""
 
 from __future__ import annotations
 
+import datetime
 import platform
 import subprocess
 import time
+from pathlib import Path
 
 import warp as wp
 
 
 def _provenance(device: str) -> dict:
+    """Where a result came from: commit (of the checkout the package runs from), Warp, device,
+    Python, precision and date (UTC); ``warpmag bench`` adds its command line."""
     try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5).stdout.strip()
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5, cwd=Path(__file__).parent).stdout.strip()
     except (OSError, subprocess.TimeoutExpired):
         commit = ""
-    return {"commit": commit, "warp": wp.config.version, "device": wp.get_device(device).name, "python": platform.python_version(), "precision": "float32 (rotation float64)"}
+    return {
+        "commit": commit,
+        "warp": wp.config.version,
+        "device": wp.get_device(device).name,
+        "python": platform.python_version(),
+        "precision": "float32 (rotation float64)",
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    }
 
 
 def scaled_scene(name: str, particles: int, overrides: dict | None = None):

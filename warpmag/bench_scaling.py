@@ -103,12 +103,22 @@ def array_bytes(sim) -> int:
     return int(sum(a.capacity if a.capacity else a.size * wp.types.type_size_in_bytes(a.dtype) for a in found.values()))
 
 
+def launch_arrays(arg) -> list:
+    """The arrays a launch argument passes: the argument itself, or a struct's array fields."""
+    if isinstance(arg, wp.array):
+        return [arg]
+    if wp.types.is_struct(arg):
+        return [v for v in (getattr(arg, name) for name in arg._cls.vars) if isinstance(v, wp.array)]
+    return []
+
+
 def launch_bytes(sim) -> dict[str, dict]:
-    """Per kernel of one step: launches, the bytes its array arguments hold (summed over launches),
-    and of those the 1-D arrays' (``dense_bytes``): the per-particle arrays that each thread
-    reads or writes once. The per-particle slot lists (2-D) are mostly empty, so ``bytes``
-    overstates their traffic; ``dense_bytes`` leaves them and the neighbour gathers' repeated
-    reads out, so it is a lower bound of the traffic and its floor a lower bound of the time."""
+    """Per kernel of one step: launches, the bytes its array arguments hold (a struct argument's
+    arrays included; summed over launches), and of those the 1-D arrays' (``dense_bytes``): the
+    per-particle arrays that each thread reads or writes once. The per-particle slot lists (2-D)
+    are mostly empty, so ``bytes`` overstates their traffic; ``dense_bytes`` leaves them and the
+    neighbour gathers' repeated reads out, so it is a lower bound of the traffic and its floor a
+    lower bound of the time."""
     rec: dict[str, dict] = defaultdict(lambda: {"launches": 0, "bytes": 0, "dense_bytes": 0})
     real = wp.launch
 
@@ -116,12 +126,11 @@ def launch_bytes(sim) -> dict[str, dict]:
         name = getattr(kernel, "key", str(kernel))
         r = rec[name]
         r["launches"] += 1
-        for a in list(inputs) + list(outputs):
-            if isinstance(a, wp.array):
-                b = a.size * wp.types.type_size_in_bytes(a.dtype)
-                r["bytes"] += b
-                if a.ndim == 1:  # per-particle arrays each thread reads or writes once
-                    r["dense_bytes"] += b
+        for a in (x for arg in list(inputs) + list(outputs) for x in launch_arrays(arg)):
+            b = a.size * wp.types.type_size_in_bytes(a.dtype)
+            r["bytes"] += b
+            if a.ndim == 1:  # per-particle arrays each thread reads or writes once
+                r["dense_bytes"] += b
         return real(kernel, dim, inputs, outputs, *args, **kw)
 
     wp.launch = spy
@@ -189,6 +198,7 @@ def run_scaling_case(n: int, device: str, steps: int = 50, seed: int = 0, densit
     build_s = time.perf_counter() - t0
     out = {"n": sim.particle_count, "scene": scene_name, "density": density, "order": order, "sort_every": int(sort_every), "device": dev.name, "build_s": build_s}
     contacts = next((s for s in sim.solver.stages if s.name == "contacts"), None)
+    out["grids"] = "shared" if contacts is not None and contacts.grid_source is not None else "own"  # bench --grids
     t0 = time.perf_counter()
     sim.step(min(10, steps))
     wp.synchronize_device(device)

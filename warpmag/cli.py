@@ -89,11 +89,15 @@ def create_parser() -> argparse.ArgumentParser:
     fg.add_argument("--device", help="cpu, cuda or cuda:K")
     fg.add_argument("--quiet", action="store_true", help="no progress bar")
 
-    e = sub.add_parser("export", help="export an H5MD trajectory to USD (Blender, Houdini, Omniverse), GSD (OVITO, HOOMD-blue, MDAnalysis) or VTK (ParaView)")
+    from .io import FORMATS  # the registered writers (warpmag/io/)
+
+    readers = ", ".join(f"{name} ({cls.description})" for name, cls in FORMATS.items())
+    e = sub.add_parser("export", help=f"export an H5MD trajectory to another format: {readers}")
     e.add_argument("trajectory", help="trajectory .h5 file written by 'warpmag run'")
     e.add_argument("--usd", help="output .usd, .usdc (binary) or .usda (text) (the same as --format usd --out FILE)")
-    e.add_argument("--format", choices=list(EXPORT_FORMATS), help="output format (default: from --out's extension)")
-    e.add_argument("--out", help="output file: .usd/.usdc/.usda, .gsd, or .pvd (with its .vtu frames in OUT_frames/)")
+    e.add_argument("--format", choices=list(FORMATS), help="output format (default: from --out's extension)")
+    suffixes = ", ".join(f"{'/'.join(cls.suffixes)} ({name})" for name, cls in FORMATS.items())
+    e.add_argument("--out", help=f"output file, its extension naming the format: {suffixes}")
     e.add_argument("--fps", type=float, default=24.0, help="USD: time codes per second of the stage")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -103,10 +107,6 @@ def create_parser() -> argparse.ArgumentParser:
     v.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)")
     v.add_argument("--no-browser", action="store_true", help="do not open the page in the default browser")
     return p
-
-
-EXPORT_FORMATS = {"usd": (".usd", ".usdc", ".usda"), "gsd": (".gsd",), "vtk": (".pvd",)}
-"""Export formats and the extensions each accepts."""
 
 
 def _error(msg: str, code: int = EXIT_USAGE) -> int:
@@ -295,7 +295,7 @@ def cmd_run(args) -> int:
                     return _error(f"--out '{out}': cannot create the folder ({exc.strerror or exc})")
                 created = missing
                 if args.overwrite:
-                    from .io_h5md import CHECKPOINT_NAME, PREVIOUS_CHECKPOINT_NAME
+                    from .io.h5md import CHECKPOINT_NAME, PREVIOUS_CHECKPOINT_NAME
 
                     for name in (CHECKPOINT_NAME, PREVIOUS_CHECKPOINT_NAME):
                         (out / name).unlink(missing_ok=True)
@@ -329,9 +329,9 @@ def cmd_run(args) -> int:
 
                     save_png(_render_file(traj, -1, "top", 1600, None, "iron", 2, True, device), tmp)
                 else:
-                    from .io_usd import export_usd
+                    from .io import export
 
-                    export_usd(traj, tmp, progress=not args.quiet)
+                    export(traj, tmp, format="usd", progress=not args.quiet)
                 os.replace(tmp, target)
                 where += f", {target}"
             except KeyboardInterrupt:
@@ -538,18 +538,16 @@ def cmd_export(args) -> int:
     traj = Path(args.trajectory)
     if args.usd and (args.out or args.format not in (None, "usd")):
         return _error("--usd FILE is the same as --format usd --out FILE; give one of them")
+    from .io import FORMATS, UnknownFormat, export, writer_class
+
     out = Path(args.usd or args.out) if (args.usd or args.out) else None
     if out is None:
-        return _error("export: give --out FILE (with --format usd, gsd or vtk, or an extension that says which) or --usd FILE")
+        return _error(f"export: give --out FILE (with --format {', '.join(FORMATS)}, or an extension that says which) or --usd FILE")
     fmt = "usd" if args.usd else args.format
-    if fmt is None:
-        fmt = next((k for k, exts in EXPORT_FORMATS.items() if out.suffix.lower() in exts), None)
-        if fmt is None:
-            allowed = ", ".join(f"{e} ({k})" for k, exts in EXPORT_FORMATS.items() for e in exts)
-            return _error(f"--out '{out}': cannot tell the format from the extension '{out.suffix}'; allowed: {allowed}, or pass --format")
-    if out.suffix.lower() not in EXPORT_FORMATS[fmt]:
-        flag = "--usd" if args.usd else "--out"
-        return _error(f"{flag} '{out}': the extension must be {', '.join(EXPORT_FORMATS[fmt])} for --format {fmt}")
+    try:
+        writer = writer_class(fmt, out)
+    except UnknownFormat as exc:  # (the extension names no format, or not --format's)
+        return _error(f"{'--usd' if args.usd else '--out'} {exc}" + ("; or pass --format" if fmt is None else ""))
     if args.fps <= 0:
         return _error(f"--fps {args.fps}: must be positive")
     try:
@@ -557,22 +555,12 @@ def cmd_export(args) -> int:
     except _BadTrajectory as exc:
         return _error(str(exc))
     quiet = args.quiet or bool(os.environ.get("WARPMAG_QUIET"))
+    options = {k: v for k, v in {"fps": args.fps}.items() if k in writer.options()}  # (USD's --fps)
     try:
-        if fmt == "usd":
-            from .io_usd import export_usd
-
-            _save_atomic(lambda p: export_usd(traj, p, fps=args.fps, progress=not quiet), out)
-        elif fmt == "gsd":
-            from .io_export import export_gsd
-
-            _save_atomic(lambda p: export_gsd(traj, p, progress=not quiet), out)
-        else:
-            from .io_export import export_vtk
-
-            export_vtk(traj, out, progress=not quiet)  # the .pvd is written last, after its frames
+        export(traj, out, format=writer.format, progress=not quiet, **options)
     except ImportError as exc:
-        return _error(f"--format {fmt}: {exc}")
-    except (OSError, KeyError) as exc:
+        return _error(f"--format {writer.format}: {exc}")
+    except (OSError, KeyError, ValueError) as exc:  # ValueError: --out is the trajectory, or its scene does not validate
         return _error(f"trajectory '{traj}': cannot be exported to '{out}' ({_first_line(exc)})")
     print(f"exported {traj} to {out}")
     return 0

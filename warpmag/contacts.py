@@ -50,9 +50,12 @@ def check_list_capacity(n: int, slots: int):
 class ContactStage:
     """Soft-particle contacts between all pairs of touching ellipsoids.
 
-    The hash grid's cells are 2 a_max wide (a_max the largest semi-axis), so the 3x3x3 cells
-    around a particle hold every particle whose bounding sphere can touch its own; the grid is
-    rebuilt every step (its cost is measured in benchmarks/bench_contacts.py).
+    Candidates come from a hash grid over the step's positions, queried with radius 2 a_max
+    (a_max the largest semi-axis: every particle whose bounding sphere can touch). Alone, the
+    stage builds its own grid of 2 a_max cells every step (its cost is measured in
+    benchmarks/bench_contacts.py); in a step that also has the magnetic near field it queries
+    that field's grid instead (:meth:`share_grid`, set up by ``stages.build_stages``): one grid
+    per step, built by the magnetic stage, which runs first, over the same positions.
 
     Perram-Wertheim starts cold every step: a per-contact warm start measured no faster
     (docs/design/contacts.md).
@@ -90,22 +93,17 @@ class ContactStage:
         self.newton_iter_max = int(cfg.newton_iter_max)
         self.descent_iter_max = int(cfg.descent_iter_max)
         self.grid_dims = hash_grid_dims(model.scene.plate.size, self.cell)
-        self.grid = wp.HashGrid(*self.grid_dims, device=dev)
+        self._own_grid = wp.HashGrid(*self.grid_dims, device=dev)
         if n:
-            self.grid.reserve(n)  # allocated here, not inside a captured graph
+            self._own_grid.reserve(n)  # allocated here, not inside a captured graph
+        self.grid_source = None
+        """The holder of the grid the stage queries when it does not build its own (``None``:
+        its own; see :meth:`share_grid`)."""
         self.contact_count = wp.zeros(n, dtype=wp.int32, device=dev)
         k = self.history_slots
         self.history_partner = wp.full((n, k), -1, dtype=wp.int32, device=dev)
         self.history_radius = wp.zeros((n, k), dtype=float, device=dev)
         self.history_normal = wp.zeros((n, k), dtype=wp.vec3, device=dev)
-        self._partner_out = None  # the one-kernel variant's write lists (allocated on first use)
-        self._radius_out = None
-        self._normal_out = None
-        self.mode = "pairs"
-        """``"pairs"``: the pair-list pipeline (candidates per particle, a compacted list of pairs,
-        one narrow phase per pair, a gather in query order); ``"gather"``: one kernel in which both
-        particles of a pair evaluate it (twice the narrow phases, and on a GPU each thread's loop
-        diverges). Same forces bit for bit (tested)."""
         self.overflow = wp.zeros(2, dtype=wp.int32, device=dev)
         """Candidates dropped since the last :meth:`grow_if_needed` because a particle had more
         than ``neighbor_slots`` neighbours (``[0]``) or owned more than ``pair_slots`` pairs
@@ -203,13 +201,36 @@ class ContactStage:
         """Per-particle lists of particle indices (renamed when the particles are sorted)."""
         return {"history_partner": self.history_partner}
 
-    def build_grid(self, state):
-        """Bin the particle centres (the first half of :meth:`eval`)."""
-        self.grid.build(state.particle_pos, self.cell)
+    @property
+    def grid(self) -> wp.HashGrid:
+        """The hash grid the candidates are found in: the stage's own, or its grid source's."""
+        return self._own_grid if self.grid_source is None else self.grid_source.grid
 
-    def launch(self, model, state, method: int | None = None):
-        """The contact kernel on the current grid (the second half of :meth:`eval`)."""
-        n = model.particle_count
+    def share_grid(self, source) -> None:
+        """Query ``source``'s hash grid instead of building one (``source``: an object with a
+        ``grid`` (``wp.HashGrid``) and ``build_grid(positions)``, the magnetic near field's
+        ``DipoleInteractions``). :meth:`eval` then builds nothing: the step must have built the
+        source's grid over the same positions before it (the magnetic stage runs before the
+        contacts in ``stages.STAGES`` and builds it in its ``eval``). Any grid serves: a query
+        returns every particle within its radius whatever the cell size, so the candidate sets
+        are the same; only their order (hence the rounding of the contact sums) and the cells
+        visited per query change. On the development CPU (10,000 filings of the scaling layer,
+        2026-12-22) candidates on the near field's 4 a_max cells took 2.79 ms against 3.39 ms
+        on the stage's own 2 a_max cells, and the own grid's build (0.39 ms) is saved."""
+        self.grid_source = source
+        self._own_grid = None  # its memory is not needed
+
+    def build_grid(self, state):
+        """Bin the particle centres (the first half of :meth:`eval`; the grid source's grid
+        when the stage shares one)."""
+        if self.grid_source is None:
+            self._own_grid.build(state.particle_pos, self.cell)
+        else:
+            self.grid_source.build_grid(state.particle_pos)
+
+    def kernel_inputs(self, model, state, method: int | None = None) -> tuple[list, list]:
+        """The contact kernels' common inputs (grid, cell, model, state, history lists; the
+        measure ``method``, default the scene's) and the mass-scaling outputs."""
         masses, track = contact_masses(model, self.scaling)
         common = [
             self.grid.id,
@@ -229,50 +250,40 @@ class ContactStage:
             self.history_radius,
             self.history_normal,
         ]
-        if self.mode == "gather":
-            # one kernel reads last step's lists and writes this step's: two sets, then a copy
-            if self._partner_out is None:
-                self._partner_out = wp.full(self.history_partner.shape, -1, dtype=wp.int32, device=model.device)
-                self._radius_out = wp.zeros(self.history_radius.shape, dtype=float, device=model.device)
-                self._normal_out = wp.zeros(self.history_normal.shape, dtype=wp.vec3, device=model.device)
-            wp.launch(
-                kcontact.eval_contact_ellipsoid,
-                dim=n,
-                inputs=common,
-                outputs=[state.particle_f, state.particle_tau, self.contact_count, self._partner_out, self._radius_out, self._normal_out, *track],
-                device=model.device,
-            )
-            wp.copy(self.history_partner, self._partner_out)
-            wp.copy(self.history_radius, self._radius_out)
-            wp.copy(self.history_normal, self._normal_out)
-        else:
-            dev = model.device
-            pairs = [self._pair_force, self._pair_torque_a, self._pair_torque_b, self._pair_radius, self._pair_normal, self._pair_ratio]
-            self._find_candidates(model, state)
-            wp.utils.array_scan(self._owned_count_grid, self._owned_offset_grid, inclusive=False)
-            wp.launch(
-                kcontact.compact_contact_pairs,
-                dim=n,
-                inputs=[self.grid.id, self._owned_count, self._owned_offset_grid],
-                outputs=[self._pair_slot, self._pair_total],
-                device=dev,
-            )
-            # the lists' lengths stay on the device (no sync, capturable): the launches cover
-            # every slot, and threads past a list's end return at once
-            code = common[6]
-            inputs = common[2:6] + common[7:] + [self._owned, self._pair_slot, self._pair_total]
-            self._deep_total.zero_()
-            wp.launch(kcontact.pair_list_kernel(code), dim=n * self.pair_slots, inputs=inputs, outputs=[*pairs, self._deep_slot, self._deep_total], device=dev)
-            if code == kell.CONTACT_METHOD_DEPTH:
-                wp.launch(kcontact.pair_list_kernel(code, True), dim=n * self.pair_slots, inputs=inputs, outputs=[*pairs, self._deep_slot, self._deep_total], device=dev)
-            # pass 3 read last step's lists, the gather (a later launch) overwrites them in place
-            wp.launch(
-                kcontact.gather_contact_pair_list,
-                dim=n,
-                inputs=[self._neighbor, self._neighbor_count, self._owned, self._owned_count, *pairs],
-                outputs=[state.particle_f, state.particle_tau, self.contact_count, self.history_partner, self.history_radius, self.history_normal, *track],
-                device=dev,
-            )
+        return common, track
+
+    def launch(self, model, state, method: int | None = None):
+        """The contact pipeline on the current grid (the second half of :meth:`eval`):
+        candidates, pair compaction, one narrow phase per pair, the gather."""
+        n = model.particle_count
+        common, track = self.kernel_inputs(model, state, method)
+        dev = model.device
+        pairs = [self._pair_force, self._pair_torque_a, self._pair_torque_b, self._pair_radius, self._pair_normal, self._pair_ratio]
+        self._find_candidates(model, state)
+        wp.utils.array_scan(self._owned_count_grid, self._owned_offset_grid, inclusive=False)
+        wp.launch(
+            kcontact.compact_contact_pairs,
+            dim=n,
+            inputs=[self.grid.id, self._owned_count, self._owned_offset_grid],
+            outputs=[self._pair_slot, self._pair_total],
+            device=dev,
+        )
+        # the lists' lengths stay on the device (no sync, capturable): the launches cover
+        # every slot, and threads past a list's end return at once
+        code = common[6]
+        inputs = common[2:6] + common[7:] + [self._owned, self._pair_slot, self._pair_total]
+        self._deep_total.zero_()
+        wp.launch(kcontact.pair_list_kernel(code), dim=n * self.pair_slots, inputs=inputs, outputs=[*pairs, self._deep_slot, self._deep_total], device=dev)
+        if code == kell.CONTACT_METHOD_DEPTH:
+            wp.launch(kcontact.pair_list_kernel(code, True), dim=n * self.pair_slots, inputs=inputs, outputs=[*pairs, self._deep_slot, self._deep_total], device=dev)
+        # pass 3 read last step's lists, the gather (a later launch) overwrites them in place
+        wp.launch(
+            kcontact.gather_contact_pair_list,
+            dim=n,
+            inputs=[self._neighbor, self._neighbor_count, self._owned, self._owned_count, *pairs],
+            outputs=[state.particle_f, state.particle_tau, self.contact_count, self.history_partner, self.history_radius, self.history_normal, *track],
+            device=dev,
+        )
 
     def _find_candidates(self, model, state):
         wp.launch(
@@ -284,8 +295,10 @@ class ContactStage:
         )
 
     def eval(self, model, state, control=None):
-        """Add the contact forces and torques (``control`` is not read: contacts do not depend on time)."""
-        self.build_grid(state)
+        """Add the contact forces and torques (``control`` is not read: contacts do not depend on
+        time). Builds the stage's own grid first; a shared grid was built earlier in the step."""
+        if self.grid_source is None:
+            self.build_grid(state)
         self.launch(model, state)
 
 

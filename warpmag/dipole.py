@@ -13,8 +13,9 @@ The field at particle i from all other particles is split into
   second moment and a third-order step; ``far_every=k`` recomputes the
   far part on every k-th ``bind`` only and reuses it in between.
 
-See ``warpmag.kernels.dipole`` for the formulas and sign conventions and
-``docs/design/dipole.md`` for the measured errors.
+See ``warpmag.kernels.dipole`` for the formulas and sign conventions,
+``warpmag.kernels.far_field`` for the far field's orders, and ``docs/design/dipole.md`` for
+the measured errors.
 
 Example:
     >>> import numpy as np, warp as wp
@@ -35,14 +36,26 @@ import numpy as np
 import warp as wp
 
 from warpmag.kernels import dipole as kd
+from warpmag.kernels import far_field as kf
+from warpmag.kernels import near_field as knf
 from warpmag.multipoles import _sym3_full, _sym4_full
 
 FAR_FIELD_MODES = ("none", "cells", "fft")
+_UNSET = object()  # a field of an evaluator struct not yet set (DipoleInteractions.evaluator_params)
 FAR_ORDERS = (1, 2, 3)
 _CELL_SOURCES = {"moment": 0, "centroid": 1, "lattice": 2}
 _FAR_ASSIGN = {"constant": 0, "taylor": 1}
 _GRID_CELLS_MAX = 1 << 23  # hash-grid cells (8 bytes each) of the near-field grid
 _QUERY_PAD = 1.0e-3  # query radius = h (near_block + pad): covers the block despite float32 rounding
+
+
+def _struct_of(cls, **fields):
+    """An instance of the Warp struct ``cls`` holding ``fields`` (built when its arrays are
+    allocated: filling a struct costs about what a launch costs on the host)."""
+    s = cls()
+    for k, v in fields.items():
+        setattr(s, k, v)
+    return s
 
 
 class DipoleInteractions:
@@ -78,7 +91,7 @@ class DipoleInteractions:
             field at the cell). ``3``: also the second moment S_bcd = sum_j m_j,b d_j,c d_j,d
             [A·m⁴] (d_j = x_j - x_cell), and a third-order Taylor step with the third
             derivatives K of the far field (B_far += 1/6 K ddd, G_far += 1/2 K dd). Both
-            far-field modes. See ``warpmag.kernels.dipole``.
+            far-field modes. See ``warpmag.kernels.far_field``.
         far_every: Recompute the far part (cell fields and their derivatives) only on every
             ``far_every``-th ``bind`` (the first included), for all ``evaluate`` calls until the
             next bind; the calls after other binds reuse the last recomputed cell fields, looked
@@ -148,7 +161,7 @@ class DipoleInteractions:
         self.softening_radius = None
         self.charge_offsets = None
         """Optional per-particle charge-pair half-separations d [m] (wp.array of vec3): the near
-        field then comes from charge pairs +-|m|/(2|d|) at x +- d (``kernels.near_charges``)
+        field then comes from charge pairs +-|m|/(2|d|) at x +- d (``kernels.near_field.near_field_charge``)
         instead of point dipoles; the far field is unchanged. ``None``: point dipoles."""
         self.cell_exchange = None
         """Optional object whose ``merge(self)`` runs after each call's per-cell sums and before
@@ -162,11 +175,12 @@ class DipoleInteractions:
         """With ``charge_offsets``: per-particle smearing radii rho [m] (wp.array of float; a pair's
         charges interact as balls of radius rho_i + rho_j, ``kernels.dipole_charges``). ``None``: 0."""
         """Optional per-particle radii [m] (wp.array of float): pairs closer than R_i + R_j see
-        the field at R_i + R_j (see ``kernels.dipole.eval_dipole_near``). ``None``: exact point dipoles."""
+        the field at R_i + R_j (see ``kernels.near_field.DipoleFieldParams``). ``None``: exact point dipoles."""
         # inv_h exactly as wp.HashGrid computes it (1.0f / float(h)), so cell coordinates agree
         self._inv_h = float(np.float32(1.0) / np.float32(self.cell_size))
         self._grid = None
         self._grid_dims = None
+        self._evaluator_params = {}  # struct class -> (instance, its fields), see evaluator_params
         self._capacity = -1
         self._lattice_fft = None  # warpmag.lattice_fft.LatticeFFT of the current lattice ("fft")
         self._positions = None
@@ -193,7 +207,7 @@ class DipoleInteractions:
         """True when ``bind``/``evaluate`` do no host synchronisation (a fixed domain).
 
         ``far_every`` does not change it: whether a call recomputes the far part is decided on
-        the device (``kernels.dipole.advance_far_clock``), and the skipped work is gated inside
+        the device (``kernels.far_field.advance_far_clock``), and the skipped work is gated inside
         the kernels, so a captured graph of several steps replays the right pattern.
         """
         return self.domain is not None
@@ -244,8 +258,9 @@ class DipoleInteractions:
             self._cache_field = wp.zeros(c, dtype=wp.vec3, device=d)
             self._cache_grad = wp.zeros(c, dtype=wp.mat33, device=d)
             self._cache_hess = wp.zeros((c if self.far_order >= 2 else 1, 3), dtype=wp.mat33, device=d)
-            self._cache_d3 = wp.zeros(c if self.far_order == 3 else 1, dtype=kd.vec15f, device=d)
+            self._cache_d3 = wp.zeros(c if self.far_order == 3 else 1, dtype=kf.vec15f, device=d)
             self._cache_particle_cell = wp.full(c, -1, dtype=wp.int32, device=d)
+            self._cache_fields = _struct_of(kf.CellFields, pos=self._cache_pos, field=self._cache_field, grad=self._cache_grad, hess=self._cache_hess, d3=self._cache_d3)
         if self.domain is not None and n > 0:
             # build once on placeholder points so the grid's buffers exist before any capture
             self._build_grid(wp.zeros(n, dtype=wp.vec3, device=d), self._dims)
@@ -276,9 +291,11 @@ class DipoleInteractions:
         m3 = n if self.far_order == 3 else 1
         self._cell_quad = wp.zeros(m2, dtype=wp.mat33, device=d)
         self._cell_hess = wp.zeros((m2, 3), dtype=wp.mat33, device=d)
-        self._cell_oct = wp.zeros(m3, dtype=kd.vec10f, device=d)
+        self._cell_oct = wp.zeros(m3, dtype=kf.vec10f, device=d)
         self._cell_oct_raw = wp.zeros((m3 if self.cell_source == "lattice" else 1, 3), dtype=wp.mat33, device=d)
-        self._cell_d3 = wp.zeros(m3, dtype=kd.vec15f, device=d)
+        self._cell_d3 = wp.zeros(m3, dtype=kf.vec15f, device=d)
+        self._sources = _struct_of(kf.CellSources, moment=self._cell_moment, quad=self._cell_quad, oct=self._cell_oct)
+        self._fields = _struct_of(kf.CellFields, pos=self._cell_pos, field=self._cell_field, grad=self._cell_grad, hess=self._cell_hess, d3=self._cell_d3)
 
     def _smear(self) -> wp.array:
         if self.charge_smear is None:
@@ -305,7 +322,7 @@ class DipoleInteractions:
             big = np.iinfo(np.int32).max
             self._bounds.assign(np.array([big, big, big, -big, -big, -big], dtype=np.int32))
         wp.launch(
-            kd.compute_particle_cells,
+            kf.compute_particle_cells,
             dim=n,
             inputs=[positions, self._inv_h, track],
             outputs=[self._particle_cell, self._bounds],
@@ -332,38 +349,40 @@ class DipoleInteractions:
         self._grid.build(positions, self.cell_size)
 
     def _near(self, moments: wp.array, want_grad: bool):
+        """Near field and |Omega_i| of every particle (``kernels.near_field``: point dipoles, or
+        charge pairs with ``charge_offsets``)."""
         positions = self._positions
+        out = {"field_out": self._near_field, "field_grad_out": self._near_grad, "neighbor_count_out": self.neighbor_count}
         if self.charge_offsets is not None:
-            from warpmag.kernels import near_charges as knc
-
-            wp.launch(
-                knc.eval_charge_near,
-                dim=positions.shape[0],
-                inputs=[self._grid.id, self.query_radius, self._inv_h, self.near_block, int(want_grad), positions, moments, self.charge_offsets, self._smear()],
-                outputs=[self._near_field, self._near_grad, self.neighbor_count],
-                device=self.device,
+            kernel, rule = knf.near_field_charge, kd.NEAR_RULE_BLOCK
+            p = self.evaluator_params(knf.ChargeFieldParams, moment=moments, offset=self.charge_offsets, smear=self._smear(), want_grad=int(want_grad), **out)
+        else:
+            kernel, rule = knf.near_field_dipole, kd.NEAR_RULE_BLOCK if self.cutoff is None else kd.NEAR_RULE_SPHERE
+            radius = self.softening_radius if self.softening_radius is not None else self._zero_radius
+            p = self.evaluator_params(
+                knf.DipoleFieldParams, moment=moments, radius=radius, softening=int(self.softening_radius is not None), want_grad=int(want_grad), **out
             )
-            return
-        rule = 0 if self.cutoff is None else 1
         wp.launch(
-            kd.eval_dipole_near,
+            kernel,
             dim=positions.shape[0],
-            inputs=[
-                self._grid.id,
-                self.query_radius,
-                self._inv_h,
-                self.near_block,
-                rule,
-                float(self.cutoff or 0.0),
-                int(self.softening_radius is not None),
-                self.softening_radius if self.softening_radius is not None else self._zero_radius,
-                int(want_grad),
-                positions,
-                moments,
-            ],
-            outputs=[self._near_field, self._near_grad, self.neighbor_count],
+            inputs=[self._grid.id, self.query_radius, self._inv_h, self.near_block, rule, float(self.cutoff or 0.0), positions, p],
             device=self.device,
         )
+
+    def evaluator_params(self, cls, **fields):
+        """The instance of ``cls`` (a near-field evaluator's struct, ``kernels.near_field``) that
+        holds ``fields``: one instance per struct, refilled only where a field changed (an array
+        by identity, a flag by value), since filling a whole struct costs about what a launch
+        costs on the host (~15 us). A launch copies the struct, so refilling after it is safe."""
+        if cls not in self._evaluator_params:
+            self._evaluator_params[cls] = (cls(), {})
+        p, held = self._evaluator_params[cls]
+        for k, v in fields.items():
+            h = held.get(k, _UNSET)
+            if not (v is h or (h is not _UNSET and not isinstance(v, wp.array) and v == h)):
+                setattr(p, k, v)
+                held[k] = v  # also keeps the array alive while the struct points at it
+        return p
 
     def _sort_cells(self):
         """Sort particles by dense cell key and find the runs (positions only, once per bind)."""
@@ -372,7 +391,7 @@ class DipoleInteractions:
         o = wp.vec3i(*[int(v) for v in self._origin])
         nd = wp.vec3i(*[int(v) for v in self._dims])
         wp.launch(
-            kd.compute_cell_keys,
+            kf.compute_cell_keys,
             dim=n,
             inputs=[self._particle_cell, o, nd],
             outputs=[self._keys, self._index],
@@ -392,7 +411,7 @@ class DipoleInteractions:
         o = wp.vec3i(*[int(v) for v in self._origin])
         nd = wp.vec3i(*[int(v) for v in self._dims])
         wp.launch(
-            kd.compute_cell_dipoles,
+            kf.compute_cell_dipoles,
             dim=n,
             inputs=[
                 self._index,
@@ -424,14 +443,14 @@ class DipoleInteractions:
             self.cell_exchange.merge(self)
         if self.cell_source == "lattice":
             wp.launch(
-                kd.compute_lattice_offset,
+                kf.compute_lattice_offset,
                 dim=1,
                 inputs=[self._run_key, self._run_length, self._cell_offset, self._run_count, int(np.prod(self._dims))],
                 outputs=[self._lattice_offset],
                 device=self.device,
             )
             wp.launch(
-                kd.compute_lattice_cell_pos,
+                kf.compute_lattice_cell_pos,
                 dim=self._cell_capacity,
                 inputs=[self._cell_coord, self._run_count, self._lattice_offset, self.cell_size, self.far_order, self._cell_moment, self._cell_oct_raw],
                 outputs=[self._cell_pos, self._cell_quad, self._cell_oct],
@@ -439,29 +458,13 @@ class DipoleInteractions:
             )
 
     def _far_direct(self, n: int, want_grad: bool):
-        if self.far_order == 3:
-            wp.launch(
-                kd.eval_far_cells_direct_order3,
-                dim=n,
-                inputs=[self._cell_coord, self._cell_pos, self._cell_moment, self._cell_quad, self._cell_oct, self._run_count, self._far_due, self.near_block],
-                outputs=[self._cell_field, self._cell_grad, self._cell_hess, self._cell_d3],
-                device=self.device,
-            )
-            return
-        if self.far_order == 2:
-            wp.launch(
-                kd.eval_far_cells_direct_order2,
-                dim=n,
-                inputs=[self._cell_coord, self._cell_pos, self._cell_moment, self._cell_quad, self._run_count, self._far_due, self.near_block],
-                outputs=[self._cell_field, self._cell_grad, self._cell_hess],
-                device=self.device,
-            )
-            return
+        """Direct far field of the occupied cells (``kernels.far_field``, the kernel of this
+        ``far_order``; ``want_grad`` counts at order 1 only)."""
         wp.launch(
-            kd.eval_far_cells_direct,
+            kf.FAR_CELLS_DIRECT[self.far_order],
             dim=n,
-            inputs=[self._cell_coord, self._cell_pos, self._cell_moment, self._run_count, int(want_grad), self._far_due, self.near_block],
-            outputs=[self._cell_field, self._cell_grad],
+            inputs=[self._cell_coord, self._sources, self._run_count, int(want_grad), self._far_due, self.near_block],
+            outputs=[self._fields],
             device=self.device,
         )
 
@@ -495,21 +498,26 @@ class DipoleInteractions:
             # a new lattice (without a fixed domain, when the particles' bounding box changes):
             # its kernel spectra, once, on the host
             lf = self._lattice_fft = self._new_lattice_fft()
-        lf.run(
-            self._run_key,
-            self._run_count,
-            self._far_due,
-            self._cell_capacity,
-            self._cell_moment,
-            self._cell_quad,
-            self._cell_oct,
-            self._cell_field,
-            self._cell_grad,
-            self._cell_hess,
-            self._cell_d3,
-        )
+        lf.run(self._run_key, self._run_count, self._far_due, self._cell_capacity, self._sources, self._fields)
 
     # ------------------------------------------------------------------ public
+    @property
+    def grid(self) -> wp.HashGrid | None:
+        """The near field's hash grid (cells of ``cell_size``), as last built; ``None`` before
+        the first :meth:`reserve` or :meth:`bind`. The contact stage queries it too
+        (``ContactStage.share_grid``)."""
+        return self._grid
+
+    def build_grid(self, positions: wp.array):
+        """Bin ``positions`` and build the hash grid only (no cell sort, no far-field clock):
+        what a sharer of the grid needs when it runs outside a step (``ContactStage``'s sizing
+        pass). ``positions`` must be the array the next :meth:`bind` gets."""
+        n = positions.shape[0]
+        self.reserve(n)
+        if n:
+            self._bin_particles(positions)
+            self._build_grid(positions, self._dims)
+
     def bind(self, positions: wp.array):
         """Bin ``positions`` [m] (shape (N,), vec3), build the hash grid and sort the cells.
 
@@ -530,7 +538,7 @@ class DipoleInteractions:
         if self.far_field != "none":
             self._sort_cells()
             if self.far_every > 1:
-                wp.launch(kd.advance_far_clock, dim=1, inputs=[self.far_every], outputs=[self._far_clock, self._far_due], device=self.device)
+                wp.launch(kf.advance_far_clock, dim=1, inputs=[self.far_every], outputs=[self._far_clock, self._far_due], device=self.device)
             self._mark("sort", t0)
 
     def evaluate(self, moments: wp.array, want_grad: bool = True) -> tuple[wp.array, wp.array]:
@@ -567,7 +575,7 @@ class DipoleInteractions:
             self._far_fft()
         if cached:
             wp.launch(
-                kd.store_far_cache,
+                kf.store_far_cache,
                 dim=n,
                 inputs=[
                     self._far_due,
@@ -576,39 +584,23 @@ class DipoleInteractions:
                     wp.vec3i(*[int(v) for v in self._dims]),
                     self._run_key,
                     self._run_count,
-                    self._cell_pos,
-                    self._cell_field,
-                    self._cell_grad,
-                    self._cell_hess,
-                    self._cell_d3,
+                    self._fields,
                     self._particle_cell_index,
                 ],
-                outputs=[
-                    self._cache_lattice,
-                    self._cache_key,
-                    self._cache_count,
-                    self._cache_pos,
-                    self._cache_field,
-                    self._cache_grad,
-                    self._cache_hess,
-                    self._cache_d3,
-                    self._cache_particle_cell,
-                ],
+                outputs=[self._cache_lattice, self._cache_key, self._cache_count, self._cache_fields, self._cache_particle_cell],
                 device=self.device,
             )
-            cells = (self._cache_pos, self._cache_field, self._cache_grad, self._cache_hess, self._cache_d3)
-        else:
-            cells = (self._cell_pos, self._cell_field, self._cell_grad, self._cell_hess, self._cell_d3)
+        cells = self._cache_fields if cached else self._fields
         t0 = self._mark("far", t0)
         wp.launch(
-            kd.add_far_field,
+            kf.add_far_field,
             dim=n,
             inputs=[
                 self._positions,
                 self._particle_cell_index,
                 self._near_field,
                 self._near_grad,
-                *cells,
+                cells,
                 _FAR_ASSIGN[self.far_assign],
                 self.far_order,
                 int(cached),

@@ -2,7 +2,7 @@
 
 Each field source says how it is drawn (``warpmag.fields.Source.primitives``) as a few simple
 solids, :class:`Primitive`; ``warpmag.render`` lowers them to its ray-cast primitives and
-``warpmag.io_usd`` to USD prims, both without knowing any source type. A :class:`RenderScene`
+``warpmag.io.usd`` to USD prims, both without knowing any source type. A :class:`RenderScene`
 is built from a validated :class:`warpmag.scene.Scene` (its plate and ``scene.field``), never
 from raw TOML.
 
@@ -75,7 +75,7 @@ def read_h5md_scene(path) -> RenderScene | None:
     Raises:
         SceneError: the stored scene does not validate (the message names the file).
     """
-    from .io_h5md import read_scene, read_scene_text
+    from .io.h5md import read_scene, read_scene_text
 
     if read_scene_text(path) is None:
         return None

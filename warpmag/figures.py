@@ -76,7 +76,7 @@ def comparison_figure(h5_path, out_path, image: np.ndarray | None = None, frame:
 
     ``progress`` shows a bar over its four parts (render, field lines, settling curve, PNG).
     """
-    from .io_h5md import read_scene
+    from .io.h5md import read_scene
 
     bar = None
     if progress:

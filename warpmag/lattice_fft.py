@@ -158,6 +158,7 @@ class LatticeFFT:
         self._out_scale = wp.vec4(*[float(self.h ** -(r + 2) / self.size) for r in range(1, 5)])
         self._sym2 = wp.array(sym2, dtype=wp.int32, device=d)
         self._sym3 = wp.array(sym3, dtype=wp.int32, device=d)
+        self._cells = None  # (run_key, run_count, due, their LatticeCells), see _lattice_cells
 
     def _fft3(self, grids: wp.array, count: int, due: wp.array, inverse: bool) -> wp.array:
         """3-D FFT of ``count`` grids of shape (Pz, Py, Px) held in ``grids`` (count, P), in place
@@ -208,17 +209,29 @@ class LatticeFFT:
             shape = new_shape
         return bufs[cur].reshape((count, self.size))
 
-    def run(self, run_key, run_count, due, capacity: int, cell_moment, cell_quad, cell_oct, cell_field, cell_grad, cell_hess, cell_d3):
-        """Far field of the occupied cells (the first ``run_count`` runs of ``run_key``) into
-        ``cell_field`` / ``cell_grad`` (and ``cell_hess``, ``cell_d3`` at orders 2, 3)."""
+    def _lattice_cells(self, run_key, run_count, due):
+        """The ``kernels.lattice_fft.LatticeCells`` of these arrays, built once per set of arrays
+        (filling a struct costs about what a launch costs on the host)."""
+        held = self._cells
+        if held is None or held[0] is not run_key or held[1] is not run_count or held[2] is not due:
+            cells = kl.LatticeCells()
+            cells.run_key, cells.run_count, cells.due = run_key, run_count, due
+            cells.dims, cells.padded = wp.vec3i(*self.dims), wp.vec3i(*self.padded)
+            held = self._cells = (run_key, run_count, due, cells)
+        return held[3]
+
+    def run(self, run_key, run_count, due, capacity: int, sources, fields):
+        """Far field of the occupied cells (the first ``run_count`` runs of ``run_key``) from their
+        multipoles ``sources`` (``kernels.far_field.CellSources``) into ``fields``
+        (``kernels.far_field.CellFields``: B, G, and H, K at orders 2, 3)."""
         d = self.device
-        dims = wp.vec3i(*self.dims)
         padded = wp.vec3i(*self.padded)
+        cells = self._lattice_cells(run_key, run_count, due)
         wp.launch(kl.zero_grids, dim=self._src.shape, inputs=[self._src, due], device=d)
         wp.launch(
             kl.scatter_lattice_sources,
             dim=capacity,
-            inputs=[run_key, run_count, due, dims, padded, self.order, 1.0 / self.h, cell_moment, cell_quad, cell_oct],
+            inputs=[cells, self.order, 1.0 / self.h, sources],
             outputs=[self._src],
             device=d,
         )
@@ -234,7 +247,7 @@ class LatticeFFT:
         wp.launch(
             kl.gather_lattice_outputs,
             dim=capacity,
-            inputs=[run_key, run_count, due, dims, padded, self.order, self._out_scale, self._sym2, self._sym3, res],
-            outputs=[cell_field, cell_grad, cell_hess, cell_d3],
+            inputs=[cells, self.order, self._out_scale, self._sym2, self._sym3, res],
+            outputs=[fields],
             device=d,
         )

@@ -218,7 +218,7 @@ class MagneticStage:
 
     def _charge_wrench(self, model, state):
         """Near pairs by the charge model, external and far field on the centred moment."""
-        from .kernels import near_charges as knc
+        from .kernels import near_field as knf
 
         d = self.dipoles
         use_far = d.far_field != "none"
@@ -226,27 +226,25 @@ class MagneticStage:
             self._b_dip, self._g_dip = d.evaluate(state.particle_moment, want_grad=True)
         else:
             self._b_dip, self._g_dip = d._near_field, d._near_grad
+        p = d.evaluator_params(
+            knf.ChargeWrenchParams,
+            moment=state.particle_moment,
+            offset=self.offsets,
+            smear=self.smear,
+            field_ext=self.b_ext,
+            grad_ext=self.g_ext,
+            field_all=self._b_dip,
+            grad_all=self._g_dip,
+            field_near=d._near_field,
+            grad_near=d._near_grad,
+            use_far=int(use_far),
+            particle_f=state.particle_f,
+            particle_tau=state.particle_tau,
+        )
         wp.launch(
-            knc.eval_charge_wrench,
+            knf.near_field_charge_wrench,
             dim=model.particle_count,
-            inputs=[
-                d._grid.id,
-                d.query_radius,
-                d._inv_h,
-                d.near_block,
-                state.particle_pos,
-                state.particle_moment,
-                self.offsets,
-                self.smear,
-                self.b_ext,
-                self.g_ext,
-                self._b_dip,
-                self._g_dip,
-                d._near_field,
-                d._near_grad,
-                int(use_far),
-            ],
-            outputs=[state.particle_f, state.particle_tau],
+            inputs=[d._grid.id, d.query_radius, d._inv_h, d.near_block, knf.NEAR_RULE_BLOCK, 0.0, state.particle_pos, p],
             device=model.device,
         )
 

@@ -1,6 +1,6 @@
 """The simple solids a field source is drawn as (``warpmag.fields.Source.primitives``).
 
-The renderer (``warpmag.render``) and the USD exporter (``warpmag.io_usd``) each lower a
+The renderer (``warpmag.render``) and the USD exporter (``warpmag.io.usd``) each lower a
 :class:`Primitive` to their own geometry, knowing no source type; ``warpmag.drawing`` gathers
 a scene's plate and primitives. Conventions: metres; quaternions Warp's ``(x, y, z, w)``, local
 to world; the axis of a cylinder, tube or torus is its local +z.

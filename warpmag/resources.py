@@ -115,6 +115,13 @@ def _a_max(scene) -> float:
     return best
 
 
+def _contacts_share_grid(scene, n: int) -> bool:
+    """Whether the contacts query the magnetic near field's hash grid (``stages.build_stages``)."""
+    from .stages import SHARE_NEIGHBOR_GRID
+
+    return SHARE_NEIGHBOR_GRID and bool(scene.physics.magnetism and scene.sources and scene.magnetics.dipole and n > 1)
+
+
 def _contact_grid_cells(scene, a_max: float) -> int:
     from .contacts import hash_grid_dims
 
@@ -200,7 +207,8 @@ def estimate_memory(scene, particles: int | None = None, device: str = "cpu", re
         k, p, nb = C.history_slots, C.pair_slots, C.neighbor_slots
         per = _I32 + k * (_I32 + _F32 + _VEC3) + nb * _I32 + _I32 + p * _I32 + 3 * _I32 + 2 * p * _I32 + p * (3 * _VEC3 + _F32 + _VEC3 + _F32)
         dev["contact lists"] = n * per + 3 * _I32
-        dev["contact hash grid"] = n * _HASH_POINT + _HASH_CELL * _contact_grid_cells(scene, a_max)
+        if not _contacts_share_grid(scene, n):
+            dev["contact hash grid"] = n * _HASH_POINT + _HASH_CELL * _contact_grid_cells(scene, a_max)
     if scene.colliders or (scene.physics.wire_colliders and any(s.type == "wire" for s in scene.sources)):
         dev["colliders"] = n * _I32 if n else 0
     if scene.physics.magnetism and scene.sources and n:

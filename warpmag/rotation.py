@@ -1,8 +1,9 @@
 """Quaternion helpers of the host code (NumPy, float64).
 
 Quaternions are Warp's ``(x, y, z, w)``, body to world, everywhere in warpmag; the one
-conversion to another order lives where a format needs it (``io_usd``, ``io_export``). The
-device code has its own in ``warpmag.kernels.math`` and Warp's ``wp.quat_*``.
+conversion to another order lives where a format needs it (``warpmag.io.usd``,
+``warpmag.io.gsd``). The device code has its own in ``warpmag.kernels.math`` and Warp's
+``wp.quat_*``.
 """
 
 from __future__ import annotations

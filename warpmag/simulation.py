@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-from .io_h5md import CHECKPOINT_NAME, CheckpointError, WriterH5MD, load_latest_checkpoint, save_checkpoint
+from .io.h5md import CHECKPOINT_NAME, CheckpointError, WriterH5MD, load_latest_checkpoint, save_checkpoint
+from .io.writer import Frame, Header
 from .model import build_model
 from .scene import Scene, SceneError, load_scene, parse_scene
 from .solver import SolverSoftDEM
@@ -270,9 +271,9 @@ class Simulation:
                     os.replace(self._damaged_checkpoint, self._damaged_checkpoint.with_name(self._damaged_checkpoint.name + ".damaged"))
                     self._damaged_checkpoint = None
                 if info is not None and traj.exists():
-                    writer = WriterH5MD(traj, self._semi_axes(), self.scene.text, run_info, resume_step=start)
+                    writer = WriterH5MD(traj, Header(self._semi_axes(), self.scene.text, run_info), resume_step=start)
                 else:
-                    writer = WriterH5MD(traj, self._semi_axes(), self.scene.text, run_info)
+                    writer = WriterH5MD(traj, Header(self._semi_axes(), self.scene.text, run_info))
                     fresh = True
             except (OSError, KeyError, ValueError) as exc:  # KeyError, ValueError: a damaged trajectory's layout
                 what = "cannot open" if info is not None and traj.exists() else "cannot write"
@@ -409,7 +410,7 @@ class Simulation:
         """Write the current state (or ``snap``, gathered with its ``stage_arrays`` for a
         checkpoint) as a frame, its observables and, with ``checkpoint``, a checkpoint."""
         snap = self._check_finite(snap)
-        writer.write_frame(snap)
+        writer.write_frame(Frame.from_snapshot(snap, writer.frame_count))
         if self.scene.output.observables:
             fid = self.fidelity(snap)
             if fid is not None:

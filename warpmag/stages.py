@@ -77,4 +77,24 @@ def build_stages(model: Model, control: Control, table=None) -> list[Stage]:
         if stage.name != name:
             raise ValueError(f"stage table: the builder of {name!r} returned the stage {stage.name!r}")
         stages.append(stage)
+    _share_neighbor_grid(stages)
     return stages
+
+
+SHARE_NEIGHBOR_GRID = True
+"""One hash grid per step: the contacts query the magnetic near field's grid (read when the
+stages are built; ``warpmag bench --grids own`` and ``tools/graph_replay.py --grid own`` turn it
+off to compare with a grid per stage)."""
+
+
+def _share_neighbor_grid(stages: list[Stage]) -> None:
+    """Let the contact stage query the magnetic near field's hash grid (built in the magnetic
+    stage's ``eval``, which runs first, over the same positions) instead of building its own:
+    one neighbour structure per step where a step has both."""
+    by_name = {s.name: s for s in stages}
+    mag, con = by_name.get("magnetics"), by_name.get("contacts")
+    if not SHARE_NEIGHBOR_GRID or mag is None or con is None or getattr(mag, "dipoles", None) is None:
+        return
+    if [s.name for s in stages].index("magnetics") > [s.name for s in stages].index("contacts"):
+        raise ValueError("stage table: the contacts share the magnetic stage's grid, so magnetics must come first")
+    con.share_grid(mag.dipoles)

@@ -3,7 +3,7 @@
 A rank's particles (owned and ghosts) occupy cells of the far-field lattice; the cells of its own
 columns hold exactly its owned particles (the columns are the lattice's cells in the plate's
 plane, and a particle is owned by the rank of its column), so the per-cell sums it computes for
-them (``kernels.dipole.compute_cell_dipoles``: moment, first and second moments, offsets, in id
+them (``kernels.far_field.compute_cell_dipoles``: moment, first and second moments, offsets, in id
 order) are the single-rank run's. :class:`CellExchange` gathers those own cells from every rank,
 sorts them by lattice key, and puts them in place of the rank's own occupied-cell list, with
 each particle's index into it; the global offset, the far field (``"cells"`` or ``"fft"``) and
@@ -130,7 +130,7 @@ def local_sentinel(d, local: dict, inside: np.ndarray) -> dict:
     if len(inside) and (~inside).any():
         j = int(np.nonzero(~inside)[0][0])
         return {k: v[j : j + 1] for k, v in local.items()}
-    from ..kernels import dipole as kd
+    from ..kernels import far_field as kf
 
     end = int(np.prod(np.asarray(d._dims, dtype=np.int64)))
     out = {}
@@ -140,6 +140,6 @@ def local_sentinel(d, local: dict, inside: np.ndarray) -> dict:
         if k == "_run_key":
             z[0] = end
         if k == "_cell_coord":
-            z[0] = int(kd.CELL_COORD_NONE)
+            z[0] = int(kf.CELL_COORD_NONE)
         out[k] = z
     return out

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io_h5md import CheckpointError, load_latest_checkpoint
+from ..io.h5md import CheckpointError, load_latest_checkpoint
 from ..scene import Scene, SceneError, load_scene
 from ..simulation import RunSummary, Simulation, SimulationError
 from ..state import Snapshot

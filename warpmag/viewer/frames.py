@@ -3,7 +3,7 @@
 * ``Trajectory``: one warpmag trajectory, re-opened read-only for every request so that a run
   still being written shows its new frames. Files are opened **without HDF5 file locking**: a
   running ``warpmag run`` holds the file open for writing, and a locking reader (as
-  ``warpmag.io_usd.read_h5md_frame`` is) is refused with "unable to lock file" until the run
+  ``warpmag.io.h5md.read_h5md_frame`` is) is refused with "unable to lock file" until the run
   ends. The writer flushes after every frame, so a frame counted in all three time series
   (position, orientation, step) is complete on disk.
 * ``encode_frame``: one frame as compact binary (the layout is in ``FRAME_MAGIC``'s note).

@@ -1,4 +1,4 @@
-"""USD export of filing trajectories (``UsdGeom.PointInstancer``).
+"""USD output of filing trajectories (``UsdGeom.PointInstancer``): :class:`WriterUSD`, format ``usd``.
 
 Stage layout (upAxis Z, metersPerUnit 1, one time code per written frame)::
 
@@ -22,19 +22,30 @@ then refers to them on disk, so ``WriterUSD`` saves every ``save_every`` frames 
 measured on 200,000 particles x 40 frames (160 MB of samples), resident memory grew by 190 MB
 with one save at the end and by 17 MB with a save per frame. ``.usda`` layers cannot do this
 (text is rewritten whole), so they are saved only on ``close()``; use them for small exports.
+
+USD itself (``pxr``, from usd-core) is imported when a stage is first written or a quaternion
+converted (``_import_pxr``), not with this module: ``warpmag.io`` imports every writer to
+register it, and reading or writing H5MD must not need USD.
 """
 
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, Vt
 
-from warpmag.drawing import RenderScene, read_h5md_scene
-from warpmag.io_h5md import h5md_frame_count, read_h5md_frame
+from warpmag.drawing import RenderScene
+from warpmag.io.writer import Frame, Header, Writer
 from warpmag.rotation import quat_rotate, quat_z_to
+
+Gf = Sdf = Usd = UsdGeom = UsdLux = UsdShade = Vt = None
+"""The ``pxr`` modules this file uses, set by :func:`_import_pxr`."""
+
+
+def _import_pxr() -> None:
+    """Import the ``pxr`` modules into this module's names (once; later calls cost a lookup)."""
+    global Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, Vt
+    from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, Vt
 
 
 # --------------------------------------------------------------------------------------------
@@ -52,6 +63,7 @@ def warp_quats_to_usd(orientations) -> Vt.QuathArray:
     ``FromNumpy`` without reordering (reordering to (w, x, y, z) here would swap w and z).
     ``tests/test_usd.py`` checks this through ``Gf.Quath.GetReal()`` / ``GetImaginary()``.
     """
+    _import_pxr()
     q = np.ascontiguousarray(np.asarray(orientations, dtype=np.float32).reshape(-1, 4).astype(np.float16))
     return Vt.QuathArray.FromNumpy(q)
 
@@ -249,32 +261,37 @@ def _add_sources(stage, scene: RenderScene, mats) -> None:
 # --------------------------------------------------------------------------------------------
 
 
-class WriterUSD:
-    """Stream filing frames into a USD stage as time samples of a ``PointInstancer``.
+class WriterUSD(Writer, format="usd", suffix=(".usdc", ".usd", ".usda")):
+    """Stream filing frames into a USD stage as time samples of a ``PointInstancer``, each
+    frame at its index as time code.
 
     ``.usdc`` (and ``.usd``) files are written as binary crate and saved every ``save_every``
     frames so memory stays bounded; ``.usda`` is saved on ``close()``.
 
     Args:
         path: Output file; the extension picks the format.
-        semi_axes: Semi-axes [m], shape (N, 3): the per-instance scales of a unit sphere.
-        scene: Plate and sources drawn as geometry (``None``: filings only).
+        header: The semi-axes [m] (the per-instance scales of a unit sphere) and the scene, whose
+            plate and sources are drawn as geometry (filings only without one).
         fps: Time codes per second (one time code per frame).
         save_every: Frames between saves of a crate layer.
 
     Example:
-        >>> with WriterUSD("run.usdc", axes, scene) as w:          # doctest: +SKIP
-        ...     for k, (pos, quat) in enumerate(frames):
-        ...         w.write_frame(k, pos, quat)
+        >>> with WriterUSD("run.usdc", read_header("trajectory.h5")) as w:   # doctest: +SKIP
+        ...     for frame in iter_frames("trajectory.h5"):
+        ...         w.write_frame(frame)
     """
 
-    def __init__(self, path, semi_axes, scene: RenderScene | None = None, fps: float = 24.0, save_every: int = 1):
-        self.path = Path(path)
+    description = "Blender, Houdini, Omniverse"
+
+    def __init__(self, path, header: Header, fps: float = 24.0, save_every: int = 1):
+        super().__init__(path, header)
+        _import_pxr()
+        scene = header.scene()
+        scene = None if scene is None else RenderScene.from_scene(scene)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._crate = self.path.suffix.lower() != ".usda"
         self._save_every = max(int(save_every), 1)
-        axes = np.asarray(semi_axes, dtype=np.float32).reshape(-1, 3)
-        self.particle_count = axes.shape[0]
+        axes = np.asarray(header.semi_axes, dtype=np.float32).reshape(-1, 3)
         self._axes_max = float(axes.max()) if axes.size else 0.0
         self._frames = 0
         self._t_lo = math.inf
@@ -344,34 +361,26 @@ class WriterUSD:
         dome = UsdLux.DomeLight.Define(stage, "/World/Lights/Dome")
         dome.CreateIntensityAttr(0.4)
 
-    def write_frame(self, time_code: float, positions, orientations, step: int | None = None, time: float | None = None) -> None:
-        """Author one frame's time samples.
-
-        Args:
-            time_code: USD time code of the frame (frames are usually 0, 1, 2, ...).
-            positions: Centres [m], shape (N, 3).
-            orientations: Warp quaternions (x, y, z, w), body to world, shape (N, 4).
-            step: Simulation step (stored as ``warpmag:step``), optional.
-            time: Simulation time [s] (stored as ``warpmag:time``), optional.
-        """
+    def write_frame(self, frame: Frame) -> None:
+        """Author one frame's time samples at time code ``frame.index``: positions,
+        orientations, extent, and its step and time (``warpmag:step``, ``warpmag:time``)."""
         if self._closed:
             raise RuntimeError("WriterUSD is closed")
-        pos = np.ascontiguousarray(np.asarray(positions, dtype=np.float32).reshape(-1, 3))
+        pos = np.ascontiguousarray(np.asarray(frame.positions, dtype=np.float32).reshape(-1, 3))
         if pos.shape[0] != self.particle_count:
             raise ValueError(f"{pos.shape[0]} positions for {self.particle_count} particles")
-        tc = Usd.TimeCode(float(time_code))
+        time_code = float(frame.index)
+        tc = Usd.TimeCode(time_code)
         self._positions.Set(Vt.Vec3fArray.FromNumpy(pos), tc)
-        self._orientations.Set(warp_quats_to_usd(orientations), tc)
+        self._orientations.Set(warp_quats_to_usd(frame.orientations), tc)
         if pos.shape[0]:
             lo = pos.min(0) - self._axes_max
             hi = pos.max(0) + self._axes_max
             self._extent.Set(Vt.Vec3fArray([Gf.Vec3f(*lo.tolist()), Gf.Vec3f(*hi.tolist())]), tc)
-        if step is not None:
-            self._step.Set(int(step), tc)
-        if time is not None:
-            self._time.Set(float(time), tc)
-        self._t_lo = min(self._t_lo, float(time_code))
-        self._t_hi = max(self._t_hi, float(time_code))
+        self._step.Set(int(frame.step), tc)
+        self._time.Set(float(frame.time), tc)
+        self._t_lo = min(self._t_lo, time_code)
+        self._t_hi = max(self._t_hi, time_code)
         self.stage.SetStartTimeCode(self._t_lo)
         self.stage.SetEndTimeCode(self._t_hi)
         self._frames += 1
@@ -385,39 +394,3 @@ class WriterUSD:
         self.stage.GetRootLayer().Save()
         self._closed = True
         self.stage = None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-
-def export_usd(h5_path, usd_path, scene: RenderScene | None = None, frames=None, fps: float = 24.0, progress: bool = False) -> Path:
-    """Convert an H5MD filings trajectory to USD, one frame at a time.
-
-    Args:
-        h5_path: H5MD file in warpmag's layout.
-        usd_path: Output ``.usdc`` / ``.usd`` (binary) or ``.usda`` (text).
-        scene: Geometry to draw; default the file's ``/parameters/scene`` TOML, if any.
-        frames: Frame indices to export (default all); each frame index is its time code.
-        fps: Time codes per second.
-        progress: Show a progress bar over the frames (tqdm, on stderr).
-
-    Returns:
-        The output path.
-    """
-    count = h5md_frame_count(h5_path)
-    frames = range(count) if frames is None else [int(f) % count for f in frames]
-    if scene is None:
-        scene = read_h5md_scene(h5_path)
-    _, _, axes, _, _ = read_h5md_frame(h5_path, 0)
-    with WriterUSD(usd_path, axes, scene, fps=fps) as writer:
-        if progress:
-            from tqdm import tqdm
-
-            frames = tqdm(frames, total=len(frames), desc=f"exporting {Path(h5_path).name}", unit="frame", dynamic_ncols=True, mininterval=0.5)
-        for f in frames:
-            pos, quat, _, step, time = read_h5md_frame(h5_path, f)
-            writer.write_frame(f, pos, quat, step=step, time=time)
-    return Path(usd_path)

@@ -1,4 +1,5 @@
-"""H5MD 1.1 trajectory output and reading (whole or one frame), and the restart checkpoint.
+"""H5MD 1.1 trajectories (the run's output: :class:`WriterH5MD`, format ``h5md``), their
+readers (whole, one frame, frame by frame, the header), and the restart checkpoint.
 
 Trajectory layout (``trajectory.h5``)::
 
@@ -32,9 +33,25 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .state import Snapshot
+from ..state import Snapshot
+from .writer import Frame, Header, Writer, scene_overrides
 
-__all__ = ["WriterH5MD", "read_trajectory", "save_checkpoint", "load_checkpoint", "load_latest_checkpoint", "CheckpointError", "TIME_SERIES"]
+__all__ = [
+    "WriterH5MD",
+    "read_trajectory",
+    "read_header",
+    "read_frame",
+    "iter_frames",
+    "frame_indices",
+    "read_h5md_frame",
+    "h5md_frame_count",
+    "read_scene",
+    "save_checkpoint",
+    "load_checkpoint",
+    "load_latest_checkpoint",
+    "CheckpointError",
+    "TIME_SERIES",
+]
 
 TIME_SERIES = {"position": (3, "m"), "orientation": (4, ""), "moment": (3, "A m2")}
 
@@ -69,27 +86,28 @@ def ensure_room(file: Path, needed: int):
 
 
 def _version() -> str:
-    from . import __version__
+    from .. import __version__
 
     return __version__
 
 
-class WriterH5MD:
-    """Appends frames to an H5MD 1.1 file.
+class WriterH5MD(Writer, format="h5md", suffix=(".h5", ".h5md")):
+    """Appends frames to an H5MD 1.1 file (a run's ``trajectory.h5``).
 
     Args:
         path: the ``.h5`` file.
-        semi_axes: (N, 3) semi-axes, written once.
-        scene_text: the scene's TOML source, stored in ``/parameters/scene``.
-        run_info: scalar settings stored as attributes of ``/parameters/run``.
+        header: its semi-axes (written once), scene text (``/parameters/scene``) and run
+            settings (attributes of ``/parameters/run``).
         resume_step: when given, open the existing file and drop any frame after this step
             (frames written after the checkpoint that a resumed run will write again).
     """
 
-    def __init__(self, path, semi_axes: np.ndarray, scene_text: str, run_info: dict, resume_step: int | None = None):
-        self.path = Path(path)
+    description = "warpmag's own trajectory"
+
+    def __init__(self, path, header: Header, resume_step: int | None = None):
+        super().__init__(path, header)
+        semi_axes = header.semi_axes
         n = len(semi_axes)
-        self.particle_count = n
         if resume_step is not None:
             self.f = h5py.File(self.path, "r+")
             grp = self.f["particles/filings"]
@@ -130,9 +148,10 @@ class WriterH5MD:
             sa = grp.create_dataset("semi_axes", data=np.asarray(semi_axes, dtype=np.float32))
             sa.attrs["unit"] = "m"
             par = f.create_group("parameters")
-            par.create_dataset("scene", data=scene_text, dtype=h5py.string_dtype("utf-8"))
+            if header.scene_text is not None:
+                par.create_dataset("scene", data=header.scene_text, dtype=h5py.string_dtype("utf-8"))
             run = par.create_group("run")
-            for k, v in run_info.items():
+            for k, v in header.run_info.items():
                 run.attrs[k] = v
             f.close()
         except BaseException:
@@ -149,11 +168,11 @@ class WriterH5MD:
     def frame_count(self) -> int:
         return int(self.f["particles/filings/position/step"].shape[0])
 
-    def write_frame(self, snap: Snapshot):
-        """Append one frame and flush it to disk (``OSError`` before writing anything if it would
-        not fit: ``ensure_room``)."""
+    def write_frame(self, frame: Frame):
+        """Append one frame (after the last; ``frame.index`` is not used) and flush it to disk
+        (``OSError`` before writing anything if it would not fit: ``ensure_room``)."""
         grp = self.f["particles/filings"]
-        data = {"position": snap.positions, "orientation": snap.orientations, "moment": snap.moments}
+        data = {"position": frame.positions, "orientation": frame.orientations, "moment": frame.moments}
         ensure_room(self.path, sum(np.asarray(a, dtype=np.float32).nbytes + 16 for a in data.values()) + 4096)
         for name, arr in data.items():
             g = grp[name]
@@ -161,8 +180,8 @@ class WriterH5MD:
             for ds in ("value", "step", "time"):
                 g[ds].resize(t + 1, axis=0)
             g["value"][t] = arr
-            g["step"][t] = snap.step
-            g["time"][t] = snap.time
+            g["step"][t] = frame.step
+            g["time"][t] = frame.time
         self.f.flush()
 
     def write_observables(self, step: int, time: float, values: dict):
@@ -187,12 +206,6 @@ class WriterH5MD:
         if self.f is not None:
             self.f.close()
             self.f = None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
 
 def read_trajectory(path) -> dict:
@@ -220,6 +233,39 @@ def _step_time(group, frame: int, name: str):
     return ds[frame]
 
 
+def _frame_index(group, frame: int, path) -> int:
+    """``frame`` (negative counts from the end) as an index into the file's frames; IndexError outside them."""
+    count = group["position/value"].shape[0]
+    if not -count <= frame < count:
+        raise IndexError(f"frame {frame} out of range for {count} frames in {path}")
+    return frame % count
+
+
+def _indices(group, frames, path) -> list[int]:
+    if frames is None:
+        return list(range(group["position/value"].shape[0]))
+    return [_frame_index(group, int(k), path) for k in frames]
+
+
+def _pose(group, k: int):
+    """Positions, orientations (float32), step and time of frame ``k``."""
+    pos = np.asarray(group["position/value"][k], dtype=np.float32)
+    quat = np.asarray(group["orientation/value"][k], dtype=np.float32)
+    return pos, quat, int(_step_time(group["position"], k, "step")), float(_step_time(group["position"], k, "time"))
+
+
+def _read_frame(group, k: int) -> Frame:
+    pos, quat, step, time = _pose(group, k)
+    mom = np.asarray(group["moment/value"][k], dtype=np.float32) if "moment/value" in group else np.zeros_like(pos)
+    return Frame(index=k, step=step, time=time, positions=pos, orientations=quat, moments=mom)
+
+
+def _semi_axes(group) -> np.ndarray:
+    node = group["semi_axes"]
+    axes = node["value"][0] if isinstance(node, h5py.Group) else node[()]
+    return np.asarray(axes, dtype=np.float32)
+
+
 def read_h5md_frame(path, frame: int):
     """Read one frame of an H5MD filings trajectory.
 
@@ -233,17 +279,42 @@ def read_h5md_frame(path, frame: int):
     """
     with h5py.File(path, "r") as f:
         g = f["particles/filings"]
-        count = g["position/value"].shape[0]
-        if not -count <= frame < count:
-            raise IndexError(f"frame {frame} out of range for {count} frames in {path}")
-        frame = frame % count
-        pos = np.asarray(g["position/value"][frame], dtype=np.float32)
-        quat = np.asarray(g["orientation/value"][frame], dtype=np.float32)
-        axes_node = g["semi_axes"]
-        axes = axes_node["value"][0] if isinstance(axes_node, h5py.Group) else axes_node[()]
-        step = int(_step_time(g["position"], frame, "step"))
-        time = float(_step_time(g["position"], frame, "time"))
-    return pos, quat, np.asarray(axes, dtype=np.float32), step, time
+        pos, quat, step, time = _pose(g, _frame_index(g, frame, path))
+        axes = _semi_axes(g)
+    return pos, quat, axes, step, time
+
+
+def read_frame(path, frame: int) -> Frame:
+    """One frame of a trajectory as the :class:`Frame` writers take (negative counts from the end;
+    moments zero in a file without them)."""
+    with h5py.File(path, "r") as f:
+        g = f["particles/filings"]
+        return _read_frame(g, _frame_index(g, frame, path))
+
+
+def frame_indices(path, frames=None) -> list[int]:
+    """The indices of ``frames`` (default all; negative count from the end) in the trajectory;
+    IndexError for one outside it."""
+    with h5py.File(path, "r") as f:
+        return _indices(f["particles/filings"], frames, path)
+
+
+def iter_frames(path, frames=None):
+    """The trajectory's frames in turn (``frames`` as in :func:`frame_indices`) as
+    :class:`Frame`\\ s, the file opened once."""
+    with h5py.File(path, "r") as f:
+        g = f["particles/filings"]
+        for k in _indices(g, frames, path):
+            yield _read_frame(g, k)
+
+
+def read_header(path) -> Header:
+    """What a writer is opened with, from a trajectory: its semi-axes, scene text and run
+    settings (``/parameters/run``), and the path as the source."""
+    with h5py.File(path, "r") as f:
+        axes = _semi_axes(f["particles/filings"])
+        info = dict(f["parameters/run"].attrs) if "parameters/run" in f else {}
+        return Header(semi_axes=axes, scene_text=_scene_text(f), run_info=info, source=path)
 
 
 def _scene_text(f: h5py.File) -> str | None:
@@ -269,17 +340,14 @@ def read_scene_text(path) -> str | None:
 
 def read_scene_overrides(path) -> dict:
     """The run's ``-o`` overrides (``/parameters/run`` attribute ``scene_overrides``; {} if none)."""
-    import json
-
     with h5py.File(path, "r") as f:
-        raw = f["parameters/run"].attrs.get("scene_overrides", "{}") if "parameters/run" in f else "{}"
-    return json.loads(raw.decode("utf-8") if isinstance(raw, bytes) else str(raw))
+        return scene_overrides(f["parameters/run"].attrs if "parameters/run" in f else {})
 
 
 def read_scene(path):
     """The ``Scene`` a trajectory was run with: ``/parameters/scene`` with the run's overrides
     (``read_scene_overrides``) applied; errors name the file."""
-    from .scene import SceneError, parse_scene
+    from ..scene import SceneError, parse_scene
 
     text = read_scene_text(path)
     if text is None:
