@@ -51,7 +51,7 @@ def _time(fn, device, repeat):
 
 def run_case(n: int, aspect: float, spread: float, device: str, repeat: int, seed: int = 42, order: str = "lattice", jitter: float = 10.0) -> dict:
     import warpmag
-    from warpmag.contacts import CONTACT_METHODS
+    from warpmag.stages.contacts import CONTACT_METHODS
     from warpmag.geometry import ellipsoid_overlap
     from warpmag.kernels import contact as kcontact
     from warpmag.kernels import reference as kref

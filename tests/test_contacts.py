@@ -8,7 +8,8 @@ from scipy.spatial.transform import Rotation
 import warp as wp
 
 import warpmag
-from warpmag.contacts import ColliderStage, ContactStage
+from warpmag.stages.colliders import ColliderStage
+from warpmag.stages.contacts import ContactStage
 from warpmag.kernels import colliders as kcol
 from warpmag.model import ellipsoid_mass_properties
 from warpmag.reference.contacts import use_one_kernel_contacts
@@ -518,7 +519,7 @@ def test_runs_repeat_bit_for_bit(device):
 
 def test_hash_grid_dims_cover_the_plate_and_do_not_change_the_forces(device):
     """The contact grid spans the plate (no aliasing); an aliased grid gives the same forces."""
-    from warpmag.contacts import hash_grid_dims
+    from warpmag.stages.contacts import hash_grid_dims
 
     assert hash_grid_dims((0.1, 0.07), 1e-3)[:2] == (102, 72)
     nx, ny, nz = hash_grid_dims((2.0, 2.0), 1e-4)  # 4e8 cells wanted: capped, still square
@@ -664,7 +665,7 @@ def test_contact_lists_refuse_an_impossible_capacity(device, monkeypatch):
 
 def test_list_capacity_refuses_int32_overflow():
     """n x slots list entries past the int32 index range are refused with the numbers, before allocation."""
-    from warpmag.contacts import check_list_capacity
+    from warpmag.stages.contacts import check_list_capacity
 
     check_list_capacity(10_000_000, 32)  # the 1e7 case at the default sizes fits
     with pytest.raises(ValueError, match="exceeds the int32 index range"):

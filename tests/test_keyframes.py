@@ -282,7 +282,8 @@ def test_step_reads_no_scene(device):
 
 
 def test_old_import_paths():
-    from warpmag import contacts, magnetics, mass_scaling, plate, solver, stages
+    from warpmag import solver, stages
+    from warpmag.stages import contacts, magnetics, mass_scaling, plate
 
     assert solver.PlateStage is plate.PlateStage is stages.PlateStage
     assert solver.MassScaling is mass_scaling.MassScaling

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from warpmag.bench import scaled_scene
-from warpmag.contacts import ContactStage, check_list_capacity, hash_grid_dims
+from warpmag.stages.contacts import ContactStage, check_list_capacity, hash_grid_dims
 from warpmag.dipole import _GRID_CELLS_MAX, DipoleInteractions
-from warpmag.magnetics import magnetic_domain
+from warpmag.stages.magnetics import magnetic_domain
 from warpmag.simulation import Simulation
 
 INT32_MAX = 2**31 - 1

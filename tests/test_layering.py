@@ -149,15 +149,22 @@ def test_no_import_cycles():
     assert cycles(import_graph()) == KNOWN_CYCLES
 
 
+# what the stages (warpmag/stages/) must never import: the layers above the solver
+STAGES_NEVER = ("warpmag.cli", "warpmag.simulation", "warpmag.distributed", "warpmag.io", "warpmag.render", "warpmag.viewer", "warpmag.figures", "warpmag.bench")
+
+
 def test_layering_rules():
-    """Kernels import no host code, the renderer no CLI, the I/O modules no renderer, production
-    modules no reference."""
+    """Kernels import no host code, the stages nothing above the solver (CLI, run, I/O,
+    pictures), the renderer no CLI, the I/O modules no renderer, production modules no
+    reference."""
     g = import_graph()
     bad = []
     for mod, deps in g.items():
         for d in deps:
             if mod.startswith("warpmag.kernels") and not d.startswith("warpmag.kernels"):
                 bad.append(f"{mod} -> {d} (device code importing host code)")
+            if mod.startswith("warpmag.stages") and d.startswith(STAGES_NEVER):
+                bad.append(f"{mod} -> {d} (a stage importing what runs it)")
             if mod.startswith("warpmag.render") and d.startswith("warpmag.cli"):
                 bad.append(f"{mod} -> {d} (renderer importing the CLI)")
             if (mod == IO_PACKAGE or mod.startswith(IO_PACKAGE + ".")) and d.startswith("warpmag.render"):
@@ -184,7 +191,7 @@ def test_the_production_path_loads_no_reference_and_no_host_fft():
     scipy the references use (``scipy.fft``, ``scipy.optimize``). Production does use
     ``scipy.spatial`` (``cKDTree`` in ``strew`` and ``metrics``), so scipy itself is loaded."""
     code = (
-        "import sys, warpmag.simulation, warpmag.dipole, warpmag.lattice_fft, warpmag.magnetics, warpmag.metrics\n"
+        "import sys, warpmag.simulation, warpmag.dipole, warpmag.lattice_fft, warpmag.stages.magnetics, warpmag.metrics\n"
         "bad = sorted(m for m in sys.modules if m.startswith(('warpmag.reference', 'warpmag.kernels.reference',"
         " 'scipy.fft', 'scipy.optimize')))\n"
         "assert bad == [], bad\n"

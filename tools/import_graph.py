@@ -25,7 +25,8 @@ PARTS = [  # (prefix, colour, legend)
     ("warpmag.distributed", "#8172b3", "distributed"),
     ("warpmag.io", "#55a868", "I/O"),
     ("warpmag.cli", "#c44e52", "CLI"),
-    ("warpmag", "#8c8c8c", "host core (scene, model, stages, solver, simulation)"),
+    ("warpmag.stages", "#64b5cd", "stages"),
+    ("warpmag", "#8c8c8c", "host core (scene, model, solver, simulation)"),
 ]
 
 

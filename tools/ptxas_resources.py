@@ -114,7 +114,7 @@ def _factory_targets(name: str, pymod, fft_sizes) -> list[Target]:
     """Kernels the simulation builds through factories (module="unique"), instantiated as it does."""
     targets = []
     if name == "contact":
-        from warpmag.contacts import CONTACT_METHODS
+        from warpmag.stages.contacts import CONTACT_METHODS
         from warpmag.kernels.ellipsoid import CONTACT_METHOD_DEPTH
 
         for measure, code in CONTACT_METHODS.items():

@@ -7,7 +7,7 @@ stage's per-particle fields, the far field's cell arrays and FFT lattice, select
 scaling) and the host memory the run takes (strewing, the frames and observables each frame
 writes, the far field's kernel spectra), plus the final picture when it is rendered. It reads
 only the scene: no strewing, no Warp allocation. The sizes follow the allocations in
-``warpmag/contacts.py``, ``warpmag/magnetics.py``, ``warpmag/dipole.py`` and
+``warpmag/stages/contacts.py``, ``warpmag/stages/magnetics.py``, ``warpmag/dipole.py`` and
 ``warpmag/lattice_fft.py``; ``tests/test_resources.py`` holds them to what a built simulation
 really holds (within 3 %, in total and per particle), so a change there that grows the arrays
 shows up. Contact lists that grow during a run (a pile denser than their defaults) are counted at
@@ -123,7 +123,7 @@ def _contacts_share_grid(scene, n: int) -> bool:
 
 
 def _contact_grid_cells(scene, a_max: float) -> int:
-    from .contacts import hash_grid_dims
+    from .stages.contacts import hash_grid_dims
 
     return int(np.prod(hash_grid_dims(scene.plate.size, 2.0 * a_max)))
 
@@ -197,12 +197,12 @@ def estimate_memory(scene, particles: int | None = None, device: str = "cpu", re
         # warpmag.reorder: sort keys and values (2n each), the inverse permutation, and one
         # scratch array per distinct per-particle (dtype, shape): vec3, quat, float, int32 and
         # the contact history's (n, k) float, vec3 and int32 lists
-        from .contacts import ContactStage as C
+        from .stages.contacts import ContactStage as C
 
         k = C.history_slots if scene.physics.contacts else 0
         dev["particle sorting"] = n * (5 * _I32 + _VEC3 + _QUAT + _F32 + _I32 + k * (_F32 + _VEC3 + _I32))
     if scene.physics.contacts and n > 1:
-        from .contacts import ContactStage as C
+        from .stages.contacts import ContactStage as C
 
         k, p, nb = C.history_slots, C.pair_slots, C.neighbor_slots
         per = _I32 + k * (_I32 + _F32 + _VEC3) + nb * _I32 + _I32 + p * _I32 + 3 * _I32 + 2 * p * _I32 + p * (3 * _VEC3 + _F32 + _VEC3 + _F32)

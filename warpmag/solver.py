@@ -33,9 +33,9 @@ import warp as wp
 
 from .control import Control
 from .kernels import integrate as kint
-from .mass_scaling import MassScaling, contact_masses  # noqa: F401  (re-exported: imported from here too)
+from .stages.mass_scaling import MassScaling, contact_masses  # noqa: F401  (re-exported: imported from here too)
 from .model import Model
-from .plate import PlateStage  # noqa: F401  (re-exported)
+from .stages.plate import PlateStage  # noqa: F401  (re-exported)
 from .stages import Stage, build_stages
 from .state import State
 

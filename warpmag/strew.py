@@ -100,8 +100,8 @@ def lowest_offset(quat: np.ndarray, axes: np.ndarray) -> np.ndarray:
 
 def collider_overlaps(pos: np.ndarray, axes: np.ndarray, scene: Scene) -> np.ndarray:
     """Boolean (n,): the particle's bounding sphere (radius a) reaches into one of the scene's
-    colliders (``warpmag.contacts.collider_arrays``: capsules, cylinders, boxes)."""
-    from .contacts import collider_arrays  # the contact module imports the Warp kernels
+    colliders (``warpmag.stages.colliders.collider_arrays``: capsules, cylinders, boxes)."""
+    from .stages.colliders import collider_arrays  # the stage module imports the Warp kernels
 
     col = collider_arrays(scene)
     bad = np.zeros(len(pos), dtype=bool)

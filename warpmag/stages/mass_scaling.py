@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import warp as wp
 
-from .kernels import integrate as kint
-from .model import Model
+from ..kernels import integrate as kint
+from ..model import Model
 
 __all__ = ["MassScaling", "contact_masses"]
 

@@ -20,8 +20,8 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .kernels import magnetic_forces as kmag
-from .particles import demag_factors
+from ..kernels import magnetic_forces as kmag
+from ..particles import demag_factors
 
 __all__ = ["MagneticStage", "build_magnetic_stage", "magnetic_domain"]
 
@@ -51,7 +51,7 @@ class MagneticStage:
     """The applied field's time dependence is the control's (``Control.time_dependent``)."""
 
     def __init__(self, model, control, config):
-        from .dipole import DipoleInteractions
+        from ..dipole import DipoleInteractions
 
         self.model = model
         self.control = control
@@ -95,7 +95,7 @@ class MagneticStage:
                 self.offsets = wp.zeros(n, dtype=wp.vec3, device=dev)
                 self.dipoles.charge_offsets = self.offsets
                 # charges smeared over CHARGE_SMEAR x the minor semi-axis (kernels/dipole_charges.py)
-                from .kernels import dipole_charges as kdc
+                from ..kernels import dipole_charges as kdc
 
                 rho = float(kdc.CHARGE_SMEAR) * model.semi_axes_np.min(axis=1)
                 self.smear = wp.array(rho.astype(np.float32), dtype=float, device=dev)
@@ -206,7 +206,7 @@ class MagneticStage:
         )
 
     def _update_offsets(self, model, state):
-        from .kernels import dipole_charges as kdc
+        from ..kernels import dipole_charges as kdc
 
         wp.launch(
             kdc.compute_charge_offsets,
@@ -218,7 +218,7 @@ class MagneticStage:
 
     def _charge_wrench(self, model, state):
         """Near pairs by the charge model, external and far field on the centred moment."""
-        from .kernels import near_field as knf
+        from ..kernels import near_field as knf
 
         d = self.dipoles
         use_far = d.far_field != "none"
@@ -305,7 +305,7 @@ def build_magnetic_stage(model, control=None) -> MagneticStage | None:
     if not scene.physics.magnetism or not scene.sources or model.particle_count == 0:
         return None
     if control is None:
-        from .control import Control
+        from ..control import Control
 
         control = Control.from_model(model, scene.simulation.dt)
     return MagneticStage(model, control, scene.magnetics)

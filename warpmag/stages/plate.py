@@ -6,10 +6,10 @@ import math
 
 import warp as wp
 
-from .kernels import plate as kplate
+from ..kernels import plate as kplate
 from .mass_scaling import contact_masses
-from .model import Model
-from .state import State
+from ..model import Model
+from ..state import State
 
 __all__ = ["PlateStage", "build_plate_stage"]
 

@@ -7,9 +7,14 @@ kernels only. It reads its configuration from the scene once, when it is built (
 each entry's builder returns the stage, or ``None`` when the scene leaves it out (a physics
 switched off, no sources, no colliders, a single particle), so a left-out stage costs nothing.
 
-The stage classes live next to their kernels' launchers: :class:`~warpmag.magnetics.MagneticStage`,
-:class:`~warpmag.contacts.ContactStage`, :class:`~warpmag.contacts.ColliderStage`,
-:class:`~warpmag.plate.PlateStage`.
+One module of this package per stage, each with its builder: ``magnetics``
+(:class:`~warpmag.stages.magnetics.MagneticStage`), ``contacts``
+(:class:`~warpmag.stages.contacts.ContactStage`), ``colliders``
+(:class:`~warpmag.stages.colliders.ColliderStage`), ``plate``
+(:class:`~warpmag.stages.plate.PlateStage`); ``mass_scaling`` holds the selective mass scaling
+the contact stages and the integrator share. The engines the stages drive and that also serve on
+their own live beside the package: ``warpmag.dipole`` (near and far field) and
+``warpmag.lattice_fft`` (the far field's FFT).
 """
 
 from __future__ import annotations
@@ -18,12 +23,13 @@ from typing import Callable, Protocol, runtime_checkable
 
 import warp as wp
 
-from .contacts import ColliderStage, ContactStage, build_collider_stage, build_contact_stage
-from .control import Control
+from .colliders import ColliderStage, build_collider_stage
+from .contacts import ContactStage, build_contact_stage
+from ..control import Control
 from .magnetics import MagneticStage, build_magnetic_stage
-from .model import Model
+from ..model import Model
 from .plate import PlateStage, build_plate_stage
-from .state import State
+from ..state import State
 
 __all__ = ["Stage", "STAGES", "build_stages", "MagneticStage", "ContactStage", "ColliderStage", "PlateStage"]
 
