@@ -330,6 +330,10 @@ def test_view_command_serves_until_ctrl_c(run_dir):
         url = line.split(" at ")[1].split()[0]
         assert json.loads(get(url + "api/frames")[2]) == {"frames": 4, "particles": 200}
         assert b"<canvas" in get(url)[2]
+        # what the server prepares in the background (the scene, the last frame): a stop waits
+        # for that preparation (it may hold h5py's lock), which on a cold kernel cache compiles
+        # Warp kernels for longer than the stop's timeout below; asked for here, it is done
+        assert get(url + "api/scene")[0] == 200 and get(url + "api/frame/-1")[0] == 200
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=20)
     finally:
