@@ -142,3 +142,44 @@ def test_launch_bytes_count_the_arrays_of_struct_arguments():
     assert [a.shape for a in launch_arrays(cells)] == [(4,), (4,), (4, 3)]
     (only,) = launch_arrays(pos)
     assert only is pos and launch_arrays(3) == [] and launch_arrays(wp.vec3i(1, 2, 3)) == []
+
+
+def test_scaling_layer_tiled_from_a_run(tmp_path, device):
+    """``bench --scaling --from-run``: the resting filings of a run's last frame tiled without
+    overlap between tiles (each tile an exact shifted copy, nearest tiles first), and the case
+    runs on it."""
+    import json
+
+    from warpmag.bench import main
+    from warpmag.bench_scaling import layer_from_run
+    from warpmag.cli import main as cli_main
+    from warpmag.io.h5md import read_h5md_frame
+
+    run = tmp_path / "run"
+    args = ["run", "bar_magnet", "--particles", "40", "--steps", "20", "--frames", "2", "--out", str(run), "--no-usd", "--no-render", "--quiet", "--device", device]
+    args += ["-o", "strew.x=[-0.0315, -0.0285]", "-o", "strew.y=[-0.0015, 0.0015]", "-o", "strew.height=[0.03e-3, 0.1e-3]"]
+    assert cli_main(args) == 0
+    traj = run / "trajectory.h5"
+    p0, q0, a0, _, _ = read_h5md_frame(traj, -1)
+    scene = scaled_scene("bar_magnet", 100)
+    pos, quat, axes = layer_from_run(traj, scene, 100)
+    m = len(p0)
+    assert pos.shape == (100, 3) and m == 40  # every filing rests on the plate after 20 steps
+    for t in range(100 // m + 1):  # tile t: the run's filings shifted in-plane, nothing else changed
+        rows = slice(t * m, min(100, (t + 1) * m))
+        k = rows.stop - rows.start
+        shift = pos[rows] - p0[:k]
+        np.testing.assert_allclose(shift, np.broadcast_to(shift[0], shift.shape), atol=1e-9)
+        assert shift[0, 2] == pytest.approx(0.0, abs=1e-9)
+        np.testing.assert_array_equal(quat[rows], q0[:k])
+        np.testing.assert_array_equal(axes[rows], a0[:k])
+    tile = np.repeat(np.arange(3), m)[:100]
+    d = np.linalg.norm(pos[:, None, :2] - pos[None, :, :2], axis=2)
+    other = tile[:, None] != tile[None, :]
+    assert d[other].min() > float(a0.max())  # tiles apart by more than a semi-axis
+    # tile 0 at the plate's centre, the next ones around it
+    assert np.linalg.norm(pos[:m, :2].mean(axis=0)) < np.linalg.norm(pos[m : 2 * m, :2].mean(axis=0))
+    out = tmp_path / "tiled.json"
+    assert main(["--scaling", "--sizes", "100", "--steps", "2", "--device", device, "--from-run", str(traj), "--output", str(out)]) == 0
+    (r,) = json.loads(out.read_text())
+    assert r["n"] == 100 and r["layer"].startswith("tiled from") and r["step_ms"] > 0

@@ -78,6 +78,7 @@ def main(argv=None) -> int:
     p.add_argument("--density", type=float, default=1.0, help="scaling cases: rows of chains per width, times the scene's density")
     p.add_argument("--order", choices=["shuffled", "rows"], default="shuffled", help="scaling cases: particle order in memory (shuffled: as strewn)")
     p.add_argument("--sort-every", type=int, default=0, help="scaling cases: sort the particles in memory every K steps (0: never)")
+    p.add_argument("--from-run", metavar="TRAJECTORY", help="scaling cases: tile the resting filings of this run's last frame (a settled layer) instead of laying chains")
     p.add_argument("--grids", choices=["shared", "own"], default="shared", help="contacts query the magnetic near field's hash grid (shared, as a run does) or build their own (own: two grids per step, for comparison)")
     p.add_argument("--format", choices=["human", "json"], default="human")
     p.add_argument("--output", "--json", dest="output", help="also write the JSON results here")
@@ -96,7 +97,7 @@ def main(argv=None) -> int:
             print("warpmag bench: on the CPU the scaling cases run at 1e3 and 1e4 filings (--sizes to choose)", file=sys.stderr)
         results = []
         for n in sizes:
-            results.append(run_scaling_case(n, device, steps=a.steps or (5 if on_cpu else 50), density=a.density, order=a.order, sort_every=a.sort_every))
+            results.append(run_scaling_case(n, device, steps=a.steps or (5 if on_cpu else 50), density=a.density, order=a.order, sort_every=a.sort_every, from_run=a.from_run))
             results[-1]["provenance"]["command"] = command
             if a.output:  # written after every case: a later case that runs out of memory keeps the earlier ones
                 with open(a.output, "w") as f:

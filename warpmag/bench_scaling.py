@@ -25,7 +25,10 @@ Not yet a settled layer: the laid chains relax within tens of steps (at 1e4 fili
 2026-12-22: touching partners per filing 1.97 after 10 steps, 0.15 after 70; pairs past the
 capsule test 1.0 and 0.39), with or without a 5 mT holding field along the chains and with
 overlaps from 2 % down to 0.01 % of c; the report gives both counts (``*_start`` and at the
-end). A layer taken from a settled run is the fix, left open.
+end). ``--from-run TRAJECTORY`` takes a settled layer instead: the resting filings of a run's
+last frame tiled over the grown plate (:func:`layer_from_run`; ``benchmarks/gpu_session.sh
+settled`` runs bar_magnet at full size and tiles it to 1e6 and 1e7). How still that layer stays
+while timed is not measured yet (it needs a settled full-size run: minutes on a GPU).
 """
 
 from __future__ import annotations
@@ -79,6 +82,41 @@ def settled_layer(scene, n: int, seed: int = 0, density: float = 1.0, order: str
         perm = rng.permutation(n)
         pos, quat, axes = pos[perm], quat[perm], axes[perm]
     return pos, quat, axes
+
+
+def layer_from_run(trajectory, scene, n: int):
+    """Positions, quaternions (x, y, z, w) and semi-axes of ``n`` filings tiled from a run's last
+    frame: the filings resting on the plate (centre below plate z + 2 of their largest semi-axis)
+    are copied on a square lattice of tiles, each shifted by the run's strewing region (the
+    bounding box of the resting filings, plus one largest semi-axis of gap), tiles taken in order
+    of distance from the plate's centre, and the first ``n`` filings kept. The copies keep the
+    run's chains, piles and resting overlaps, so the layer is settled where the laid chains of
+    :func:`settled_layer` relax; far from the magnet the tiles rest in a weaker field (the scene
+    grows its plate, not its magnet). Deterministic for a given trajectory."""
+    from .io.h5md import read_h5md_frame
+
+    pos, quat, axes, _, _ = read_h5md_frame(trajectory, -1)
+    pos, quat, axes = (np.asarray(a, dtype=np.float64) for a in (pos, quat, axes))
+    z0 = float(scene.plate.z)
+    rest = pos[:, 2] < z0 + 2.0 * axes.max(axis=1)
+    if not rest.any():
+        raise ValueError(f"{trajectory}: no filing rests on the plate in its last frame (nothing to tile)")
+    pos, quat, axes = pos[rest], quat[rest], axes[rest]
+    gap = float(axes.max())
+    lo, hi = pos[:, :2].min(axis=0) - 0.5 * gap, pos[:, :2].max(axis=0) + 0.5 * gap
+    size = hi - lo
+    centre = 0.5 * (lo + hi)
+    k = int(np.ceil(np.sqrt(n / len(pos)))) + 1
+    tiles = [(i, j) for i in range(-k, k + 1) for j in range(-k, k + 1)]
+    tiles.sort(key=lambda t: (t[0] ** 2 + t[1] ** 2, t[0], t[1]))
+    need = int(np.ceil(n / len(pos)))
+    out = []
+    for i, j in tiles[:need]:
+        shift = np.array([i * size[0], j * size[1], 0.0]) - np.array([centre[0], centre[1], 0.0])
+        out.append(pos + shift)
+    pos_t = np.concatenate(out)[:n]
+    reps = len(out)
+    return pos_t, np.tile(quat, (reps, 1))[:n], np.tile(axes, (reps, 1))[:n]
 
 
 def _arrays(obj, seen=None, depth=0):
@@ -183,20 +221,27 @@ def _is_kernel(timing_name: str, kernel: str) -> bool:
     return stem == kernel and len(suffix) == 8 and all(c in "0123456789abcdef" for c in suffix)
 
 
-def run_scaling_case(n: int, device: str, steps: int = 50, seed: int = 0, density: float = 1.0, scene_name: str = "bar_magnet", order: str = "shuffled", sort_every: int = 0) -> dict:
-    """Build the layer of ``n`` filings, time the step, its stages and kernels, account bytes."""
+def run_scaling_case(n: int, device: str, steps: int = 50, seed: int = 0, density: float = 1.0, scene_name: str = "bar_magnet", order: str = "shuffled", sort_every: int = 0, from_run=None) -> dict:
+    """Build the layer of ``n`` filings (laid chains, or tiled from the run ``from_run``: a
+    trajectory file; :func:`layer_from_run`), time the step, its stages and kernels, account bytes."""
     from .bench_common import _provenance, scaled_scene, stage_times
     from .simulation import Simulation
 
     scene = scaled_scene(scene_name, n, {"simulation.sort_every": int(sort_every)})
-    pos, quat, axes = settled_layer(scene, n, seed, density, order)
+    if from_run is None:
+        pos, quat, axes = settled_layer(scene, n, seed, density, order)
+    else:
+        pos, quat, axes = layer_from_run(from_run, scene, n)
+        # the plate grown to hold the tiles (with a margin of a tenth), not the scene's sqrt(N) growth
+        span = 2.2 * float(np.abs(pos[:, :2]).max())
+        scene = scaled_scene(scene_name, n, {"simulation.sort_every": int(sort_every), "plate.size": [max(span, scene.plate.size[0]), max(span, scene.plate.size[1])]})
     dev = wp.get_device(device)
     free0 = dev.free_memory if dev.is_cuda else 0
     t0 = time.perf_counter()
     sim = Simulation.from_arrays(scene, pos, quat, axes, device=device)
     wp.synchronize_device(device)
     build_s = time.perf_counter() - t0
-    out = {"n": sim.particle_count, "scene": scene_name, "density": density, "order": order, "sort_every": int(sort_every), "device": dev.name, "build_s": build_s}
+    out = {"n": sim.particle_count, "scene": scene_name, "layer": "laid" if from_run is None else f"tiled from {from_run}", "density": density, "order": order, "sort_every": int(sort_every), "device": dev.name, "build_s": build_s}
     contacts = next((s for s in sim.solver.stages if s.name == "contacts"), None)
     out["grids"] = "shared" if contacts is not None and contacts.grid_source is not None else "own"  # bench --grids
     t0 = time.perf_counter()
