@@ -321,19 +321,23 @@ def test_view_command_bad_input(tmp_path, run_dir, capsys):
             assert len(err.strip().splitlines()) == 1
 
 
-def test_view_command_serves_until_ctrl_c(run_dir):
+@pytest.mark.parametrize("inherited", ["default", "ignored"])
+def test_view_command_serves_until_ctrl_c(run_dir, inherited):
+    """Ctrl-C (SIGINT) stops the server, also where the process started with SIGINT ignored (a
+    background job of a non-interactive shell inherits SIG_IGN, and Python then raises no
+    KeyboardInterrupt unless the handler is put back)."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "warpmag", "view", str(run_dir), "--port", "0", "--no-browser"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    sigint = signal.SIG_DFL if inherited == "default" else signal.SIG_IGN
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "warpmag", "view", str(run_dir), "--port", "0", "--no-browser"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, preexec_fn=lambda: signal.signal(signal.SIGINT, sigint),
+    )  # fmt: skip
     try:
         line = proc.stdout.readline()
         assert "127.0.0.1" in line and "4 frames of 200 filings" in line, line
         url = line.split(" at ")[1].split()[0]
         assert json.loads(get(url + "api/frames")[2]) == {"frames": 4, "particles": 200}
         assert b"<canvas" in get(url)[2]
-        # what the server prepares in the background (the scene, the last frame): a stop waits
-        # for that preparation (it may hold h5py's lock), which on a cold kernel cache compiles
-        # Warp kernels for longer than the stop's timeout below; asked for here, it is done
-        assert get(url + "api/scene")[0] == 200 and get(url + "api/frame/-1")[0] == 200
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=20)
     finally:

@@ -212,9 +212,8 @@ class ContactStage:
         contacts in ``stages.STAGES`` and builds it in its ``eval``). Any grid serves: a query
         returns every particle within its radius whatever the cell size, so the candidate sets
         are the same; only their order (hence the rounding of the contact sums) and the cells
-        visited per query change. On the development CPU (10,000 filings of the scaling layer,
-        2026-12-22) candidates on the near field's 4 a_max cells took 2.79 ms against 3.39 ms
-        on the stage's own 2 a_max cells, and the own grid's build (0.39 ms) is saved."""
+        visited per query change (docs/performance.md, "One neighbour grid per step": the
+        measured cost, ``warpmag bench --scaling --grids shared|own``)."""
         self.grid_source = source
         self._own_grid = None  # its memory is not needed
 

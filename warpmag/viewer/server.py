@@ -308,9 +308,12 @@ def serve(path, host: str = "127.0.0.1", port: int = 8765, open_browser: bool = 
         import webbrowser
 
         threading.Thread(target=webbrowser.open, args=(srv.url,), daemon=True).start()
-    # SIGTERM stops it like Ctrl-C
+    # SIGTERM stops it like Ctrl-C; and Ctrl-C stops it even where SIGINT came in ignored (a
+    # background job of a non-interactive shell inherits SIG_IGN, so Python would raise no
+    # KeyboardInterrupt)
     main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _interrupt) if main else None
+    previous_int = signal.signal(signal.SIGINT, signal.default_int_handler) if main else None
     try:
         srv.serve_forever()
     except KeyboardInterrupt:
@@ -321,5 +324,6 @@ def serve(path, host: str = "127.0.0.1", port: int = 8765, open_browser: bool = 
             srv.preparing.join(timeout=60)
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+            signal.signal(signal.SIGINT, previous_int)
     print("warpmag view: stopped", flush=True)
     return 0
