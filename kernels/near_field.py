@@ -24,7 +24,8 @@ stay in the loop and the evaluator returns terms (as HOOMD's evaluators return a
 passed through ``pair`` and back, or a struct of them carried by the loop, made the CPU build
 of the charge kernels 13-16 % slower than the kernels they replaced; this way they are 4-10 %
 faster and the charge wrench 3.5 % slower (it reads i's moment and offset in every pair;
-2026-12-22, 2-core CPU, 6,000 particles). On CUDA the compiler then cannot fuse a sum's addition
+development CPU, 2 cores, 6,000 particles, best of repeated launches, 2026-12-22: a one-off
+comparison with the replaced kernels loaded from 12636c7, whose script is not kept). On CUDA the compiler then cannot fuse a sum's addition
 with the last product of the charge field's pair term (a multiply and an add where the old
 kernel had a fused multiply-add), so there the charge near field may differ from before in the
 last bits.

@@ -106,12 +106,10 @@ def test_bench_scaling_reports_stages_memory_and_kernel_bytes(tmp_path, device):
     assert r["grids"] == "shared" and r["provenance"]["date"][:2] == "20" and "--scaling" in r["provenance"]["command"]
     # two grids per step for comparison (bench --grids own): the same layer, the same touching pairs
     out2 = tmp_path / "scaling_own.json"
-    try:
-        assert main(["--scaling", "--sizes", "600", "--steps", "2", "--device", device, "--grids", "own", "--output", str(out2)]) == 0
-    finally:
-        import warpmag.stages
+    assert main(["--scaling", "--sizes", "600", "--steps", "2", "--device", device, "--grids", "own", "--output", str(out2)]) == 0
+    import warpmag.stages
 
-        warpmag.stages.SHARE_NEIGHBOR_GRID = True
+    assert warpmag.stages.SHARE_NEIGHBOR_GRID  # the switch holds only while the benchmark runs
     (r2,) = json.loads(out2.read_text())
     assert r2["grids"] == "own" and r2["touching_per_particle"] == r["touching_per_particle"]
 

@@ -28,15 +28,11 @@ from benchmarks import harness  # noqa: E402
 
 def run_variant(scene_name: str, particles: int, steps: int, graph_steps: int, grid: str, overrides: dict, device: str, seed: int = 0) -> dict:
     import warpmag
-    import warpmag.stages as stages
+    from warpmag.stages import neighbor_grids_shared
 
-    saved = stages.SHARE_NEIGHBOR_GRID
-    stages.SHARE_NEIGHBOR_GRID = grid == "shared"
-    try:
+    with neighbor_grids_shared(grid == "shared"):
         scene = warpmag.load_scene(scene_name, overrides=overrides or None)
         sims = [warpmag.Simulation(scene, particles=particles, device=device, seed=seed) for _ in range(3)]
-    finally:
-        stages.SHARE_NEIGHBOR_GRID = saved
     graph_a, graph_b, launched = sims
     first = None
     done = 0

@@ -86,9 +86,14 @@ def main(argv=None) -> int:
     command = "warpmag bench " + shlex.join(sys.argv[1:] if argv is None else argv)  # in every result's provenance
     device = resolve_device(a.device)
     on_cpu = not wp.get_device(device).is_cuda
-    from . import stages
+    from .stages import neighbor_grids_shared
 
-    stages.SHARE_NEIGHBOR_GRID = a.grids == "shared"
+    with neighbor_grids_shared(a.grids == "shared"):
+        return _bench(a, device, on_cpu, command)
+
+
+def _bench(a, device: str, on_cpu: bool, command: str) -> int:
+    """The cases ``main`` parsed (``a``), timed on ``device``."""
     if a.scaling:
         from .bench_scaling import SIZES, print_table, run_scaling_case
 

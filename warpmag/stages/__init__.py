@@ -19,6 +19,7 @@ their own live beside the package: ``warpmag.dipole`` (near and far field) and
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from typing import Callable, Protocol, runtime_checkable
 
 import warp as wp
@@ -31,7 +32,7 @@ from ..model import Model
 from .plate import PlateStage, build_plate_stage
 from ..state import State
 
-__all__ = ["Stage", "STAGES", "build_stages", "MagneticStage", "ContactStage", "ColliderStage", "PlateStage"]
+__all__ = ["Stage", "STAGES", "build_stages", "neighbor_grids_shared", "MagneticStage", "ContactStage", "ColliderStage", "PlateStage"]
 
 
 @runtime_checkable
@@ -89,8 +90,20 @@ def build_stages(model: Model, control: Control, table=None) -> list[Stage]:
 
 SHARE_NEIGHBOR_GRID = True
 """One hash grid per step: the contacts query the magnetic near field's grid (read when the
-stages are built; ``warpmag bench --grids own`` and ``tools/graph_replay.py --grid own`` turn it
-off to compare with a grid per stage)."""
+stages are built; :func:`neighbor_grids_shared` switches it for a block, as
+``warpmag bench --grids own`` and ``tools/graph_replay.py --grid own`` do to compare with a grid
+per stage)."""
+
+
+@contextmanager
+def neighbor_grids_shared(shared: bool):
+    """Build stages with (``True``) or without the shared neighbour grid inside the block."""
+    global SHARE_NEIGHBOR_GRID
+    saved, SHARE_NEIGHBOR_GRID = SHARE_NEIGHBOR_GRID, bool(shared)
+    try:
+        yield
+    finally:
+        SHARE_NEIGHBOR_GRID = saved
 
 
 def _share_neighbor_grid(stages: list[Stage]) -> None:

@@ -91,9 +91,7 @@ class ContactStage:
         self.newton_iter_max = int(cfg.newton_iter_max)
         self.descent_iter_max = int(cfg.descent_iter_max)
         self.grid_dims = hash_grid_dims(model.scene.plate.size, self.cell)
-        self._own_grid = wp.HashGrid(*self.grid_dims, device=dev)
-        if n:
-            self._own_grid.reserve(n)  # allocated here, not inside a captured graph
+        self._own_grid = None  # allocated at the first build when the stage shares no grid
         self.grid_source = None
         """The holder of the grid the stage queries when it does not build its own (``None``:
         its own; see :meth:`share_grid`)."""
@@ -202,7 +200,17 @@ class ContactStage:
     @property
     def grid(self) -> wp.HashGrid:
         """The hash grid the candidates are found in: the stage's own, or its grid source's."""
-        return self._own_grid if self.grid_source is None else self.grid_source.grid
+        return self._grid_of_its_own() if self.grid_source is None else self.grid_source.grid
+
+    def _grid_of_its_own(self) -> wp.HashGrid:
+        """The stage's own grid, allocated (with room for every particle) on first use: in the
+        sizing pass before the first step (``grow_if_needed``), never inside a captured graph;
+        a stage that shares a grid never allocates one."""
+        if self._own_grid is None:
+            self._own_grid = wp.HashGrid(*self.grid_dims, device=self.model.device)
+            if self.model.particle_count:
+                self._own_grid.reserve(self.model.particle_count)
+        return self._own_grid
 
     def share_grid(self, source) -> None:
         """Query ``source``'s hash grid instead of building one (``source``: an object with a
@@ -215,13 +223,13 @@ class ContactStage:
         visited per query change (docs/performance.md, "One neighbour grid per step": the
         measured cost, ``warpmag bench --scaling --grids shared|own``)."""
         self.grid_source = source
-        self._own_grid = None  # its memory is not needed
+        self._own_grid = None
 
     def build_grid(self, state):
         """Bin the particle centres (the first half of :meth:`eval`; the grid source's grid
         when the stage shares one)."""
         if self.grid_source is None:
-            self._own_grid.build(state.particle_pos, self.cell)
+            self._grid_of_its_own().build(state.particle_pos, self.cell)
         else:
             self.grid_source.build_grid(state.particle_pos)
 
