@@ -495,6 +495,33 @@ def test_browser_quads_and_texture_layout_do_not_change_the_image(browser, serve
     assert console_errors(browser) == []
 
 
+def test_browser_survives_a_lost_webgl_context(browser, server):
+    """The browser may take the WebGL context away (a GPU-process restart: it happened under a
+    loaded CPU in the suite); the page asks for it back and, restored, shows the same image."""
+    url = server.url + f"?width={W}&height={H}&view=oblique&frame=2"
+    open_page(browser, url)
+    before = snapshot(browser)
+    console_errors(browser)  # empties the log
+    browser.execute_script(
+        "const ext = document.getElementById('view').getContext('webgl2').getExtension('WEBGL_lose_context');"
+        "ext.loseContext(); setTimeout(() => ext.restoreContext(), 300);"
+    )
+    t0 = time.time()
+    st = None
+    while time.time() - t0 < 30:
+        st = browser.execute_script(
+            "const V = window.warpmagViewer; return V ? [V.contextRestores, V.firstFrameMs, V.errors, V.shownFrame] : null"
+        )
+        if st and st[0] >= 1 and st[1] is not None:
+            break
+        time.sleep(0.1)
+    browser.execute_script("sessionStorage.clear()")
+    assert st and st[0] == 1 and st[1] is not None, st
+    assert st[2] == [] and st[3] == 2, st
+    assert np.array_equal(snapshot(browser), before)
+    assert console_errors(browser) == []
+
+
 def test_browser_timeline_and_alignment_colour(browser, server, run_dir):
     open_page(browser, server.url + f"?width={W}&height={H}&view=top&frame=3")
     last = snapshot(browser)

@@ -72,7 +72,38 @@ async function getBinary(url) {
 const canvas = $("view");
 const gl = canvas.getContext("webgl2", { antialias: false, alpha: false, depth: true, preserveDrawingBuffer: false, powerPreference: "high-performance" });
 
+// ---- a lost WebGL context ------------------------------------------------------------------
+// The browser may take the context away at any time (its GPU process restarted or was stopped
+// by its watchdog, too many pages hold contexts, a driver reset); every program, buffer and
+// texture goes with it. The page asks for it back (preventDefault) and, once it is restored,
+// loads itself again: the URL keeps the view and frame. Losses are counted per tab for a minute
+// so that a context that keeps being lost ends in a message instead of reloading for ever.
+const LOSSES_KEY = "warpmag.contextLosses";
+function recentLosses() {
+  let t = [];
+  try { t = JSON.parse(sessionStorage.getItem(LOSSES_KEY) || "[]"); } catch (e) { t = []; }
+  return t.filter((x) => Date.now() - x < 60000);
+}
+V.contextRestores = recentLosses().length;
+canvas.addEventListener("webglcontextlost", (ev) => {
+  ev.preventDefault(); // without it the browser never gives the context back
+  V.contextLost = true;
+  status("the browser took the WebGL context away; waiting for it to give it back");
+}, false);
+canvas.addEventListener("webglcontextrestored", () => {
+  const t = recentLosses();
+  t.push(Date.now());
+  sessionStorage.setItem(LOSSES_KEY, JSON.stringify(t));
+  if (t.length > 3) {
+    status(`the browser took the WebGL context away ${t.length} times within a minute; reload the page to try again`, true);
+    return;
+  }
+  location.reload();
+}, false);
+const contextLost = () => gl && gl.isContextLost();
+
 function checkGL(where) {
+  if (contextLost()) return; // getError reports the loss itself; the handlers above deal with it
   const e = gl.getError();
   if (e !== gl.NO_ERROR) {
     const msg = `WebGL error 0x${e.toString(16)} after ${where}`;
@@ -746,6 +777,7 @@ async function start() {
 }
 
 start().catch((err) => {
+  if (contextLost()) return; // a compile or upload failed because the context went away: it reloads when restored
   status(String(err.message || err), true);
   console.error(`warpmag viewer: ${err.message || err}`);
 });
