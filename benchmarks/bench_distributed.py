@@ -142,9 +142,10 @@ def worker(args) -> int:
             sim.step(args.steps)
         row["single_ms"] = t.seconds / args.steps * 1e3
         comm = comm1
-    sim = DistributedSimulation(scene, device=args.device, comm=comm, _initial=snap, balance_every=args.balance_every)
+    sim = DistributedSimulation(scene, device=args.device, comm=comm, _initial=snap, balance_every=args.balance_every, refresh_ghosts=not args.no_refresh)
     sim.step(2)
     c0, k0, h0 = sim.comm_s, sim.compute_s, list(sim._held)
+    e0, r0, y0 = sim.exchanges, sim.refreshes, sim.comm_bytes
     b0 = sim._cells.bytes if sim._cells is not None else 0
     comm.Barrier()
     t0 = time.perf_counter()
@@ -152,7 +153,8 @@ def worker(args) -> int:
     comm.Barrier()
     wall = time.perf_counter() - t0
     mine = {"exchange": (sim.comm_s - c0) / args.steps, "compute": (sim.compute_s - k0) / args.steps, "owned": sim._held[0] - h0[0], "ghosts": sim._held[1] - h0[1],
-            "cell_bytes": ((sim._cells.bytes if sim._cells is not None else 0) - b0) / args.steps}
+            "cell_bytes": ((sim._cells.bytes if sim._cells is not None else 0) - b0) / args.steps,
+            "row_bytes": (sim.comm_bytes - y0) / args.steps, "exchanges": sim.exchanges - e0, "refreshes": sim.refreshes - r0}
     allr = comm.gather(mine, root=0)
     # the cost map of the last step, for the partition comparison
     rec = sim._records or {}
@@ -160,7 +162,7 @@ def worker(args) -> int:
     local = np.zeros(dec.shape)
     cols = dec.columns(rec["state/pos"]) if rec else np.zeros((0, 2), dtype=np.int64)
     if rec:
-        np.add.at(local, (cols[:, 0], cols[:, 1]), sim._owned_costs)
+        np.add.at(local, (cols[:, 0], cols[:, 1]), sim._problem.costs()[sim._owned])
     cost = comm.reduce(local, root=0)
     all_cols = comm.gather(cols, root=0)
     if comm.Get_rank() != 0:
@@ -176,6 +178,9 @@ def worker(args) -> int:
         cost_imbalance=dec.imbalance(cost),
         ghost_fraction=ghosts / max(owned + ghosts, 1),
         cell_bytes_per_step=sum(r["cell_bytes"] for r in allr),
+        row_bytes_per_step=sum(r["row_bytes"] for r in allr),
+        refreshed_steps=allr[0]["refreshes"],
+        exchanged_steps=allr[0]["exchanges"],
         ghost_cells=dec.ghost_cells,
         columns=list(dec.shape),
     )
@@ -195,6 +200,7 @@ def main(argv=None) -> int:
     p.add_argument("--scene", default="bar_magnet")
     p.add_argument("--far", default="none", choices=["none", "cells", "fft"], help="the far field (default: none, the shipped scenes' setting)")
     p.add_argument("--balance-every", type=int, default=10)
+    p.add_argument("--no-refresh", action="store_true", help="every step through the full exchange (no in-place ghost refresh)")
     p.add_argument("--from-run", metavar="TRAJECTORY", help="compare RCB with METIS on this run's last frame for each --ranks (no MPI)")
     p.add_argument("--worker", help=argparse_hidden())
     args = p.parse_args(argv)
@@ -218,7 +224,7 @@ def main(argv=None) -> int:
         n = args.n * k if args.weak else args.n
         out = Path(f"/tmp/bench_distributed_{k}_{n}_{time.time_ns()}.json")
         cmd = [sys.executable, str(Path(__file__).resolve()), "--device", device, "--n", str(n), "--steps", str(args.steps), "--scene", args.scene,
-               "--far", args.far, "--balance-every", str(args.balance_every), "--worker", str(out)]
+               "--far", args.far, "--balance-every", str(args.balance_every), "--worker", str(out)] + (["--no-refresh"] if args.no_refresh else [])
         if k > 1:
             cmd = [mpiexec, "-n", str(k), *cmd]
         r = subprocess.run(cmd, capture_output=True, text=True)
@@ -236,7 +242,8 @@ def main(argv=None) -> int:
     cols = [harness.Column("ranks", "ranks", "d"), harness.Column("N", "n", ",d"), harness.Column("ms/step", "ms_per_step", ".2f"),
             harness.Column("exch ms", "exchange_ms", ".2f"), harness.Column("comp ms", "compute_ms", ".2f"), harness.Column("eff", "efficiency", ".2f"),
             harness.Column("ghosts", "ghost_fraction", ".3f"), harness.Column("imb cost", "cost_imbalance", ".2f"), harness.Column("imb time", "compute_imbalance", ".2f"),
-            harness.Column("cell B/step", "cell_bytes_per_step", ",.0f")]
+            harness.Column("cell B/step", "cell_bytes_per_step", ",.0f"), harness.Column("row B/step", "row_bytes_per_step", ",.0f"),
+            harness.Column("refreshed", "refreshed_steps", "d")]
     harness.print_table(rows, cols, title=f"{'weak' if args.weak else 'strong'} scaling, {args.scene}, far field {args.far}, on {device}")
     if base is not None:
         print(f"single-rank solver without the distributed path: {base['single_ms']:.2f} ms/step")

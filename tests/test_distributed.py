@@ -118,6 +118,27 @@ def test_migration_conserves_particles(reference, tmp_path):
 
 
 @needs_mpi
+def test_ghost_refresh_steps_repeat_the_full_exchange(reference, tmp_path):
+    """Steps on which no particle changes the ranks that hold it only refresh the ghosts in place
+    (warpmag/distributed/ghosts.py): the settled layer takes that path on most steps, the drifting
+    plate (particles cross cuts every step) never, and both repeat the single-rank run."""
+    from mpi_cases import STEPS
+
+    ref = reference("layer")
+    on = run_case("layer", tmp_path / "on.npz", 3, "--balance-every", "0")
+    off = run_case("layer", tmp_path / "off.npz", 3, "--balance-every", "0", "--no-refresh")
+    assert_same(ref, on, "layer on 3 ranks, ghosts refreshed")
+    assert_same(ref, off, "layer on 3 ranks, every step exchanged")
+    assert (on["paths"] == on["paths"][0]).all() and (off["paths"] == off["paths"][0]).all()  # the ranks agree
+    (ex_on, rf_on), (ex_off, rf_off) = on["paths"][0], off["paths"][0]
+    assert (ex_off, rf_off) == (STEPS["layer"], 0)
+    assert ex_on + rf_on == STEPS["layer"] and rf_on >= 0.75 * STEPS["layer"], on["paths"]
+    drift = run_case("drift", tmp_path / "drift.npz", 3, "--balance-every", "0")
+    assert_same(reference("drift"), drift, "drift on 3 ranks, ghosts refreshed where nothing crossed")
+    assert drift["paths"][0][0] >= 0.9 * STEPS["drift"], drift["paths"]
+
+
+@needs_mpi
 def test_ranks_without_particles(reference, tmp_path):
     ref = reference("empty_rank")
     assert ref["touching"] > 0
@@ -266,3 +287,53 @@ def test_ghost_width_follows_the_scene():
     assert probe({"magnetics.sweeps": 1, "magnetics.near_block": 2})[1] == 4
     cell, g = probe({"physics.magnetism": False})
     assert np.isclose(cell, 2 * 3e-4) and g == 2  # contact reach 2 a_max = one column, and one more for rounding
+
+
+def test_membership_codes_and_the_device_test_agree_with_the_host():
+    """The ghost refresh is taken only where no particle changed its column's membership code: the
+    codes must separate exactly the columns with different owners or holders, and the device must
+    bin a position into the column the host does (centres exactly on cuts, off the plate, not finite)."""
+    import warp as wp
+
+    from warpmag.distributed.decomposition import Decomposition
+    from warpmag.kernels.exchange import count_membership_changes
+
+    rng = np.random.default_rng(3)
+    w = rng.integers(1, 20, (23, 17))
+    dec = Decomposition.for_plate((0.05, 0.035), 0.05 / 23, 5, 2, weights=None).rebalanced(w)
+    codes = dec.membership_codes()
+    # reference: (owner, frozenset of holders) per column, by the host's holds()
+    cols = np.stack(np.meshgrid(np.arange(dec.shape[0]), np.arange(dec.shape[1]), indexing="ij"), -1).reshape(-1, 2)
+    owners = dec.owners(cols)
+    holders = np.stack([dec.holds(r, cols) for r in range(dec.ranks)], 1)
+    keys = [(int(o), tuple(h)) for o, h in zip(owners, holders)]
+    flat = codes.reshape(-1)
+    for i in rng.integers(0, len(keys), 400):
+        for j in rng.integers(0, len(keys), 40):
+            assert (flat[i] == flat[j]) == (keys[i] == keys[j])
+    assert len(set(flat.tolist())) == len(set(keys))
+    # positions: random, exactly on column edges (x = k h in float32), far off the plate
+    n = 3000
+    pos = np.zeros((n, 3), dtype=np.float32)
+    pos[:, :2] = rng.uniform(-0.03, 0.03, (n, 2))
+    k = rng.integers(-12, 12, n // 3)
+    pos[: n // 3, 0] = (k * np.float32(dec.cell)).astype(np.float32)
+    pos[n // 3 : n // 3 + 20, :2] = [[1e30, -1e30]] * 20
+    host = codes[tuple(dec.columns(pos).T)]
+    dev = lambda a, t: wp.array(a, dtype=t, device="cpu")  # noqa: E731
+    inv = float(np.float32(1.0) / np.float32(dec.cell))
+
+    def changes(then, p=pos):
+        out = wp.zeros(1, dtype=wp.int32, device="cpu")
+        wp.launch(count_membership_changes, dim=n, device="cpu", inputs=[dev(p, wp.vec3), dev(np.arange(n, dtype=np.int32), wp.int32), dev(then, wp.int32),
+                                                                         dev(codes, wp.int32), inv, int(dec.origin[0]), int(dec.origin[1]), out])
+        return int(out.numpy()[0])
+
+    assert changes(host) == 0
+    moved = rng.choice(n, 37, replace=False)
+    then = host.copy()
+    then[moved] = codes.max() + 1  # a code no column has
+    assert changes(then) == 37
+    nan = pos.copy()
+    nan[:5, 0] = np.nan
+    assert changes(host, nan) == 5

@@ -74,9 +74,15 @@ class Decomposition:
         columns, computed as the kernels bin it (float32 ``floor(x * inv_cell)``)."""
         inv = np.float32(1.0) / np.float32(self.cell)
         p = np.asarray(positions, dtype=np.float32).reshape(-1, 3)
-        c = np.floor(p[:, :2] * inv).astype(np.int64) - np.asarray(self.origin, dtype=np.int64)
-        c[:, 0] = np.clip(c[:, 0], 0, self.shape[0] - 1)
-        c[:, 1] = np.clip(c[:, 1], 0, self.shape[1] - 1)
+        # clamped before the conversion to int, as kernels/exchange.py does: a position far off
+        # the plate lands in the nearest edge column, not wherever an int64 overflow sends it;
+        # one that is not finite in column 0
+        with np.errstate(invalid="ignore", over="ignore"):
+            f = np.floor(p[:, :2] * inv).astype(np.float64) - np.asarray(self.origin, dtype=np.float64)
+        f = np.where(np.isnan(f), 0.0, f)
+        c = np.empty(f.shape, dtype=np.int64)
+        c[:, 0] = np.clip(f[:, 0], 0, self.shape[0] - 1)
+        c[:, 1] = np.clip(f[:, 1], 0, self.shape[1] - 1)
         return c
 
     @functools.cached_property
@@ -90,6 +96,25 @@ class Decomposition:
     def owner_map(self) -> np.ndarray:
         """(nx, ny) int32, read-only: the rank that owns each column (built once per partition)."""
         return self._owner_map
+
+    @functools.cached_property
+    def _membership_codes(self) -> np.ndarray:
+        nx, ny = self.shape
+        k, g = len(self.rects), self.ghost_cells
+        holders = np.zeros((nx, ny, k), dtype=bool)
+        for r, (x0, x1, y0, y1) in enumerate(self.rects):
+            holders[max(x0 - g, 0) : x1 + g, max(y0 - g, 0) : y1 + g, r] = True
+        owner = np.ascontiguousarray(self.owner_map(), dtype=np.int32).reshape(nx * ny, 1).view(np.uint8)
+        key = np.concatenate([owner, np.packbits(holders.reshape(nx * ny, k), axis=1)], axis=1)
+        _, inverse = np.unique(key, axis=0, return_inverse=True)
+        out = np.ascontiguousarray(inverse.reshape(nx, ny), dtype=np.int32)
+        out.setflags(write=False)
+        return out
+
+    def membership_codes(self) -> np.ndarray:
+        """(nx, ny) int32, read-only: a code per column, equal for two columns exactly when the
+        same rank owns them and the same ranks hold them (``holds``)."""
+        return self._membership_codes
 
     def owners(self, cols: np.ndarray) -> np.ndarray:
         """The owning rank of each column (N, 2)."""

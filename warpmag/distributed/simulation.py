@@ -2,13 +2,16 @@
 
 Per step, on every rank::
 
-    columns, owners      <- each owned particle's plate column and the rank that owns it now
-    exchange             every particle goes to its owner and, as a ghost, to every rank whose
-                         ghost columns hold it (one all-to-all; migration is the same message)
-    local problem        owned + ghosts in id order as a single-rank Model, State and solver
+    membership           has any particle changed the rank that owns it or the ranks that hold it
+                         as a ghost since the last full exchange? (a device test and one all-reduce)
+    no:  ghost refresh   the ghosts' rows from their owners, packed and unpacked on the device
+                         (``warpmag.distributed.ghosts``); nothing else moves
+    yes: exchange        every particle's records go to its owner and, as a ghost, to every rank
+                         whose ghost columns hold it (one all-to-all through the host; migration
+                         is the same message), and the local problem is rebuilt or reloaded:
+                         owned + ghosts in id order as a single-rank Model, State and solver
     step                 the solver's step over them (forces of ghosts are computed and dropped:
                          no reverse communication, as LAMMPS's GPU path with ``newton off``)
-    owned records        the owned particles' every per-particle array, back to the host
 
 The ghost width in columns comes from the scene (``ghost_columns``): the contact reach and the
 near field's (sweeps + 1) blocks, because a sweep's moment at a particle needs its block's
@@ -40,6 +43,7 @@ from ..strew import strew as strew_particles
 from .decomposition import Decomposition
 from .local import PERSISTENT_FIELDS, STATE_FIELDS, LocalProblem, concat_records, take_records
 from .exchange import RecordLayout, exchange
+from .ghosts import GhostPlan
 from .far_field import CellExchange
 from .mpi import DistributedError, abort, select_device, use_device_buffers
 
@@ -104,11 +108,13 @@ class DistributedSimulation(Simulation):
         comm: the MPI communicator (``warpmag.distributed.world()``).
         balance_every: steps between load checks (0: never re-partition).
         balance_threshold: re-partition when max/mean of the ranks' cost exceeds it.
+        refresh_ghosts: on steps where no particle changes the ranks that hold it, refresh only
+            the ghosts in place (the same trajectory; False: every step through the full exchange).
         Other arguments as :class:`~warpmag.simulation.Simulation`.
     """
 
     def __init__(self, scene, particles: int | None = None, device=None, seed: int = 0, *, comm, check_memory: bool = True,
-                 balance_every: int = 100, balance_threshold: float = 1.05, _initial: Snapshot | None = None):
+                 balance_every: int = 100, balance_threshold: float = 1.05, refresh_ghosts: bool = True, _initial: Snapshot | None = None):
         if not isinstance(scene, Scene):
             scene = load_scene(scene)
         if particles is not None and particles < 0:
@@ -151,9 +157,14 @@ class DistributedSimulation(Simulation):
         self.initial_owned = len(rows)
         """Particles this rank owned at the start."""
         self._problem = LocalProblem.from_snapshot(scene, _initial, rows, self.device, self.max_semi_axis, self._count)
-        self._records = self._problem.records()
+        self._owned = np.ones(len(rows), dtype=bool)
+        """Which of the local problem's particles this rank owns (the others are ghosts)."""
+        self._records_cache = None
         self._mag_calls = self._problem.magnetics_calls()
-        self._owned_costs = np.ones(len(rows))
+        self.refresh_ghosts = bool(refresh_ghosts)
+        """Whether steps on which no particle changes the ranks that hold it only refresh the
+        ghosts (``warpmag.distributed.ghosts``) instead of going through the full exchange."""
+        self._plan: GhostPlan | None = None
         self._resume_info = None
         self.resume_warning = None
         self._damaged_checkpoint = None
@@ -164,7 +175,13 @@ class DistributedSimulation(Simulation):
         self.imbalance: list[tuple[int, float]] = []
         self.rebalances = 0
         self.reloads = 0
-        """Steps whose particles were those of the step before (the local problem reused)."""
+        """Full exchanges whose particles were those of the step before (the local problem reused)."""
+        self.exchanges = 0
+        """Steps through the full exchange."""
+        self.refreshes = 0
+        """Steps that only refreshed the ghosts."""
+        self.comm_bytes = 0
+        """Bytes of particle rows this rank sent and received (both paths)."""
 
     # ------------------------------------------------------------------ construction
 
@@ -235,8 +252,34 @@ class DistributedSimulation(Simulation):
             self._one_step()
 
     def _one_step(self):
-        comm, dec = self.comm, self.decomposition
         t0 = _time.perf_counter()
+        plan = self._plan
+        if plan is not None:
+            try:
+                changed = plan.changes()
+            except Exception as exc:  # one rank's failure must not leave the others waiting
+                abort(self.comm, f"{type(exc).__name__}: {exc}")
+            if self.comm.allreduce(changed) == 0:
+                self._refresh_step(plan, t0)
+                return
+        self._exchange_step(t0)
+
+    def _refresh_step(self, plan: GhostPlan, t0: float):
+        """A step on which no particle changed the ranks that hold it: the ghosts' values are
+        refreshed in place (``warpmag.distributed.ghosts``), nothing else moves."""
+        try:
+            plan.refresh()
+            t1 = _time.perf_counter()
+            self._step_local(self._problem)
+        except Exception as exc:
+            abort(self.comm, f"{type(exc).__name__}: {exc}")
+        self.refreshes += 1
+        self.comm_bytes += plan.bytes_per_refresh
+        self._account(t0, t1, _time.perf_counter())
+
+    def _exchange_step(self, t0: float):
+        """A step through the full exchange: every held particle's records through the host."""
+        comm, dec = self.comm, self.decomposition
         rec = self._records
         n_own = len(rec["id"]) if rec else 0
         if n_own:
@@ -253,12 +296,13 @@ class DistributedSimulation(Simulation):
             part["owned"] = mine[mask]
             sends.append(part)
         received = exchange(comm, sends, self._layout, self.device_buffers, self.device)
+        self.comm_bytes += self._layout.row_bytes * sum(len(p["id"]) for p in sends if p) + self._layout.row_bytes * sum(len(p["id"]) for p in received if p)
         t1 = _time.perf_counter()
         try:
             local = concat_records(received)
             owned = local.pop("owned") if local else np.zeros(0, dtype=bool)
             if not local:
-                local = {"id": np.zeros(0, dtype=np.int64), "axes": np.zeros((0, 3))}
+                local = {"id": np.zeros(0, dtype=np.int64), "axes": np.zeros((0, 3)), "state/pos": np.zeros((0, 3), np.float32)}
             step = self._step_index()
             if self._problem.count and self._problem.holds(local["id"]):
                 prob = self._problem  # the same particles as last step: new values only
@@ -266,31 +310,47 @@ class DistributedSimulation(Simulation):
                 self.reloads += 1
             else:
                 prob = LocalProblem(self.scene, local, self.device, self.max_semi_axis, self._count, step, self._mag_calls)
-            if self._cells is not None:
-                self._cells.owner = dec.owner_map()
-                mag = prob.stage("magnetics")
-                if prob.count:
-                    mag.dipoles.cell_exchange = self._cells
-                else:  # no particles here: take part in each of the step's far-field evaluations
-                    cfg = self.scene.magnetics
-                    self._cells.take_part((cfg.sweeps if self._mag_calls % cfg.update_every == 0 else 0) + 1)
-            prob.step()
-            self._records = prob.records(owned) if prob.count else {}
-            self._mag_calls = prob.magnetics_calls() if prob.count else self._mag_calls + 1
-            self._owned_costs = prob.costs()[owned] if prob.count else np.zeros(0)
-            self._problem = prob
+            self._problem, self._owned = prob, owned
+            self._step_local(prob)
+            self._plan = GhostPlan(comm, prob, local["state/pos"], owned, dec, self.device_buffers) if self.refresh_ghosts else None
         except Exception as exc:  # one rank's failure must not leave the others waiting
             abort(comm, f"{type(exc).__name__}: {exc}")
-        t2 = _time.perf_counter()
-        self.comm_s += t1 - t0
-        self.compute_s += t2 - t1
-        self._held[0] += int(owned.sum())
-        self._held[1] += int((~owned).sum())
-        total = comm.allreduce(len(self._records["id"]) if self._records else 0)
+        self.exchanges += 1
+        self._account(t0, t1, _time.perf_counter())
+        total = comm.allreduce(int(owned.sum()))
         if total != self._count:
             raise DistributedError(f"step {self._step_index()}: {total} particles on the ranks, the run has {self._count} (a particle was lost or duplicated)")
+
+    def _step_local(self, prob: LocalProblem):
+        """The solver's step over this rank's particles (and its part in the far field's exchange)."""
+        self._records_cache = None
+        if self._cells is not None:
+            self._cells.owner = self.decomposition.owner_map()
+            mag = prob.stage("magnetics")
+            if prob.count:
+                mag.dipoles.cell_exchange = self._cells
+            else:  # no particles here: take part in each of the step's far-field evaluations
+                cfg = self.scene.magnetics
+                self._cells.take_part((cfg.sweeps if self._mag_calls % cfg.update_every == 0 else 0) + 1)
+        prob.step()
+        self._mag_calls = prob.magnetics_calls() if prob.count else self._mag_calls + 1
+
+    def _account(self, t0: float, t1: float, t2: float):
+        self.comm_s += t1 - t0
+        self.compute_s += t2 - t1
+        n_own = int(self._owned.sum())
+        self._held[0] += n_own
+        self._held[1] += len(self._owned) - n_own
         if self.balance_every > 0 and self._step_index() % self.balance_every == 0:
             self._balance()
+
+    @property
+    def _records(self) -> dict:
+        """This rank's owned particles as records (host, id order; read from the device when asked)."""
+        if self._records_cache is None:
+            prob = self._problem
+            self._records_cache = prob.records(self._owned) if prob.count else {}
+        return self._records_cache
 
     def _step_index(self) -> int:
         return int(self._problem.state.step)
@@ -301,7 +361,7 @@ class DistributedSimulation(Simulation):
         rec = self._records
         local = np.zeros(dec.shape, dtype=np.int64)
         if rec and len(rec["id"]):
-            cost = np.rint(self._owned_costs).astype(np.int64)
+            cost = np.rint(self._problem.costs()[self._owned]).astype(np.int64)
             np.add.at(local, tuple(dec.columns(rec["state/pos"]).T), cost)
         hist = np.zeros_like(local)
         from mpi4py import MPI
@@ -314,6 +374,7 @@ class DistributedSimulation(Simulation):
             if not np.array_equal(new.rects, dec.rects):
                 self.decomposition = new
                 self.rebalances += 1
+                self._plan = None  # the next step goes through the full exchange
 
     # ------------------------------------------------------------------ gathering and writing
 
