@@ -24,9 +24,14 @@ DEVICE = {"positions": "particle_pos", "orientations": "particle_quat", "velocit
 
 @pytest.fixture(scope="module")
 def sim():
-    """A stepped run whose particles were sorted (memory order is not id order)."""
+    """A stepped run whose particles were sorted (memory order is not id order): strewn, then
+    numbered in a random order (strewing numbers them along the sort's own curve)."""
+    from warpmag.strew import strew
+
     scene = warpmag.load_scene("bar_magnet", overrides={"simulation.sort_every": 2})
-    s = warpmag.Simulation(scene, particles=60, device="cpu", seed=3)
+    pos, quat, axes = strew(scene, 60, 3)
+    perm = np.random.default_rng(3).permutation(60)
+    s = warpmag.Simulation.from_arrays(scene, pos[perm], quat[perm], axes[perm], device="cpu")
     s.step(4)
     ids = s.wp_state.particle_id.numpy()
     assert not np.array_equal(ids, np.arange(len(ids))), "the particles were not reordered"

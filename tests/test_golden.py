@@ -66,51 +66,53 @@ CASES = {
 }
 
 # first recorded at d0a9503 (unchanged through f94ddc4); regenerated for the float32 charge-pair
-# close range and the capsule prefilter's rounding bound (commit "precision where it pays"), which
-# change trajectories by design (warp-lang 1.19.0, numpy 2.4.6, AMD EPYC, x86_64); see the module docstring
-GOLDEN_ENV = {"commit": "precision", "warp": "1.19.0", "numpy": "2.4.6", "machine": "x86_64", "cpu_features": "avx2,fma"}
+# close range and the capsule prefilter's rounding bound (commit "precision where it pays"), and
+# again when strewing began to number the filings along a Z-order curve (the same filings under
+# other ids: a run from the old numbering, renumbered, agrees to 1e-8 m after 100 steps), both
+# by design (warp-lang 1.19.0, numpy 2.4.6, AMD EPYC, x86_64); see the module docstring
+GOLDEN_ENV = {"commit": "zorder strewing", "warp": "1.19.0", "numpy": "2.4.6", "machine": "x86_64", "cpu_features": "avx2,fma"}
 GOLDEN = {
     'bar_magnet_near': {
-        'positions': 'bcf1c0b75e921b94b727ff37932984589d448b324d10060165aeb4320472e9f0',
-        'orientations': '36479d910cb1825e0f5e6e956525bffd93317af6cae85d1d5cda33cd97b8e117',
-        'velocities': '7f9cede6120484d27aa9fd125feb183aff4988ab9ab5760e070e14a597899425',
-        'angular_velocities': '0f7b89cd5e3bc34cf0d1ea4222d1841e7fbae2f4006be286584583497c45224c',
-        'moments': '1c6821eb3f4f4f621175284b2c2bc9a80d66cd8b7d37cf4a13ab654426249b1f',
+        'positions': 'df7ce95930a0b1ca7020be12274b36c48837445765e86df5c36ba2c8068bcdb2',
+        'orientations': 'b8064a7140a3b32a294e76e177786a3940c9aa3f961d448865ac1128d02b2a8d',
+        'velocities': '6b079cc83bc5cfa6d1aa7b435705f1c72359e067be7594691c40491759c3ee41',
+        'angular_velocities': '43d9bbda048b05c8d2b1e6564e31dfc114e8c25fec777293777a5df56ac7dbd9',
+        'moments': '7dbd88ba0bfc7c3c014d4a763ffa8227fb74aa82fdbbcf23203ef160137a0736',
     },
     'bar_magnet_fft': {
-        'positions': 'a240e6db6c90d6b5cc45a8c54ffdc0ee8908346d68a1066d789155f459ab2bb0',
-        'orientations': 'b4249575a0e6f62d77f428157ddc7bdd8b795d84480afc8ba3216438ae3de79a',
-        'velocities': '760f11b6001d995afbbfeebed9c808cada0742724346bf11b1e766809660f215',
-        'angular_velocities': '20e146855f1da8d97fea8bba4229b7e9168ccc65ba29872d67c3dff255aa9494',
-        'moments': '8234654ec92622cef0aab02706cff65690aa8888a2e99365595ff2ec03a27547',
+        'positions': '5350db3e50b6cc93a0b7117521ad75b19e7b6ea59daf4d11a103950dc0faeb2a',
+        'orientations': '4fc7cecfc8623c8339d45d090b5b8fc32172f28b62c9c397ca19cda27151f7af',
+        'velocities': 'a54dcdf1eb942700008bc56cbd704699c1d9ced3d2c36436a8a088b51c82e6dd',
+        'angular_velocities': '377da534806645786f69c4dc038e02dbd51aee30dd584fe93a8d0b20473c5a8b',
+        'moments': '90eccb7ecfb47be0ae64699f05e89f549126ba1708d7d6325f17ab0abfd9ea38',
     },
     'bar_magnet_cells_point': {
-        'positions': 'b6b9c19a5602373e1e2bc2b3f04c74e02a108caacfb7a36d043842821ae6d436',
-        'orientations': '1c94cd81eba492596f4fe4ae5841d2cd4853a780a89886c7727f557b77ce78f5',
-        'velocities': 'c9686bd85addb2e04f56a1527de1f941957f0781319505d06d2c2c29319e93b1',
-        'angular_velocities': 'ec981927ffc3b7ec43709825f03a432d8267284f338175a0b59e1453e46bff6d',
-        'moments': 'f571d453620ba7a5dedb9ca684611928e9ead62d7266292cbef49cddfb1fddc7',
+        'positions': '2b4e3a727cf3f610db244009048fdd49b4f2d9702d32f19f93c9eb0145949288',
+        'orientations': '88144b5002b416dd43d03e44b5f08e4d05df71c82a86a86b181f26438bedbcda',
+        'velocities': '32f07cbe8a49f89858e9bdae852c7f12a996cffaba26b8c7addb1445314299f1',
+        'angular_velocities': 'e0c1e4c2b2e96c98b8d30fe13245431c7c090678cdd326f72f3b05f7059c04d2',
+        'moments': '28544b8ba60e5e8874f9c873e3b6f6e737d9cf3bff27528912cf53ec94d9f81b',
     },
     'bar_magnet_cells_order3': {
-        'positions': 'e825442085b8c57cd97c613ca3ca07787653ae1c7ae3b57528eface5abbba3af',
-        'orientations': 'd717109de874ed157edc5170d9cc4624d0f043c461ec7b6c57a0eec29b39b533',
-        'velocities': '49f400287783f72c95b129de98c47bdc421a04ace26da7be6719088df80fd0d5',
-        'angular_velocities': 'c308d46a816fed66d6478c31dd2fd579895b438c5f1566dd9d4d07b2fb813184',
-        'moments': '246168bf163bc43c1a7d7c21088bb37e593ab4253ba250fe279947726866c606',
+        'positions': '5d0b9575ee70b1d3378307a23f9c0eb101ec23ad5eac8cee45beab1255d8e08c',
+        'orientations': '58a3774a64250e1b3af730d01e00e33d953c2079302aa43b686ad49088cd5c0c',
+        'velocities': '66420ab3f1a9477663157cecc1a520a53251ffd7d2753e1c13d1dbb6b93b98a7',
+        'angular_velocities': '89b7fddde1a89ce7d0e0fbc40d6dd8b83237cb03a96f962f7b42924d0a6625a5',
+        'moments': 'd797c2e1efb4d4a3878342484761699f40c10510c9dc72ae768f485973ef12b5',
     },
     'four_wires_rod': {
-        'positions': 'fa3820031d855a73f4789fe49f9342ce971e14187cf64ce5e66fd25500c21699',
-        'orientations': '5dc5b7b1f731212d76ee71bf28312e9bdb87dc16cebeecd4eaf0951a113ae550',
-        'velocities': 'e085089c63bcf0d4e50bfe7f85df528787f855fca6fe42de36cc2f7ba50f6c6e',
-        'angular_velocities': 'b42788bc48a1af21aa29553e5c293e89414c8395b1176505fca913e91344c424',
-        'moments': 'dca583270d09fa91bacd9c2f62ab6c0d8f28e0884432436e891fb0920b7f23ea',
+        'positions': '755c93ae8cfe29e9f5c5626e112a1916e6432fbda92972661cb7b9b30656ddc1',
+        'orientations': 'f6dac370edb81ac29fec322e7eddec1570cfd84f0008b9e0a9de5d45e67bf5a5',
+        'velocities': '0ccecb691e1eef24c9d840dd933ae8a67ebd78861eebd5bc16caba062d91ba45',
+        'angular_velocities': '3804838abdb21f168bab2c19ff7d296d39873d4bd8903a82954bf44c14421dad',
+        'moments': 'e454f25a2f6d683574a9ad10d25ab3dcd89efcfb404ca4298643d4ecce0e2ade',
     },
     'bar_magnet_scaling_tapping': {
-        'positions': 'ddcc75ddffa0cab91a7847dcf2662885cebba8f27d1579bfaf228156b48ea29b',
-        'orientations': 'c30eeb1bccde3cc76c3bca5b88de29b31a7dad4e1566851aca1547b8a9e87d51',
-        'velocities': '672074a3bfed1855d960613663af2c5f4a74182f54bc559a393115097c8d72d4',
-        'angular_velocities': '26e671e30e5d28a588cc6f83f5dc0235aceaf9def7cc19992c23c5ba2e5ec709',
-        'moments': 'ea015447516d4acf34b7ac9e6aeaecfa92fa23895c60116adb75ac3d3d8ff206',
+        'positions': '428cd1fbdac2510fcaf0a38c55344861d628f0e13473b0e67b59bf066d5e1549',
+        'orientations': 'fb355a0cee81edb4982c6467fc9ab5f70c838fe4373e25d246c819910c336afe',
+        'velocities': 'c734ee2ea35dfe13a3ecb89f8ef03f24a81b0135976eb0ab8645d3e7361f5b7a',
+        'angular_velocities': '29bfae55532edf7afb7cf9baca988ede8a2b0f86c49cb405528b9c4acc0db54b',
+        'moments': '93b0c098381bf07084d1b865dcd0e96561fd312bb19144076e10e469020ff27a',
     },
 }
 

@@ -166,3 +166,22 @@ dimensions = [0.004, 0.002, 0.001]
     np.testing.assert_array_equal(hit, expect)
     pos, quat, ax = strew(scene, scene.particles.count, 0)
     assert not collider_overlaps(pos, ax, scene).any()
+
+
+def test_filings_are_numbered_along_the_z_order_curve_the_device_sort_uses():
+    """Strewn filings come numbered along the Z-order curve of the plate's cells (neighbours near
+    in memory): the same order the device sort (``simulation.sort_every``) gives, so sorting a
+    freshly strewn run moves nothing; and the set of filings is the one strewing drew."""
+    import warpmag
+    from warpmag.reorder import zorder_permutation
+
+    s = load_scene("bar_magnet", overrides={"particles.count": 500, "simulation.sort_every": 1})
+    pos, quat, axes = strew(s, 500, seed=5)
+    assert np.array_equal(zorder_permutation(pos, s.plate.size, 2.0 * axes[:, 0].max()), np.arange(500))
+    sim = warpmag.Simulation.from_arrays(s, pos, quat, axes, device="cpu")
+    sim.solver.particle_order(sim.wp_state).sort()
+    assert np.array_equal(sim.wp_state.particle_id.numpy(), np.arange(500))
+    # neighbours in memory are neighbours on the plate: the mean gap between consecutive filings
+    # is a small fraction of the random order's
+    gap = lambda p: np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1).mean()  # noqa: E731
+    assert gap(pos) < 0.25 * gap(pos[np.random.default_rng(0).permutation(500)])

@@ -14,6 +14,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field
 
+import numpy as np
 import warp as wp
 
 from .bench_common import _provenance, scaled_scene, stage_times  # noqa: F401 (the driver's helpers, also imported from here)
@@ -42,14 +43,24 @@ class BenchResult:
     provenance: dict = field(default_factory=dict)
 
 
-def run_case(case: str, scene_name: str, particles: int, steps: int, device: str, seed: int = 0, overrides: dict | None = None) -> BenchResult:
-    """Time one case; ``scene_name`` may carry a suffix (``bar_magnet_1e6``) that only renames the case."""
+def run_case(case: str, scene_name: str, particles: int, steps: int, device: str, seed: int = 0, overrides: dict | None = None, order: str = "strewn") -> BenchResult:
+    """Time one case; ``scene_name`` may carry a suffix (``bar_magnet_1e6``) that only renames the case.
+    ``order``: the particles as strewing numbers them (``"strewn"``: along a Z-order curve) or
+    in a random order (``"shuffled"``: memory order unrelated to place)."""
     from .scene import load_scene
     from .simulation import Simulation
+    from .strew import strew
 
     base = re.sub(r"_1e\d+$", "", scene_name)
     scene = scaled_scene(base, particles, overrides) if particles > load_scene(base).particles.count else load_scene(base, overrides=overrides or None)
-    sim = Simulation(scene, particles=particles, device=device, seed=seed)
+    if order == "strewn":
+        sim = Simulation(scene, particles=particles, device=device, seed=seed)
+    elif order == "shuffled":
+        pos, quat, axes = strew(scene, particles, seed)
+        perm = np.random.default_rng(seed).permutation(len(pos))
+        sim = Simulation.from_arrays(scene, pos[perm], quat[perm], axes[perm], device=device)
+    else:
+        raise ValueError(f"bench: order must be 'strewn' or 'shuffled' for a scene case, got {order!r}")
     t0 = time.perf_counter()
     sim.step(min(10, steps))
     wp.synchronize_device(device)
@@ -76,7 +87,9 @@ def main(argv=None) -> int:
     p.add_argument("--scaling", action="store_true", help="the scaling cases instead: settled layers of bar_magnet's filings at --sizes")
     p.add_argument("--sizes", type=float, nargs="+", help="particle counts of the scaling cases (default 1e4 1e5 1e6 1e7 on a GPU, 1e3 1e4 on the CPU)")
     p.add_argument("--density", type=float, default=1.0, help="scaling cases: rows of chains per width, times the scene's density")
-    p.add_argument("--order", choices=["shuffled", "rows"], default="shuffled", help="scaling cases: particle order in memory (shuffled: as strewn)")
+    p.add_argument("--order", choices=["zorder", "shuffled", "rows", "strewn"],
+                   help="particle order in memory: scene cases strewn (default: along a Z-order curve, as strewing numbers them) or shuffled (random); "
+                        "scaling cases zorder (default, as strewn), shuffled or rows (row by row)")
     p.add_argument("--sort-every", type=int, default=0, help="scaling cases: sort the particles in memory every K steps (0: never)")
     p.add_argument("--from-run", metavar="TRAJECTORY", help="scaling cases: tile the resting filings of this run's last frame (a settled layer) instead of laying chains")
     p.add_argument("--grids", choices=["shared", "own"], default="shared", help="contacts query the magnetic near field's hash grid (shared, as a run does) or build their own (own: two grids per step, for comparison)")
@@ -94,6 +107,9 @@ def main(argv=None) -> int:
 
 def _bench(a, device: str, on_cpu: bool, command: str) -> int:
     """The cases ``main`` parsed (``a``), timed on ``device``."""
+    if a.order == "rows" and not a.scaling:
+        print("warpmag bench: --order rows lays the scaling cases' chains row by row (with --scaling); a scene case is strewn or shuffled", file=sys.stderr)
+        return 2
     if a.scaling:
         from .bench_scaling import SIZES, print_table, run_scaling_case
 
@@ -102,7 +118,7 @@ def _bench(a, device: str, on_cpu: bool, command: str) -> int:
             print("warpmag bench: on the CPU the scaling cases run at 1e3 and 1e4 filings (--sizes to choose)", file=sys.stderr)
         results = []
         for n in sizes:
-            results.append(run_scaling_case(n, device, steps=a.steps or (5 if on_cpu else 50), density=a.density, order=a.order, sort_every=a.sort_every, from_run=a.from_run))
+            results.append(run_scaling_case(n, device, steps=a.steps or (5 if on_cpu else 50), density=a.density, order={"strewn": "zorder"}.get(a.order, a.order or "zorder"), sort_every=a.sort_every, from_run=a.from_run))
             results[-1]["provenance"]["command"] = command
             if a.output:  # written after every case: a later case that runs out of memory keeps the earlier ones
                 with open(a.output, "w") as f:
@@ -122,7 +138,7 @@ def _bench(a, device: str, on_cpu: bool, command: str) -> int:
     cases = [c for c in CASES if re.search(a.filter, c[0])]
     results = []
     for case, n, steps in tqdm(cases, desc="bench", unit="case", disable=a.format != "human" or len(cases) < 2, leave=False):
-        r = run_case(case, case, max(2, int(n * scale)), a.steps or steps, device)
+        r = run_case(case, case, max(2, int(n * scale)), a.steps or steps, device, order={"zorder": "strewn"}.get(a.order, a.order or "strewn"))
         r.provenance["command"] = command
         results.append(r)
         if a.format == "human":

@@ -45,8 +45,9 @@ SIZES = [10_000, 100_000, 1_000_000, 10_000_000]
 def settled_layer(scene, n: int, seed: int = 0, density: float = 1.0, order: str = "shuffled"):
     """Positions, quaternions (x, y, z, w) and semi-axes of ``n`` of the scene's filings lying in
     chains on its plate (see the module docstring); ``density`` multiplies the rows per width.
-    ``order``: ``"shuffled"`` (particle index unrelated to place, as strewing leaves it) or
-    ``"rows"`` (row by row, tip to tip: neighbours in space are neighbours in memory)."""
+    ``order``: ``"shuffled"`` (particle index unrelated to place), ``"rows"`` (row by row, tip
+    to tip: neighbours in space are neighbours in memory) or ``"zorder"`` (along the Z-order
+    curve of the plate's cells, as strewing numbers filings)."""
     from .strew import sample_shapes
 
     rng = np.random.default_rng(seed)
@@ -78,9 +79,16 @@ def settled_layer(scene, n: int, seed: int = 0, density: float = 1.0, order: str
     ang = np.radians(rng.uniform(-0.5, 0.5, n))
     quat = np.stack([np.zeros(n), np.zeros(n), np.sin(ang / 2), np.cos(ang / 2)], 1)
     pos = np.stack([x, y, z], 1)
-    if order == "shuffled":  # memory order unrelated to space, as in a freshly strewn run
+    if order == "shuffled":  # memory order unrelated to space
         perm = rng.permutation(n)
         pos, quat, axes = pos[perm], quat[perm], axes[perm]
+    elif order == "zorder":  # as strewing numbers filings
+        from .reorder import zorder_permutation
+
+        perm = zorder_permutation(pos, scene.plate.size, 2.0 * float(axes[:, 0].max()))
+        pos, quat, axes = pos[perm], quat[perm], axes[perm]
+    elif order != "rows":
+        raise ValueError(f"settled_layer: order must be 'shuffled', 'rows' or 'zorder', got {order!r}")
     return pos, quat, axes
 
 

@@ -1,7 +1,8 @@
 """Particle order in memory: sort the particles along a Z-order curve of the plate's cells.
 
-A strewn run starts with the particles in random memory order, and they move; a neighbour loop
-then reads scattered addresses. :class:`ParticleOrder` sorts the particles by the Morton key of
+Strewing numbers the filings along this curve (:func:`zorder_permutation`), so a run starts
+with spatial neighbours near in memory; as they move, or where particles come in another order
+(``Simulation.from_arrays``), a neighbour loop reads scattered addresses. :class:`ParticleOrder` sorts the particles by the Morton key of
 their plate cell every ``simulation.sort_every`` steps and permutes every per-particle array
 with them, so that spatial neighbours are memory neighbours. What it permutes is declared, not
 guessed: the model's and the state's per-particle arrays, the mass scaling's, and each stage's
@@ -22,10 +23,34 @@ import warp as wp
 
 from .kernels import reorder as kre
 
-__all__ = ["ParticleOrder", "MAX_CELLS"]
+__all__ = ["ParticleOrder", "MAX_CELLS", "zorder_permutation"]
 
 MAX_CELLS = 1 << 15
 """Cells per plate axis of the sort key (15 bits each keep the Morton key a positive int32)."""
+
+
+def _spread_bits_16(v: np.ndarray) -> np.ndarray:
+    x = v.astype(np.int64) & 0x0000FFFF
+    x = (x | (x << 8)) & 0x00FF00FF
+    x = (x | (x << 4)) & 0x0F0F0F0F
+    x = (x | (x << 2)) & 0x33333333
+    x = (x | (x << 1)) & 0x55555555
+    return x
+
+
+def zorder_permutation(positions: np.ndarray, plate_size, cell: float) -> np.ndarray:
+    """The stable order of ``positions`` (N, 3) along the Z-order curve of the plate's cells of
+    edge ``cell`` (the cells and key of :class:`ParticleOrder`, computed on the host):
+    ``positions[perm]`` lists spatial neighbours next to each other."""
+    p = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    w, h = (float(v) for v in plate_size)
+    extent = max(w, h)
+    cells = int(min(MAX_CELLS, max(1, np.ceil(extent / max(cell, 1e-12)))))
+    inv = cells / extent
+    cx = np.clip(np.floor((p[:, 0] + 0.5 * w) * inv), 0, cells - 1).astype(np.int64)
+    cy = np.clip(np.floor((p[:, 1] + 0.5 * h) * inv), 0, cells - 1).astype(np.int64)
+    key = _spread_bits_16(cx) | (_spread_bits_16(cy) << 1)
+    return np.argsort(key, kind="stable")
 
 
 class ParticleOrder:

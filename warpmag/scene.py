@@ -112,8 +112,9 @@ class SimulationSection(_Strict):
     sort_every: Annotated[int, Field(ge=0)] = 0
     """Sort the particles in memory along a Z-order curve of the plate's cells every this many
     steps (0: never). Neighbours in space are then neighbours in memory, which speeds up the
-    neighbour loops; a sorted run is deterministic but not bit-identical to an unsorted one
-    (the sums over neighbours run in another order). Output is in particle-id order either way."""
+    neighbour loops; strewn filings are numbered along the same curve, so sorting pays where they
+    travel far during a run. A sorted run is deterministic but not bit-identical to an unsorted
+    one (the sums over neighbours run in another order). Output is in particle-id order either way."""
 
 
 class PlateSection(_Strict):

@@ -19,6 +19,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .rotation import quat_rotate as quat_rotate_np
+from .reorder import zorder_permutation
 from .scene import Scene, SceneError
 
 __all__ = ["strew", "sample_shapes", "random_quaternions", "quat_rotate_np", "capsule_overlaps"]
@@ -153,7 +154,12 @@ def strew(scene: Scene, n: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.n
         bad[pairs[:, 1]] = True
         todo = np.nonzero(bad)[0]
         if todo.size == 0:
-            return pos, quat, axes
+            # numbered along a Z-order curve of the plate: a particle's neighbours are near it in
+            # memory from the first step, so the neighbour loops read nearby addresses (on a GPU
+            # coalesced), in single-rank and distributed runs alike (docs/performance.md,
+            # "Particle order")
+            order = zorder_permutation(pos, scene.plate.size, 2.0 * amax)
+            return pos[order], quat[order], axes[order]
         pos[todo], quat[todo] = draw(todo.size)
     raise SceneError(
         f"scene file '{scene.path}': key 'strew': could not place {n} particles without overlaps in "

@@ -110,9 +110,12 @@ class GhostPlan:
         w = max(self.row_words, 1)
         self._send = wp.empty((n_send, w), dtype=wp.uint32, device=device)
         self._recv = wp.empty((n_recv, w), dtype=wp.uint32, device=device)
-        staged = not self.device_buffers and not wp.get_device(device).is_cpu
-        self._send_host = wp.empty((n_send, w), dtype=wp.uint32, device="cpu", pinned=True) if staged else None
-        self._recv_host = wp.empty((n_recv, w), dtype=wp.uint32, device="cpu", pinned=True) if staged else None
+        # host buffers for MPI, pinned on a GPU; on the CPU too, so that the CPU's runs (the tests)
+        # take the GPU's path (the copy costs the ghosts' rows only)
+        staged = not self.device_buffers
+        pinned = not wp.get_device(device).is_cpu
+        self._send_host = wp.empty((n_send, w), dtype=wp.uint32, device="cpu", pinned=pinned) if staged else None
+        self._recv_host = wp.empty((n_recv, w), dtype=wp.uint32, device="cpu", pinned=pinned) if staged else None
         rb = 4 * w
         self._scount, self._rcount = self.send_counts * rb, self.recv_counts * rb
         self._sdispl = np.concatenate([[0], np.cumsum(self._scount)[:-1]]).astype(np.int64)
@@ -172,13 +175,10 @@ class GhostPlan:
                 at += words
 
     def _buffers(self):
-        """The buffers MPI reads and writes: device arrays (CUDA-aware), pinned host copies, or,
-        on the CPU, the device arrays' own memory."""
+        """The buffers MPI reads and writes: device arrays (a CUDA-aware MPI) or host copies."""
         if not self.problem.count:
             return np.zeros(1, np.uint8), np.zeros(1, np.uint8)
         if self.device_buffers:  # MPI reads an empty device array's null pointer badly: one word instead
             one = lambda a: a if a.size else wp.zeros(1, dtype=wp.uint32, device=self.device)  # noqa: E731
             return one(self._send), one(self._recv)
-        if self._send_host is not None:
-            return self._send_host.numpy().reshape(-1).view(np.uint8), self._recv_host.numpy().reshape(-1).view(np.uint8)
-        return self._send.numpy().reshape(-1).view(np.uint8), self._recv.numpy().reshape(-1).view(np.uint8)
+        return self._send_host.numpy().reshape(-1).view(np.uint8), self._recv_host.numpy().reshape(-1).view(np.uint8)
