@@ -1,5 +1,6 @@
 """Kernels of the distributed run's ghost refresh: rows of per-particle words packed and unpacked on
-the device, and the test whether any particle changed the ranks that hold it.
+the device, and the test whether a particle moved to where a rank needs it that does not hold it,
+or into another rank's rectangle.
 
 A per-particle array is seen as a 2-D array of 32-bit words (one row a particle: every field the
 solver carries is made of 4-byte scalars); a message row is the concatenation of a particle's
@@ -64,25 +65,44 @@ def unpack_index_words(msg: wp.array2d(dtype=wp.int32), rows: wp.array(dtype=wp.
     dst[rows[s], w] = local_index(ids, n, msg[s, offset + w])
 
 
+@wp.func
+def within(cx: int, cy: int, rects: wp.array2d(dtype=wp.int32), r: int, g: int):
+    """Whether column (cx, cy) lies in rank r's rectangle grown by g columns."""
+    return cx >= rects[r, 0] - g and cx < rects[r, 1] + g and cy >= rects[r, 2] - g and cy < rects[r, 3] + g
+
+
 @wp.kernel
-def count_membership_changes(pos: wp.array(dtype=wp.vec3), rows: wp.array(dtype=wp.int32), code_then: wp.array(dtype=wp.int32),
-                             code_map: wp.array2d(dtype=wp.int32), inv_cell: float, origin_x: int, origin_y: int,
-                             changed: wp.array(dtype=wp.int32)):
-    """Count the particles ``rows`` whose column's membership code (which rank owns it, which hold
-    it as a ghost) differs from ``code_then``. The column is binned as the host bins it
-    (``Decomposition.columns``: float32 ``floor(x * inv_cell)``, clamped to the plate); a position
-    that is not finite counts as a change."""
+def count_membership_changes(pos: wp.array(dtype=wp.vec3), rows: wp.array(dtype=wp.int32), col_then: wp.array2d(dtype=wp.int32),
+                             rects: wp.array2d(dtype=wp.int32), need: int, hold: int, rank: int,
+                             inv_cell: float, origin_x: int, origin_y: int, nx: int, ny: int,
+                             counts: wp.array(dtype=wp.int32)):
+    """For the particles ``rows`` (this rank's owned), count into ``counts[0]`` those that a
+    rank needs (its rectangle grown by ``need`` columns) but does not hold (it holds them
+    where their column at the last full exchange, ``col_then``, lay in its rectangle grown by
+    ``hold``; ``col_then`` is indexed like ``pos``), and into ``counts[1]`` those whose column
+    now lies in another rank's rectangle.
+    The column is binned as the host bins it (``Decomposition.columns``: float32
+    ``floor(x * inv_cell)``, clamped to the plate before the conversion to int); a position that
+    is not finite counts into ``counts[0]``."""
     i = wp.tid()
     p = pos[rows[i]]
     x = p[0] * inv_cell
     y = p[1] * inv_cell
     if not (wp.isfinite(x) and wp.isfinite(y)):
-        wp.atomic_add(changed, 0, 1)
+        wp.atomic_add(counts, 0, 1)
         return
-    nx = code_map.shape[0]
-    ny = code_map.shape[1]
-    # clamp before the conversion to int (a position far off the plate must not overflow it)
-    fx = wp.clamp(wp.floor(x) - float(origin_x), 0.0, float(nx - 1))
-    fy = wp.clamp(wp.floor(y) - float(origin_y), 0.0, float(ny - 1))
-    if code_map[int(fx), int(fy)] != code_then[i]:
-        wp.atomic_add(changed, 0, 1)
+    cx = int(wp.clamp(wp.floor(x) - float(origin_x), 0.0, float(nx - 1)))
+    cy = int(wp.clamp(wp.floor(y) - float(origin_y), 0.0, float(ny - 1)))
+    tx = col_then[rows[i], 0]
+    ty = col_then[rows[i], 1]
+    missing = int(0)
+    owner = int(-1)
+    for r in range(rects.shape[0]):
+        if within(cx, cy, rects, r, 0):
+            owner = r
+        if within(cx, cy, rects, r, need) and not within(tx, ty, rects, r, hold):
+            missing = 1
+    if missing != 0:
+        wp.atomic_add(counts, 0, 1)
+    if owner != rank:
+        wp.atomic_add(counts, 1, 1)

@@ -90,6 +90,7 @@ def main():
     p.add_argument("--resume")
     p.add_argument("--balance-every", type=int, default=5)
     p.add_argument("--no-refresh", action="store_true", help="every step through the full exchange")
+    p.add_argument("--skin", type=int, default=1, help="ghost skin in columns")
     a = p.parse_args()
     comm = world()
     steps = STEPS[a.case]
@@ -101,7 +102,7 @@ def main():
         if comm is None:
             sim = Simulation(scene, device="cpu", _initial=snap)
         else:
-            sim = DistributedSimulation(scene, device="cpu", comm=comm, _initial=snap, balance_every=a.balance_every, balance_threshold=1.0, refresh_ghosts=not a.no_refresh)
+            sim = DistributedSimulation(scene, device="cpu", comm=comm, _initial=snap, balance_every=a.balance_every, balance_threshold=1.0, refresh_ghosts=not a.no_refresh, ghost_skin=a.skin)
         if a.run_dir:
             sim.run(steps, progress=False, out_dir=a.run_dir, frames=4, stop_at=a.stop_at)
         else:
@@ -110,8 +111,8 @@ def main():
     if comm is not None:
         counts = comm.gather(len(sim._records["id"]) if sim._records else 0, root=0)
         first = comm.gather(sim.initial_owned, root=0)
-        paths = comm.gather((sim.exchanges, sim.refreshes), root=0)
-        extra = {"owned": np.asarray(counts or [0]), "initial_owned": np.asarray(first or [0]), "rebalances": np.asarray(sim.rebalances), "paths": np.asarray(paths or [(0, 0)])}
+        paths = comm.gather((sim.exchanges, sim.refreshes, sim.migrations), root=0)
+        extra = {"owned": np.asarray(counts or [0]), "initial_owned": np.asarray(first or [0]), "rebalances": np.asarray(sim.rebalances), "paths": np.asarray(paths or [(0, 0, 0)])}
     else:
         con = next((s for s in sim.solver.stages if s.name == "contacts"), None)
         mag = next((s for s in sim.solver.stages if s.name == "magnetics"), None)

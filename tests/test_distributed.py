@@ -119,9 +119,11 @@ def test_migration_conserves_particles(reference, tmp_path):
 
 @needs_mpi
 def test_ghost_refresh_steps_repeat_the_full_exchange(reference, tmp_path):
-    """Steps on which no particle changes the ranks that hold it only refresh the ghosts in place
-    (warpmag/distributed/ghosts.py): the settled layer takes that path on most steps, the drifting
-    plate (particles cross cuts every step) never, and both repeat the single-rank run."""
+    """Steps on which every rank holds what it needs only refresh the ghosts in place
+    (warpmag/distributed/ghosts.py), and particles entering another rank's rectangle change owner
+    by a flag: the settled layer takes that path on most steps; on the drifting plate (particles
+    cross cuts every step) a skin of one column turns most full exchanges into refreshes with
+    changes of owner; every variant repeats the single-rank run."""
     from mpi_cases import STEPS
 
     ref = reference("layer")
@@ -130,12 +132,16 @@ def test_ghost_refresh_steps_repeat_the_full_exchange(reference, tmp_path):
     assert_same(ref, on, "layer on 3 ranks, ghosts refreshed")
     assert_same(ref, off, "layer on 3 ranks, every step exchanged")
     assert (on["paths"] == on["paths"][0]).all() and (off["paths"] == off["paths"][0]).all()  # the ranks agree
-    (ex_on, rf_on), (ex_off, rf_off) = on["paths"][0], off["paths"][0]
+    (ex_on, rf_on, _), (ex_off, rf_off, _) = on["paths"][0], off["paths"][0]
     assert (ex_off, rf_off) == (STEPS["layer"], 0)
     assert ex_on + rf_on == STEPS["layer"] and rf_on >= 0.75 * STEPS["layer"], on["paths"]
-    drift = run_case("drift", tmp_path / "drift.npz", 3, "--balance-every", "0")
-    assert_same(reference("drift"), drift, "drift on 3 ranks, ghosts refreshed where nothing crossed")
-    assert drift["paths"][0][0] >= 0.9 * STEPS["drift"], drift["paths"]
+    drift = {}
+    for skin in (0, 1):
+        drift[skin] = run_case("drift", tmp_path / f"drift{skin}.npz", 3, "--balance-every", "0", "--skin", str(skin))
+        assert_same(reference("drift"), drift[skin], f"drift on 3 ranks, skin {skin}")
+    (ex0, _, _), (ex1, rf1, mig1) = drift[0]["paths"][0], drift[1]["paths"][0]
+    assert ex0 >= 0.5 * STEPS["drift"] and ex1 <= 0.25 * STEPS["drift"], (drift[0]["paths"], drift[1]["paths"])
+    assert mig1 >= 0.5 * rf1, drift[1]["paths"]  # most refreshed steps moved owners
 
 
 @needs_mpi
@@ -289,51 +295,46 @@ def test_ghost_width_follows_the_scene():
     assert np.isclose(cell, 2 * 3e-4) and g == 2  # contact reach 2 a_max = one column, and one more for rounding
 
 
-def test_membership_codes_and_the_device_test_agree_with_the_host():
-    """The ghost refresh is taken only where no particle changed its column's membership code: the
-    codes must separate exactly the columns with different owners or holders, and the device must
-    bin a position into the column the host does (centres exactly on cuts, off the plate, not finite)."""
+def test_the_device_membership_test_agrees_with_the_host():
+    """The ghost refresh is taken only where no rank needs a particle it does not hold: the device
+    test (kernels/exchange.py) must count exactly the particles the host's rule counts (needed by a
+    rank whose skin did not reach them at the exchange; now in another rank's rectangle), binning
+    positions as the host does (centres exactly on cuts, far off the plate, not finite)."""
     import warp as wp
 
     from warpmag.distributed.decomposition import Decomposition
     from warpmag.kernels.exchange import count_membership_changes
 
     rng = np.random.default_rng(3)
-    w = rng.integers(1, 20, (23, 17))
-    dec = Decomposition.for_plate((0.05, 0.035), 0.05 / 23, 5, 2, weights=None).rebalanced(w)
-    codes = dec.membership_codes()
-    # reference: (owner, frozenset of holders) per column, by the host's holds()
-    cols = np.stack(np.meshgrid(np.arange(dec.shape[0]), np.arange(dec.shape[1]), indexing="ij"), -1).reshape(-1, 2)
-    owners = dec.owners(cols)
-    holders = np.stack([dec.holds(r, cols) for r in range(dec.ranks)], 1)
-    keys = [(int(o), tuple(h)) for o, h in zip(owners, holders)]
-    flat = codes.reshape(-1)
-    for i in rng.integers(0, len(keys), 400):
-        for j in rng.integers(0, len(keys), 40):
-            assert (flat[i] == flat[j]) == (keys[i] == keys[j])
-    assert len(set(flat.tolist())) == len(set(keys))
-    # positions: random, exactly on column edges (x = k h in float32), far off the plate
-    n = 3000
-    pos = np.zeros((n, 3), dtype=np.float32)
-    pos[:, :2] = rng.uniform(-0.03, 0.03, (n, 2))
+    dec = Decomposition.for_plate((0.05, 0.035), 0.05 / 23, 5, 2, skin=1).rebalanced(rng.integers(1, 20, (23, 17)))
+    n = 4000
+    then = np.zeros((n, 3), dtype=np.float32)
+    then[:, :2] = rng.uniform(-0.027, 0.027, (n, 2))
     k = rng.integers(-12, 12, n // 3)
-    pos[: n // 3, 0] = (k * np.float32(dec.cell)).astype(np.float32)
-    pos[n // 3 : n // 3 + 20, :2] = [[1e30, -1e30]] * 20
-    host = codes[tuple(dec.columns(pos).T)]
-    dev = lambda a, t: wp.array(a, dtype=t, device="cpu")  # noqa: E731
-    inv = float(np.float32(1.0) / np.float32(dec.cell))
+    then[: n // 3, 0] = (k * np.float32(dec.cell)).astype(np.float32)  # exactly on column edges
+    now = then.copy()
+    now[:, :2] += rng.normal(0.0, 1.2 * dec.cell, (n, 2)).astype(np.float32)  # moves of about a column
+    now[n // 3 : n // 3 + 20, :2] = [[1e30, -1e30]] * 20
+    rank = 2
+    c_then, c_now = dec.columns(then), dec.columns(now)
+    mine = np.nonzero(dec.owners(c_then) == rank)[0]
+    held = np.stack([dec.holds(r, c_then) for r in range(dec.ranks)], 1)
+    needed = np.stack([dec.needs(r, c_now) for r in range(dec.ranks)], 1)
+    want_missing = int(np.any(needed[mine] & ~held[mine], axis=1).sum())
+    want_moved = int((dec.owners(c_now[mine]) != rank).sum())
+    assert want_missing > 10 and want_moved > want_missing  # the case tests both counts
 
-    def changes(then, p=pos):
-        out = wp.zeros(1, dtype=wp.int32, device="cpu")
-        wp.launch(count_membership_changes, dim=n, device="cpu", inputs=[dev(p, wp.vec3), dev(np.arange(n, dtype=np.int32), wp.int32), dev(then, wp.int32),
-                                                                         dev(codes, wp.int32), inv, int(dec.origin[0]), int(dec.origin[1]), out])
-        return int(out.numpy()[0])
+    def counts(pos):
+        out = wp.zeros(2, dtype=wp.int32, device="cpu")
+        wp.launch(count_membership_changes, dim=len(mine), device="cpu",
+                  inputs=[wp.array(pos, dtype=wp.vec3, device="cpu"), wp.array(mine.astype(np.int32), dtype=wp.int32, device="cpu"),
+                          wp.array(c_then.astype(np.int32), dtype=wp.int32, device="cpu"), wp.array(dec.rects.astype(np.int32), dtype=wp.int32, device="cpu"),
+                          dec.ghost_cells, dec.ghost_cells + dec.skin, rank, float(np.float32(1.0) / np.float32(dec.cell)),
+                          int(dec.origin[0]), int(dec.origin[1]), int(dec.shape[0]), int(dec.shape[1]), out])
+        return out.numpy().tolist()
 
-    assert changes(host) == 0
-    moved = rng.choice(n, 37, replace=False)
-    then = host.copy()
-    then[moved] = codes.max() + 1  # a code no column has
-    assert changes(then) == 37
-    nan = pos.copy()
-    nan[:5, 0] = np.nan
-    assert changes(host, nan) == 5
+    assert counts(now) == [want_missing, want_moved]
+    assert counts(then) == [0, 0]
+    bad = then.copy()
+    bad[mine[:5], 0] = np.nan
+    assert counts(bad)[0] == 5

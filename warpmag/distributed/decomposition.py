@@ -6,8 +6,10 @@ kernels bin it (``floor(x * inv_cell)`` in float32, ``kernels.dipole.dipole_cell
 column's particles are the near-field lattice's particles of those cells. Particles beyond the
 plate's columns (fallen off its edge) count to the nearest edge column.
 
-Each rank owns the particles of its rectangle and holds as ghosts the particles of the columns
-within ``ghost_cells`` of it (a Chebyshev distance in columns). The rectangles come from
+Each rank owns the particles of its rectangle and needs as ghosts the particles of the columns
+within ``ghost_cells`` of it (a Chebyshev distance in columns); a full exchange gives it those
+within ``ghost_cells + skin``, so that particles may move about a skin's width before a rank
+needs one it does not hold (``warpmag.distributed.ghosts``). The rectangles come from
 recursive coordinate bisection of a per-column cost (particles, or what the step measured):
 every split runs along the longer side, on a column boundary, where the cumulative cost reaches
 the share of the ranks on that side. All ranks compute the same rectangles from the same
@@ -37,7 +39,8 @@ class Decomposition:
         origin: (cx, cy) index of the first column (``floor(-size/2 / cell)``).
         shape: (nx, ny) columns over the plate.
         rects: (K, 4) int64 rows ``x0, x1, y0, y1`` relative to ``origin``.
-        ghost_cells: columns around a rectangle whose particles a rank holds as ghosts.
+        ghost_cells: columns around a rectangle whose particles a rank needs as ghosts.
+        skin: columns beyond those whose particles a full exchange sends it too.
     """
 
     cell: float
@@ -45,9 +48,10 @@ class Decomposition:
     shape: tuple[int, int]
     rects: np.ndarray
     ghost_cells: int
+    skin: int = 0
 
     @classmethod
-    def for_plate(cls, plate_size, cell: float, ranks: int, ghost_cells: int, weights: np.ndarray | None = None) -> "Decomposition":
+    def for_plate(cls, plate_size, cell: float, ranks: int, ghost_cells: int, weights: np.ndarray | None = None, skin: int = 0) -> "Decomposition":
         """The plate ``plate_size`` (w, h) [m] in columns of ``cell`` [m], cut for ``ranks``
         ranks by the per-column ``weights`` ((nx, ny); default uniform)."""
         if cell <= 0.0:
@@ -59,11 +63,11 @@ class Decomposition:
         shape = (int(hi[0] - lo[0]) + 1, int(hi[1] - lo[1]) + 1)
         if weights is None:
             weights = np.ones(shape, dtype=np.int64)
-        return cls(float(cell), origin, shape, bisect(np.asarray(weights), ranks), int(ghost_cells))
+        return cls(float(cell), origin, shape, bisect(np.asarray(weights), ranks), int(ghost_cells), int(skin))
 
     def rebalanced(self, weights: np.ndarray) -> "Decomposition":
         """The same columns cut anew for the per-column ``weights`` (nx, ny)."""
-        return Decomposition(self.cell, self.origin, self.shape, bisect(np.asarray(weights), len(self.rects)), self.ghost_cells)
+        return Decomposition(self.cell, self.origin, self.shape, bisect(np.asarray(weights), len(self.rects)), self.ghost_cells, self.skin)
 
     @property
     def ranks(self) -> int:
@@ -97,33 +101,22 @@ class Decomposition:
         """(nx, ny) int32, read-only: the rank that owns each column (built once per partition)."""
         return self._owner_map
 
-    @functools.cached_property
-    def _membership_codes(self) -> np.ndarray:
-        nx, ny = self.shape
-        k, g = len(self.rects), self.ghost_cells
-        holders = np.zeros((nx, ny, k), dtype=bool)
-        for r, (x0, x1, y0, y1) in enumerate(self.rects):
-            holders[max(x0 - g, 0) : x1 + g, max(y0 - g, 0) : y1 + g, r] = True
-        owner = np.ascontiguousarray(self.owner_map(), dtype=np.int32).reshape(nx * ny, 1).view(np.uint8)
-        key = np.concatenate([owner, np.packbits(holders.reshape(nx * ny, k), axis=1)], axis=1)
-        _, inverse = np.unique(key, axis=0, return_inverse=True)
-        out = np.ascontiguousarray(inverse.reshape(nx, ny), dtype=np.int32)
-        out.setflags(write=False)
-        return out
-
-    def membership_codes(self) -> np.ndarray:
-        """(nx, ny) int32, read-only: a code per column, equal for two columns exactly when the
-        same rank owns them and the same ranks hold them (``holds``)."""
-        return self._membership_codes
-
     def owners(self, cols: np.ndarray) -> np.ndarray:
         """The owning rank of each column (N, 2)."""
         return self.owner_map()[cols[:, 0], cols[:, 1]]
 
     def holds(self, rank: int, cols: np.ndarray) -> np.ndarray:
-        """Boolean (N,): the columns that rank ``rank`` holds (its own and its ghosts')."""
+        """Boolean (N,): the columns whose particles a full exchange gives rank ``rank`` (its
+        own, and its ghosts' within ``ghost_cells + skin``)."""
+        return self._within(rank, cols, self.ghost_cells + self.skin)
+
+    def needs(self, rank: int, cols: np.ndarray) -> np.ndarray:
+        """Boolean (N,): the columns whose particles rank ``rank`` needs for a step (its own,
+        and its ghosts' within ``ghost_cells``)."""
+        return self._within(rank, cols, self.ghost_cells)
+
+    def _within(self, rank: int, cols: np.ndarray, g: int) -> np.ndarray:
         x0, x1, y0, y1 = self.rects[rank]
-        g = self.ghost_cells
         return (cols[:, 0] >= x0 - g) & (cols[:, 0] < x1 + g) & (cols[:, 1] >= y0 - g) & (cols[:, 1] < y1 + g)
 
     def histogram(self, cols: np.ndarray, cost: np.ndarray | None = None) -> np.ndarray:

@@ -1,29 +1,34 @@
-"""The ghost refresh: the steps of a distributed run on which no particle changes the ranks that hold it.
+"""The ghost refresh: the steps of a distributed run on which no rank needs a particle it does not hold.
 
 A full exchange (``warpmag.distributed.exchange``) moves every held particle's records through the
-host and builds or reloads the local problem from them. On most steps nothing calls for it: every
-particle stays owned by the same rank and held as a ghost by the same ranks, so each rank already
-holds the right particles, in the right (id) order, and its owned particles' values are the ones
-its last step computed. Only the ghosts' values are stale. :class:`GhostPlan`, made at a full
-exchange, refreshes them in place:
+host and builds or reloads the local problem from them. It gives each rank the particles of its
+rectangle grown by the ghost width plus a skin (``Decomposition.holds``), while a step needs only
+those within the ghost width (``Decomposition.needs``). Until a particle moves to where a rank
+needs it that does not hold it, every rank already holds what its steps need, in the right (id)
+order, and its owned particles' values are those its last step computed; only the ghosts' values
+are stale. :class:`GhostPlan`, made at a full exchange, refreshes them in place:
 
-1. each rank tests its owned particles' columns against the membership they had at the full
-   exchange (``count_membership_changes``: a code per column naming its owner and the ranks that
-   hold it as a ghost); the ranks agree by one all-reduce, and any change anywhere sends every
-   rank through a full exchange instead;
-2. otherwise each rank packs, on the device, the rows of its owned particles that other ranks hold
-   as ghosts (every field the solver carries, index fields as global ids), one ``Alltoallv`` of
-   fixed counts carries them, and the receiver unpacks them into its ghosts' rows on the device.
+1. each rank tests its owned particles on the device (``count_membership_changes``): is one needed
+   by a rank that does not hold it (it was beyond that rank's skin at the exchange), and has one
+   entered another rank's rectangle? The ranks add the counts in one all-reduce; a needed
+   particle missing anywhere sends every rank through a full exchange instead;
+2. otherwise each rank packs, on the device, the rows of its owned particles for the ranks that
+   hold them (every field the solver carries, index fields as global ids), one ``Alltoallv`` of
+   counts fixed by the plan carries them, and the receivers unpack them into their ghosts' rows;
+3. where a particle entered another rank's rectangle, its new owner already holds it (the new
+   owner's rectangle lies within what it needs) and has just received its old owner's values:
+   every rank takes the owners of its held particles from their columns now, and the plan's
+   lists follow (:meth:`GhostPlan.follow_owners`). Ownership is a flag: nothing else moves.
 
-The result is the full exchange's, bit for bit: the same particles in the same order, the owned
-particles' values untouched (the full exchange sends them through the host and back unchanged),
-the ghosts' values their owners'. What crosses per step is the ghosts' rows and one integer,
-instead of every held particle's records to the host and back.
+The result is the full exchange's, bit for bit: the same particles' steps over a superset of the
+particles they read, in the same order (a particle held beyond the ghost width is one a step
+reads past, as the single-rank run, which holds all of them, does); the owned particles' values
+untouched (the full exchange sends them through the host and back unchanged), the ghosts' values
+their owners'. What crosses per step is the ghosts' rows and two integers, instead of every held
+particle's records to the host and back.
 """
 
 from __future__ import annotations
-
-import functools
 
 import numpy as np
 import warp as wp
@@ -51,7 +56,7 @@ def _view(arr: wp.array, words: int, dtype) -> wp.array:
 
 
 class GhostPlan:
-    """What each rank sends and receives while no particle changes membership (see the module).
+    """What each rank sends and receives while every rank holds what it needs (see the module).
 
     Args:
         comm: the communicator.
@@ -65,55 +70,66 @@ class GhostPlan:
     def __init__(self, comm, problem: LocalProblem, positions: np.ndarray, owned: np.ndarray, decomposition, device_buffers: bool = False):
         self.comm = comm
         self.problem = problem
-        self.decomposition = decomposition
+        self.decomposition = dec = decomposition
         self.device_buffers = bool(device_buffers)
-        rank, size = comm.Get_rank(), comm.Get_size()
-        device = problem.state.particle_pos.device if problem.count else None
-        self.device = device
-        cols = decomposition.columns(positions) if len(positions) else np.zeros((0, 2), dtype=np.int64)
-        owners = decomposition.owners(cols) if len(cols) else np.zeros(0, dtype=np.int32)
-        owned = np.asarray(owned, dtype=bool)
-        owned_rows = np.nonzero(owned)[0]
-        ghost_rows = np.nonzero(~owned)[0]
-        if np.any(owners[owned_rows] != rank) or np.any(owners[ghost_rows] == rank):
-            raise RuntimeError(f"ghost plan on rank {rank}: the owned particles are not those of this rank's columns")
-        codes = decomposition.membership_codes()
-        send = [owned_rows[decomposition.holds(d, cols[owned_rows])] if d != rank else owned_rows[:0] for d in range(size)]
-        recv = [ghost_rows[owners[ghost_rows] == s] for s in range(size)]
-        self.send_counts = np.array([len(s) for s in send], dtype=np.int64)
-        self.recv_counts = np.array([len(r) for r in recv], dtype=np.int64)
+        self.rank, self.size = comm.Get_rank(), comm.Get_size()
+        self.device = problem.state.particle_pos.device if problem.count else None
+        n = problem.count
+        cols = dec.columns(positions) if n else np.zeros((0, 2), dtype=np.int64)
+        self._holders = np.stack([dec.holds(d, cols) for d in range(self.size)], axis=1) if n else np.zeros((0, self.size), dtype=bool)
+        """(n, K): the ranks that hold each particle since the exchange (they all received it)."""
         fields, index = particle_fields(problem.state, problem.solver)
         self._layout = [(name, _words(a), name in index) for name, a in fields.items()]
         self.row_words = int(sum(w for _, w, _ in self._layout))
-        # every rank must agree on what it sends and on the row layout: checked once per plan
+        words = comm.allgather(tuple((nm, w) for nm, w, _ in self._layout) if n else None)
+        if len({w for w in words if w is not None}) > 1:
+            raise RuntimeError(f"ghost plan on rank {self.rank}: the ranks disagree on the row layout")
+        if n:
+            if n >= 2**31 or problem.ids.max() >= 2**31:
+                raise RuntimeError("ghost plan: particle ids beyond int32")
+            dev = self.device
+            self._ids = wp.array(problem.ids.astype(np.int32), dtype=wp.int32, device=dev)
+            self._col_then = wp.array(cols.astype(np.int32), dtype=wp.int32, device=dev)
+            self._rects = wp.array(np.asarray(dec.rects, dtype=np.int32), dtype=wp.int32, device=dev)
+            self._counts = wp.zeros(2, dtype=wp.int32, device=dev)
+        owners = dec.owners(cols) if n else np.zeros(0, dtype=np.int64)
+        if not np.array_equal(owners == self.rank, np.asarray(owned, dtype=bool)):
+            raise RuntimeError(f"ghost plan on rank {self.rank}: the owned particles are not those of this rank's rectangle")
+        self._lists(owners)
+
+    def _lists(self, owners: np.ndarray):
+        """Send and receive lists for these owners of the held particles (collective: the ranks
+        check that each one's sends are what its receivers expect)."""
+        rank, size, n = self.rank, self.size, self.problem.count
+        self.owned = owners == rank
+        owned_rows = np.nonzero(self.owned)[0]
+        ghost_rows = np.nonzero(~self.owned)[0]
+        send = [owned_rows[self._holders[owned_rows, d]] if d != rank else owned_rows[:0] for d in range(size)]
+        recv = [ghost_rows[owners[ghost_rows] == s] if s != rank else ghost_rows[:0] for s in range(size)]
+        self.send_counts = np.array([len(s) for s in send], dtype=np.int64)
+        self.recv_counts = np.array([len(r) for r in recv], dtype=np.int64)
         expected = np.zeros(size, dtype=np.int64)
-        comm.Alltoall(self.send_counts, expected)
-        words = comm.allgather(tuple((n, w) for n, w, _ in self._layout) if problem.count else None)
-        layouts = {w for w in words if w is not None}
-        if not np.array_equal(expected, self.recv_counts) or len(layouts) > 1:
-            raise RuntimeError(f"ghost plan on rank {rank}: the ranks disagree on the ghosts ({expected.tolist()} sent here, {self.recv_counts.tolist()} expected) or on the row layout")
-        self.codes = codes
-        n_send, n_recv = int(self.send_counts.sum()), int(self.recv_counts.sum())
-        self.ghost_count = n_recv
-        if not problem.count:
+        self.comm.Alltoall(self.send_counts, expected)
+        if not np.array_equal(expected, self.recv_counts) or (n and self.recv_counts.sum() != len(ghost_rows)):
+            raise RuntimeError(
+                f"ghost plan on rank {rank}: the ranks disagree on the ghosts ({expected.tolist()} sent here, "
+                f"{self.recv_counts.tolist()} expected, {len(ghost_rows)} held)"
+            )
+        if not n:
             return
-        to_dev = lambda a: wp.array(np.ascontiguousarray(a, dtype=np.int32), dtype=wp.int32, device=device)  # noqa: E731
+        dev = self.device
+        to_dev = lambda a: wp.array(np.ascontiguousarray(a, dtype=np.int32), dtype=wp.int32, device=dev)  # noqa: E731
         self._owned_rows = to_dev(owned_rows)
-        self._code_then = to_dev(codes[cols[owned_rows, 0], cols[owned_rows, 1]] if len(owned_rows) else np.zeros(0, np.int32))
-        self._code_map = wp.array(codes, dtype=wp.int32, device=device)
-        self._changed = wp.zeros(1, dtype=wp.int32, device=device)
-        self._send_rows = to_dev(np.concatenate(send) if send else np.zeros(0, np.int32))
-        self._recv_rows = to_dev(np.concatenate(recv) if recv else np.zeros(0, np.int32))
-        if problem.count >= 2**31 or (len(problem.ids) and problem.ids.max() >= 2**31):
-            raise RuntimeError("ghost plan: particle ids beyond int32")
-        self._ids = to_dev(problem.ids)
+        self._send_rows = to_dev(np.concatenate(send))
+        self._recv_rows = to_dev(np.concatenate(recv))
+        n_send, n_recv = int(self.send_counts.sum()), int(self.recv_counts.sum())
         w = max(self.row_words, 1)
-        self._send = wp.empty((n_send, w), dtype=wp.uint32, device=device)
-        self._recv = wp.empty((n_recv, w), dtype=wp.uint32, device=device)
+        self._send = wp.empty((n_send, w), dtype=wp.uint32, device=dev)
+        self._recv = wp.empty((n_recv, w), dtype=wp.uint32, device=dev)
         # host buffers for MPI, pinned on a GPU; on the CPU too, so that the CPU's runs (the tests)
         # take the GPU's path (the copy costs the ghosts' rows only)
         staged = not self.device_buffers
-        pinned = not wp.get_device(device).is_cpu
+        pinned = not wp.get_device(dev).is_cpu
         self._send_host = wp.empty((n_send, w), dtype=wp.uint32, device="cpu", pinned=pinned) if staged else None
         self._recv_host = wp.empty((n_recv, w), dtype=wp.uint32, device="cpu", pinned=pinned) if staged else None
         rb = 4 * w
@@ -126,17 +142,33 @@ class GhostPlan:
         """Bytes this rank sends and receives per refresh."""
         return int(4 * self.row_words * (self.send_counts.sum() + self.recv_counts.sum()))
 
-    def changes(self) -> int:
-        """Owned particles of this rank whose membership changed since the plan was made (this rank only)."""
+    def changes(self) -> tuple[int, int]:
+        """(owned particles a rank needs and does not hold, owned particles now in another rank's
+        rectangle), of this rank only."""
         prob = self.problem
         if not prob.count or not len(self._owned_rows):
-            return 0
+            return 0, 0
         dec = self.decomposition
-        self._changed.zero_()
+        self._counts.zero_()
         inv = float(np.float32(1.0) / np.float32(dec.cell))
         wp.launch(kx.count_membership_changes, dim=len(self._owned_rows), device=self.device,
-                  inputs=[prob.state.particle_pos, self._owned_rows, self._code_then, self._code_map, inv, int(dec.origin[0]), int(dec.origin[1]), self._changed])
-        return int(self._changed.numpy()[0])
+                  inputs=[prob.state.particle_pos, self._owned_rows, self._col_then, self._rects, int(dec.ghost_cells), int(dec.ghost_cells + dec.skin),
+                          self.rank, inv, int(dec.origin[0]), int(dec.origin[1]), int(dec.shape[0]), int(dec.shape[1]), self._counts])
+        c = self._counts.numpy()
+        return int(c[0]), int(c[1])
+
+    def follow_owners(self) -> np.ndarray:
+        """After a refresh on a step where particles entered other ranks' rectangles: the owners
+        of the held particles from their columns now (every held particle's position is its
+        owner's), and the lists for them (collective). Returns the new owned flags."""
+        prob = self.problem
+        if prob.count:
+            dec = self.decomposition
+            owners = dec.owners(dec.columns(prob.state.particle_pos.numpy()))
+        else:
+            owners = np.zeros(0, dtype=np.int64)
+        self._lists(owners)
+        return self.owned
 
     def refresh(self):
         """Every rank's ghosts set to their owners' current values (collective)."""
@@ -155,11 +187,11 @@ class GhostPlan:
                 else:
                     wp.launch(kx.pack_words, dim=(n_send, words), device=self.device, inputs=[_view(a, words, wp.uint32), self._send_rows, at, self._send])
                 at += words
-        send, recv = self._buffers()
-        if n_send and self._send_host is not None:
-            wp.copy(self._send_host, self._send)
+            if self._send_host is not None:
+                wp.copy(self._send_host, self._send)
         if self.device is not None:
             wp.synchronize_device(self.device)
+        send, recv = self._buffers()
         self.comm.Alltoallv([send, (self._scount, self._sdispl), MPI.BYTE], [recv, (self._rcount, self._rdispl), MPI.BYTE])
         if n_recv:
             if self._recv_host is not None:

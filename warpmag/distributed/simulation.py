@@ -2,14 +2,16 @@
 
 Per step, on every rank::
 
-    membership           has any particle changed the rank that owns it or the ranks that hold it
-                         as a ghost since the last full exchange? (a device test and one all-reduce)
+    membership           does a rank need a particle it does not hold (one that came within its
+                         ghost width from beyond the skin since the last full exchange)? did a
+                         particle enter another rank's rectangle? (a device test, one all-reduce)
     no:  ghost refresh   the ghosts' rows from their owners, packed and unpacked on the device
-                         (``warpmag.distributed.ghosts``); nothing else moves
+                         (``warpmag.distributed.ghosts``); where particles changed rectangles,
+                         their new owners hold them already and take them over (a flag)
     yes: exchange        every particle's records go to its owner and, as a ghost, to every rank
-                         whose ghost columns hold it (one all-to-all through the host; migration
-                         is the same message), and the local problem is rebuilt or reloaded:
-                         owned + ghosts in id order as a single-rank Model, State and solver
+                         whose ghost columns and skin hold it (one all-to-all through the host;
+                         migration is the same message), and the local problem is rebuilt or
+                         reloaded: owned + ghosts in id order as a single-rank Model, State, solver
     step                 the solver's step over them (forces of ghosts are computed and dropped:
                          no reverse communication, as LAMMPS's GPU path with ``newton off``)
 
@@ -108,13 +110,16 @@ class DistributedSimulation(Simulation):
         comm: the MPI communicator (``warpmag.distributed.world()``).
         balance_every: steps between load checks (0: never re-partition).
         balance_threshold: re-partition when max/mean of the ranks' cost exceeds it.
-        refresh_ghosts: on steps where no particle changes the ranks that hold it, refresh only
-            the ghosts in place (the same trajectory; False: every step through the full exchange).
+        refresh_ghosts: on steps where every rank holds the particles it needs, refresh only the
+            ghosts in place (the same trajectory; False: every step through the full exchange).
+        ghost_skin: columns beyond the ghost width whose particles a full exchange sends too, so
+            that particles may move about this far before a step needs the full exchange again.
         Other arguments as :class:`~warpmag.simulation.Simulation`.
     """
 
     def __init__(self, scene, particles: int | None = None, device=None, seed: int = 0, *, comm, check_memory: bool = True,
-                 balance_every: int = 100, balance_threshold: float = 1.05, refresh_ghosts: bool = True, _initial: Snapshot | None = None):
+                 balance_every: int = 100, balance_threshold: float = 1.05, refresh_ghosts: bool = True, ghost_skin: int = 1,
+                 _initial: Snapshot | None = None):
         if not isinstance(scene, Scene):
             scene = load_scene(scene)
         if particles is not None and particles < 0:
@@ -144,7 +149,9 @@ class DistributedSimulation(Simulation):
         self._layout = RecordLayout(example)
         self.device_buffers = use_device_buffers(self.device)
         """Whether MPI reads and writes device buffers (a CUDA-aware MPI), else host buffers."""
-        self.decomposition = Decomposition.for_plate(scene.plate.size, self.column, self.ranks, ghost)
+        if ghost_skin < 0:
+            raise SceneError(f"ghost_skin: must be >= 0 columns, got {ghost_skin}")
+        self.decomposition = Decomposition.for_plate(scene.plate.size, self.column, self.ranks, ghost, skin=int(ghost_skin))
         cols = self.decomposition.columns(_initial.positions)
         self.decomposition = self.decomposition.rebalanced(self.decomposition.histogram(cols).round().astype(np.int64))
         mag = probe.stage("magnetics")
@@ -180,6 +187,8 @@ class DistributedSimulation(Simulation):
         """Steps through the full exchange."""
         self.refreshes = 0
         """Steps that only refreshed the ghosts."""
+        self.migrations = 0
+        """Refreshed steps on which particles changed owner (a flag, no exchange)."""
         self.comm_bytes = 0
         """Bytes of particle rows this rank sent and received (both paths)."""
 
@@ -256,19 +265,24 @@ class DistributedSimulation(Simulation):
         plan = self._plan
         if plan is not None:
             try:
-                changed = plan.changes()
+                changes = np.array(plan.changes(), dtype=np.int64)
             except Exception as exc:  # one rank's failure must not leave the others waiting
                 abort(self.comm, f"{type(exc).__name__}: {exc}")
-            if self.comm.allreduce(changed) == 0:
-                self._refresh_step(plan, t0)
+            missing, moved = self.comm.allreduce(changes)
+            if missing == 0:
+                self._refresh_step(plan, t0, moved > 0)
                 return
         self._exchange_step(t0)
 
-    def _refresh_step(self, plan: GhostPlan, t0: float):
-        """A step on which no particle changed the ranks that hold it: the ghosts' values are
-        refreshed in place (``warpmag.distributed.ghosts``), nothing else moves."""
+    def _refresh_step(self, plan: GhostPlan, t0: float, owners_changed: bool):
+        """A step on which every rank holds what it needs: the ghosts' values are refreshed in
+        place (``warpmag.distributed.ghosts``); where particles entered other ranks' rectangles,
+        their ownership follows (a flag), and nothing else moves."""
         try:
             plan.refresh()
+            if owners_changed:
+                self._owned = plan.follow_owners()
+                self.migrations += 1
             t1 = _time.perf_counter()
             self._step_local(self._problem)
         except Exception as exc:
