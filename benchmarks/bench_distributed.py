@@ -142,10 +142,10 @@ def worker(args) -> int:
             sim.step(args.steps)
         row["single_ms"] = t.seconds / args.steps * 1e3
         comm = comm1
-    sim = DistributedSimulation(scene, device=args.device, comm=comm, _initial=snap, balance_every=args.balance_every, refresh_ghosts=not args.no_refresh)
+    sim = DistributedSimulation(scene, device=args.device, comm=comm, _initial=snap, balance_every=args.balance_every, refresh_ghosts=not args.no_refresh, ghost_skin=args.skin)
     sim.step(2)
     c0, k0, h0 = sim.comm_s, sim.compute_s, list(sim._held)
-    e0, r0, y0 = sim.exchanges, sim.refreshes, sim.comm_bytes
+    e0, r0, y0, m0 = sim.exchanges, sim.refreshes, sim.comm_bytes, sim.migrations
     b0 = sim._cells.bytes if sim._cells is not None else 0
     comm.Barrier()
     t0 = time.perf_counter()
@@ -154,7 +154,7 @@ def worker(args) -> int:
     wall = time.perf_counter() - t0
     mine = {"exchange": (sim.comm_s - c0) / args.steps, "compute": (sim.compute_s - k0) / args.steps, "owned": sim._held[0] - h0[0], "ghosts": sim._held[1] - h0[1],
             "cell_bytes": ((sim._cells.bytes if sim._cells is not None else 0) - b0) / args.steps,
-            "row_bytes": (sim.comm_bytes - y0) / args.steps, "exchanges": sim.exchanges - e0, "refreshes": sim.refreshes - r0}
+            "row_bytes": (sim.comm_bytes - y0) / args.steps, "exchanges": sim.exchanges - e0, "refreshes": sim.refreshes - r0, "migrations": sim.migrations - m0}
     allr = comm.gather(mine, root=0)
     # the cost map of the last step, for the partition comparison
     rec = sim._records or {}
@@ -181,6 +181,8 @@ def worker(args) -> int:
         row_bytes_per_step=sum(r["row_bytes"] for r in allr),
         refreshed_steps=allr[0]["refreshes"],
         exchanged_steps=allr[0]["exchanges"],
+        owner_changes=allr[0]["migrations"],
+        skin=args.skin,
         ghost_cells=dec.ghost_cells,
         columns=list(dec.shape),
     )
@@ -201,6 +203,7 @@ def main(argv=None) -> int:
     p.add_argument("--far", default="none", choices=["none", "cells", "fft"], help="the far field (default: none, the shipped scenes' setting)")
     p.add_argument("--balance-every", type=int, default=10)
     p.add_argument("--no-refresh", action="store_true", help="every step through the full exchange (no in-place ghost refresh)")
+    p.add_argument("--skin", type=int, default=1, help="ghost skin in columns (DistributedSimulation's ghost_skin)")
     p.add_argument("--from-run", metavar="TRAJECTORY", help="compare RCB with METIS on this run's last frame for each --ranks (no MPI)")
     p.add_argument("--worker", help=argparse_hidden())
     args = p.parse_args(argv)
@@ -224,7 +227,7 @@ def main(argv=None) -> int:
         n = args.n * k if args.weak else args.n
         out = Path(f"/tmp/bench_distributed_{k}_{n}_{time.time_ns()}.json")
         cmd = [sys.executable, str(Path(__file__).resolve()), "--device", device, "--n", str(n), "--steps", str(args.steps), "--scene", args.scene,
-               "--far", args.far, "--balance-every", str(args.balance_every), "--worker", str(out)] + (["--no-refresh"] if args.no_refresh else [])
+               "--far", args.far, "--balance-every", str(args.balance_every), "--worker", str(out)] + (["--no-refresh"] if args.no_refresh else []) + ["--skin", str(args.skin)]
         if k > 1:
             cmd = [mpiexec, "-n", str(k), *cmd]
         r = subprocess.run(cmd, capture_output=True, text=True)
