@@ -20,7 +20,7 @@ from warpmag.distributed import DistributedSimulation, world  # noqa: E402
 from warpmag.simulation import Simulation  # noqa: E402
 from warpmag.state import Snapshot  # noqa: E402
 
-STEPS = {"far_fft": 40, "far_cells": 30, "far_empty": 30, "layer": 80, "wires": 60, "drift": 80, "boundary": 40, "empty_rank": 40, "corner": 60, "scaled_tapped": 60}
+STEPS = {"far_fft": 40, "far_cells": 30, "far_empty": 30, "layer": 80, "wires": 60, "drift": 80, "boundary": 40, "empty_rank": 40, "corner": 60, "crowd": 60, "scaled_tapped": 60}
 
 
 def case(name: str):
@@ -65,10 +65,12 @@ def case(name: str):
         pos[:, 0] = 0.5 * h + 0.1 * h * rng.uniform(-1.0, 1.0, 40)
         pos[:, 1] = 0.5 * h
         pos[:, 2] = scene.plate.z + np.cumsum(1.98 * axes[:, 2]) - 0.98 * axes[:, 2]
-    if name == "corner":  # a pile where the cuts of four ranks meet (the plate's centre)
+    if name in ("corner", "crowd"):  # a pile where the cuts of four ranks meet (the plate's centre)
         r = 3.0 * float(axes[:, 0].max())
         pos[:, :2] = rng.uniform(-r, r, (len(pos), 2))
         pos[:, 2] = scene.plate.z + axes[:, 2] + rng.uniform(0.0, 6.0 * float(axes[:, 2].max()), len(pos))
+    if name == "crowd":  # the pile thrown together: more candidates than the lists sized at the start hold
+        vel[:, :2] = -0.5 * pos[:, :2] / (STEPS[name] * scene.simulation.dt)
     return scene, snapshot(pos, quat, axes, vel)
 
 
@@ -112,13 +114,15 @@ def main():
         counts = comm.gather(len(sim._records["id"]) if sim._records else 0, root=0)
         first = comm.gather(sim.initial_owned, root=0)
         paths = comm.gather((sim.exchanges, sim.refreshes, sim.migrations), root=0)
-        extra = {"owned": np.asarray(counts or [0]), "initial_owned": np.asarray(first or [0]), "rebalances": np.asarray(sim.rebalances), "paths": np.asarray(paths or [(0, 0, 0)])}
+        dropped = sim._dropped_candidates()  # collective
+        extra = {"owned": np.asarray(counts or [0]), "initial_owned": np.asarray(first or [0]), "rebalances": np.asarray(sim.rebalances), "paths": np.asarray(paths or [(0, 0, 0)]), "dropped": np.asarray(dropped)}
     else:
         con = next((s for s in sim.solver.stages if s.name == "contacts"), None)
         mag = next((s for s in sim.solver.stages if s.name == "magnetics"), None)
         extra = {
             "touching": np.asarray(int(con.contact_count.numpy().sum()) if con is not None else 0),
             "near": np.asarray(int(mag.dipoles.neighbor_count.numpy().sum()) if mag is not None and mag.dipoles is not None else 0),
+            "dropped": np.asarray(sim._dropped_candidates()),
         }
     snap = sim.snapshot()
     if comm is None or comm.Get_rank() == 0:

@@ -145,6 +145,19 @@ def test_ghost_refresh_steps_repeat_the_full_exchange(reference, tmp_path):
 
 
 @needs_mpi
+def test_full_contact_lists_are_counted_on_every_rank(reference, tmp_path):
+    """A pile thrown together finds more contact candidates than the lists sized at its start
+    hold: as in a single-rank run, a rank's lists grow after the step that overflowed them, and
+    the candidates dropped meanwhile are counted over all ranks (the run's summary reports them);
+    no particle is lost."""
+    ref = reference("crowd")
+    assert ref["dropped"] > 0  # the case overflows the single-rank run's lists too
+    got = run_case("crowd", tmp_path / "k.npz", 4)
+    assert got["owned"].sum() == len(ref["pos"])
+    assert got["dropped"] > 0
+
+
+@needs_mpi
 def test_ranks_without_particles(reference, tmp_path):
     ref = reference("empty_rank")
     assert ref["touching"] > 0

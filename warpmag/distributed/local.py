@@ -67,6 +67,7 @@ class LocalProblem:
         self.solver = SolverSoftDEM(self.model, scene.simulation.dt)
         self.fields, self.index_fields = particle_fields(self.state, self.solver)
         self.axes = np.asarray(records["axes"], dtype=np.float64)
+        self._sized = False
         self._global_index: dict[str, np.ndarray] = {}
         """Index lists as global ids where they name particles not held here (a checkpoint's,
         restored on the rank that owns the particle; ``records`` returns them until a step)."""
@@ -146,13 +147,22 @@ class LocalProblem:
         return np.where(idx >= 0, self.ids[np.clip(idx, 0, len(self.ids) - 1)], -1).astype(np.int64)
 
     def step(self):
-        """One step of every local particle (the lists sized to this state first)."""
+        """One step of every local particle. The contact lists are sized to the state before the
+        problem's first step and, later, grown where a step overflowed them: the single-rank
+        run's policy (``SolverSoftDEM.advance``), whose dropped candidates are counted and
+        reported; sizing them before every step cost a grid build and a candidate pass a step."""
         if self.count == 0:
             self.state.step += 1
             return
         self._global_index = {}
-        self.solver.check_capacity(self.state)
+        self.solver.check_capacity(None if self._sized else self.state)
+        self._sized = True
         self.solver.step(self.state)
+
+    def dropped_candidates(self) -> int:
+        """Contact candidates this problem's steps dropped because a list was full."""
+        con = self.stage("contacts")
+        return con.dropped_candidates() if con is not None and self.count else 0
 
     def records(self, rows=None) -> dict:
         """The particles ``rows`` (a mask or indices; default all) as records."""

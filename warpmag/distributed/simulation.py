@@ -172,6 +172,8 @@ class DistributedSimulation(Simulation):
         """Whether steps on which no particle changes the ranks that hold it only refresh the
         ghosts (``warpmag.distributed.ghosts``) instead of going through the full exchange."""
         self._plan: GhostPlan | None = None
+        self._dropped = 0
+        """Contact candidates dropped by the local problems this rank has replaced."""
         self._resume_info = None
         self.resume_warning = None
         self._damaged_checkpoint = None
@@ -323,6 +325,7 @@ class DistributedSimulation(Simulation):
                 prob.reload(local, step, self._mag_calls)
                 self.reloads += 1
             else:
+                self._dropped += self._problem.dropped_candidates()
                 prob = LocalProblem(self.scene, local, self.device, self.max_semi_axis, self._count, step, self._mag_calls)
             self._problem, self._owned = prob, owned
             self._step_local(prob)
@@ -438,7 +441,8 @@ class DistributedSimulation(Simulation):
         return super().fidelity(snap if snap is not None else self.snapshot())
 
     def _dropped_candidates(self) -> int:
-        return 0  # each step sizes its lists to its particles before it runs
+        """Contact candidates dropped on every rank over the run (collective)."""
+        return int(self.comm.allreduce(self._dropped + self._problem.dropped_candidates()))
 
     def run(self, *args, **kw) -> DistributedRunSummary:
         s = super().run(*args, **kw)
