@@ -169,8 +169,8 @@ class DistributedSimulation(Simulation):
         self._records_cache = None
         self._mag_calls = self._problem.magnetics_calls()
         self.refresh_ghosts = bool(refresh_ghosts)
-        """Whether steps on which no particle changes the ranks that hold it only refresh the
-        ghosts (``warpmag.distributed.ghosts``) instead of going through the full exchange."""
+        """Whether steps on which every rank holds what it needs only refresh the ghosts
+        (``warpmag.distributed.ghosts``) instead of going through the full exchange."""
         self._plan: GhostPlan | None = None
         self._dropped = 0
         """Contact candidates dropped by the local problems this rank has replaced."""
@@ -192,7 +192,8 @@ class DistributedSimulation(Simulation):
         self.migrations = 0
         """Refreshed steps on which particles changed owner (a flag, no exchange)."""
         self.comm_bytes = 0
-        """Bytes of particle rows this rank sent and received (both paths)."""
+        """Bytes of particle rows this rank sent and received (both paths; a full exchange counts
+        every row it sends and receives, its own particles' included: they go through the host too)."""
 
     # ------------------------------------------------------------------ construction
 
