@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -198,6 +199,8 @@ def test_cli_run_on_ranks(tmp_path):
     assert r1.returncode == 0 and r2.returncode == 0, r2.stderr
     assert r2.stdout.count("120 particles, 20 steps") == 1  # from rank 0 alone
     assert "2 ranks: exchange" in r2.stdout
+    m = re.search(r"(\d+) of 20 steps refreshed only the ghosts \((\d+) of them moved owners\), (\d+) went through the full exchange", r2.stdout)
+    assert m and int(m[1]) + int(m[3]) == 20 and int(m[3]) >= 1, r2.stdout  # the first step is always a full exchange
     with h5py.File(tmp_path / "k1/trajectory.h5") as a, h5py.File(tmp_path / "k2/trajectory.h5") as b:
         assert np.array_equal(a["particles/filings/position/value"][:], b["particles/filings/position/value"][:])
         assert np.array_equal(a["particles/filings/moment/value"][:], b["particles/filings/moment/value"][:])

@@ -64,12 +64,18 @@ class DistributedRunSummary(RunSummary):
     imbalance: list = field(default_factory=list)
     """(step, max/mean of the ranks' measured cost) at each balance check."""
     rebalances: int = 0
+    exchanged_steps: int = 0
+    """Steps of the run through the full exchange (the others only refreshed the ghosts)."""
+    owner_changes: int = 0
+    """Refreshed steps on which particles changed owner (a flag, no exchange)."""
 
     def lines(self) -> list[str]:
         imb = [v for _, v in self.imbalance]
         out = [
             f"{self.ranks} ranks: exchange {self.comm_s:.2f} s, compute {self.compute_s:.2f} s (slowest rank), "
-            f"ghosts {100 * self.ghost_fraction:.1f} % of the particles held"
+            f"ghosts {100 * self.ghost_fraction:.1f} % of the particles held",
+            f"{self.steps - self.exchanged_steps} of {self.steps} steps refreshed only the ghosts "
+            f"({self.owner_changes} of them moved owners), {self.exchanged_steps} went through the full exchange",
         ]
         if imb:
             out.append(f"load imbalance (max/mean cost) {imb[0]:.2f} at the start, {imb[-1]:.2f} at the end, {self.rebalances} re-partitions")
@@ -446,6 +452,7 @@ class DistributedSimulation(Simulation):
         return int(self.comm.allreduce(self._dropped + self._problem.dropped_candidates()))
 
     def run(self, *args, **kw) -> DistributedRunSummary:
+        ex0, mig0 = self.exchanges, self.migrations
         s = super().run(*args, **kw)
         comm = self.comm
         held = np.array(self._held, dtype=np.float64)
@@ -461,6 +468,8 @@ class DistributedSimulation(Simulation):
             ghost_fraction=float(tot[1] / max(tot.sum(), 1.0)),
             imbalance=list(self.imbalance),
             rebalances=self.rebalances,
+            exchanged_steps=self.exchanges - ex0,
+            owner_changes=self.migrations - mig0,
         )
 
 
