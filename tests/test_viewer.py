@@ -389,9 +389,17 @@ def open_page(drv, url, timeout=30):
 
 
 def snapshot(drv) -> np.ndarray:
+    """The page's image. Where the browser took the WebGL context away (its GPU process restarted
+    under a loaded CPU, once in the suite's CI runs), the page reloads itself with the same URL
+    (test_browser_survives_a_lost_webgl_context): wait for that and take the image then."""
     from PIL import Image
 
     url = drv.execute_script("return window.warpmagViewer.snapshot()")
+    t0 = time.time()
+    while url is None and time.time() - t0 < 30:
+        time.sleep(0.2)
+        url = drv.execute_script("const V = window.warpmagViewer; return V && V.firstFrameMs !== null ? V.snapshot() : null")
+    assert url is not None, "the WebGL context stayed lost for 30 s"
     return np.asarray(Image.open(io.BytesIO(base64.b64decode(url.split(",", 1)[1]))).convert("RGB")).astype(np.int32)
 
 

@@ -562,9 +562,11 @@ function loadLines() {
 V.loadLines = loadLines;
 
 // ---- snapshot ------------------------------------------------------------------------------
-V.snapshot = () => { draw(); return canvas.toDataURL("image/png"); };
+// null while the WebGL context is lost (the image would be blank; the page reloads once it is back)
+V.snapshot = () => { if (contextLost()) return null; draw(); return canvas.toDataURL("image/png"); };
 function screenshot() {
   const url = V.snapshot();
+  if (url === null) { status("no screenshot while the WebGL context is lost; the page reloads once the browser gives it back"); return; }
   const a = document.createElement("a");
   a.href = url;
   a.download = `${V.scene.name || "warpmag"}_frame${String(V.shownFrame).padStart(5, "0")}.png`;
