@@ -11,6 +11,8 @@ a binary search of its sorted ids (-1 where it holds no such particle).
 
 import warp as wp
 
+from .math import find_sorted
+
 
 @wp.kernel
 def pack_words(src: wp.array2d(dtype=wp.uint32), rows: wp.array(dtype=wp.int32), offset: int, out: wp.array2d(dtype=wp.uint32)):
@@ -38,31 +40,12 @@ def unpack_words(msg: wp.array2d(dtype=wp.uint32), rows: wp.array(dtype=wp.int32
     dst[rows[s], w] = msg[s, offset + w]
 
 
-@wp.func
-def local_index(ids: wp.array(dtype=wp.int32), n: int, g: int):
-    """The index of id ``g`` in the sorted ``ids[:n]``, or -1."""
-    if g < 0:
-        return -1
-    lo = int(0)
-    hi = n
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if ids[mid] < g:
-            lo = mid + 1
-        else:
-            hi = mid
-    if lo < n:
-        if ids[lo] == g:
-            return lo
-    return -1
-
-
 @wp.kernel
 def unpack_index_words(msg: wp.array2d(dtype=wp.int32), rows: wp.array(dtype=wp.int32), ids: wp.array(dtype=wp.int32), n: int, offset: int,
                        dst: wp.array2d(dtype=wp.int32)):
     """dst[rows[s], w] = this rank's index of the global id msg[s, offset + w] (-1: not held here)."""
     s, w = wp.tid()
-    dst[rows[s], w] = local_index(ids, n, msg[s, offset + w])
+    dst[rows[s], w] = find_sorted(ids, n, msg[s, offset + w])  # -1 (none) is in no list of ids
 
 
 @wp.func

@@ -13,7 +13,7 @@ order a call runs it:
 3. the far field at every occupied cell from the cells outside its block, summed directly
    (``eval_far_cells_direct*``, O(M^2); the FFT on the lattice is ``kernels.lattice_fft``);
 4. with ``far_every > 1`` the device clock that says when that is due (``advance_far_clock``)
-   and the cache of the last recomputation (``store_far_cache``, ``far_cache_find``);
+   and the cache of the last recomputation (``store_far_cache``, looked up by ``math.find_sorted``);
 5. the Taylor step from the cell's point to each particle, added to its near field
    (``add_far_field``).
 
@@ -59,6 +59,7 @@ wp.set_module_options({"enable_backward": False})
 
 from .dipole import DIPOLE_R_MIN, dipole_cell_coord, dipole_cells_adjacent, dipole_field, dipole_field_gradient  # noqa: E402
 from .math import MU_0_OVER_4PI as MU0_OVER_4PI  # noqa: E402  mu0 / (4 pi) [T·m/A]
+from .math import find_sorted  # noqa: E402
 
 CELL_SOURCE_MOMENT = wp.constant(0)  # virtual dipole at sum_j (m_j·M) x_j / |M|^2 (clamped to the cell)
 CELL_SOURCE_CENTROID = wp.constant(1)  # virtual dipole at the particles' centroid (paper's centre of mass)
@@ -866,23 +867,6 @@ def store_far_cache(
         cache_out.d3[k] = cells.d3[k]
 
 
-@wp.func
-def far_cache_find(keys: wp.array[wp.int32], count: int, key: int):
-    """Index of ``key`` in the ascending ``keys[0:count]`` (bisection), -1 when it is absent."""
-    lo = int(0)
-    hi = count
-    while lo < hi:
-        mid = (lo + hi) / 2
-        if keys[mid] < key:
-            lo = mid + 1
-        else:
-            hi = mid
-    if lo < count:
-        if keys[lo] == key:
-            return lo
-    return -1
-
-
 @wp.kernel
 def add_far_field(
     # State in:
@@ -934,7 +918,7 @@ def add_far_field(
         c = cell_coord[t] - cache_lattice[0]
         nd = cache_lattice[1]
         if c[0] >= 0 and c[1] >= 0 and c[2] >= 0 and c[0] < nd[0] and c[1] < nd[1] and c[2] < nd[2]:
-            u = far_cache_find(cache_key, cache_count[0], c[0] + nd[0] * (c[1] + nd[1] * c[2]))
+            u = find_sorted(cache_key, cache_count[0], c[0] + nd[0] * (c[1] + nd[1] * c[2]))
         if u < 0:
             u = cache_particle_cell[i]
         t = u

@@ -1,4 +1,4 @@
-"""Small device helpers: ellipsoid support points and curvature, safe normalisation, a sphere Newton step.
+"""Small device helpers: ellipsoid support points and curvature, safe normalisation, a sphere Newton step, bisection of sorted keys.
 
 Quaternions are Warp's ``(x, y, z, w)``, body to world. See ``warpmag.kernels`` for all conventions.
 """
@@ -12,6 +12,23 @@ wp.set_module_options({"enable_backward": False})
 # the device's only definition of mu0 (warpmag.constants is the host's; kernels import no host code)
 MU_0_OVER_4PI = wp.constant(1.0e-7)  # mu0 / (4 pi) [T·m/A]
 MU_0 = wp.constant(4.0 * math.pi * MU_0_OVER_4PI)  # [T·m/A], the same float64 as 4.0e-7 * pi
+
+
+@wp.func
+def find_sorted(keys: wp.array[wp.int32], count: int, key: int):
+    """Index of ``key`` in the ascending ``keys[0:count]`` (bisection), -1 when it is absent."""
+    lo = int(0)
+    hi = count
+    while lo < hi:
+        mid = (lo + hi) / 2
+        if keys[mid] < key:
+            lo = mid + 1
+        else:
+            hi = mid
+    if lo < count:
+        if keys[lo] == key:
+            return lo
+    return -1
 
 
 @wp.func
