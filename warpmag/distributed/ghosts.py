@@ -81,6 +81,14 @@ class GhostPlan:
         fields, index = particle_fields(problem.state, problem.solver)
         self._layout = [(name, _words(a), name in index) for name, a in fields.items()]
         self.row_words = int(sum(w for _, w, _ in self._layout))
+        # each field as (n, words) 32-bit words, its offset in a message row (the arrays are the
+        # stages' own, allocated once with the problem: the views hold for the plan's life)
+        self._fields = []
+        at = 0
+        for name, words, is_index in self._layout:
+            if n:
+                self._fields.append((_view(fields[name], words, wp.int32 if is_index else wp.uint32), words, at, is_index))
+            at += words
         words = comm.allgather(tuple((nm, w) for nm, w, _ in self._layout) if n else None)
         if len({w for w in words if w is not None}) > 1:
             raise RuntimeError(f"ghost plan on rank {self.rank}: the ranks disagree on the row layout")
@@ -126,6 +134,8 @@ class GhostPlan:
         w = max(self.row_words, 1)
         self._send = wp.empty((n_send, w), dtype=wp.uint32, device=dev)
         self._recv = wp.empty((n_recv, w), dtype=wp.uint32, device=dev)
+        self._send_i32 = _view(self._send, w, wp.int32) if n_send else None  # the same rows, for index fields
+        self._recv_i32 = _view(self._recv, w, wp.int32) if n_recv else None
         # host buffers for MPI, pinned on a GPU; on the CPU too, so that the CPU's runs (the tests)
         # take the GPU's path (the copy costs the ghosts' rows only)
         staged = not self.device_buffers
@@ -175,18 +185,13 @@ class GhostPlan:
         from mpi4py import MPI
 
         prob = self.problem
-        fields = particle_fields(prob.state, prob.solver)[0] if prob.count else {}
         n_send, n_recv = int(self.send_counts.sum()), int(self.recv_counts.sum())
         if n_send:
-            at = 0
-            for name, words, is_index in self._layout:
-                a = fields[name]
+            for src, words, at, is_index in self._fields:
                 if is_index:
-                    wp.launch(kx.pack_index_words, dim=(n_send, words), device=self.device,
-                              inputs=[_view(a, words, wp.int32), self._send_rows, self._ids, at, _view(self._send, self.row_words, wp.int32)])
+                    wp.launch(kx.pack_index_words, dim=(n_send, words), device=self.device, inputs=[src, self._send_rows, self._ids, at, self._send_i32])
                 else:
-                    wp.launch(kx.pack_words, dim=(n_send, words), device=self.device, inputs=[_view(a, words, wp.uint32), self._send_rows, at, self._send])
-                at += words
+                    wp.launch(kx.pack_words, dim=(n_send, words), device=self.device, inputs=[src, self._send_rows, at, self._send])
             if self._send_host is not None:
                 wp.copy(self._send_host, self._send)
         if self.device is not None:
@@ -196,15 +201,11 @@ class GhostPlan:
         if n_recv:
             if self._recv_host is not None:
                 wp.copy(self._recv, self._recv_host)
-            at = 0
-            for name, words, is_index in self._layout:
-                a = fields[name]
+            for dst, words, at, is_index in self._fields:
                 if is_index:
-                    wp.launch(kx.unpack_index_words, dim=(n_recv, words), device=self.device,
-                              inputs=[_view(self._recv, self.row_words, wp.int32), self._recv_rows, self._ids, prob.count, at, _view(a, words, wp.int32)])
+                    wp.launch(kx.unpack_index_words, dim=(n_recv, words), device=self.device, inputs=[self._recv_i32, self._recv_rows, self._ids, prob.count, at, dst])
                 else:
-                    wp.launch(kx.unpack_words, dim=(n_recv, words), device=self.device, inputs=[self._recv, self._recv_rows, at, _view(a, words, wp.uint32)])
-                at += words
+                    wp.launch(kx.unpack_words, dim=(n_recv, words), device=self.device, inputs=[self._recv, self._recv_rows, at, dst])
 
     def _buffers(self):
         """The buffers MPI reads and writes: device arrays (a CUDA-aware MPI) or host copies."""
