@@ -118,7 +118,7 @@ def _bench(a, device: str, on_cpu: bool, command: str) -> int:
             print("warpmag bench: on the CPU the scaling cases run at 1e3 and 1e4 filings (--sizes to choose)", file=sys.stderr)
         results = []
         for n in sizes:
-            results.append(run_scaling_case(n, device, steps=a.steps or (5 if on_cpu else 50), density=a.density, order={"strewn": "zorder"}.get(a.order, a.order or "zorder"), sort_every=a.sort_every, from_run=a.from_run))
+            results.append(run_scaling_case(n, device, steps=a.steps or (5 if on_cpu else 50), density=a.density, order="zorder" if a.order in (None, "strewn") else a.order, sort_every=a.sort_every, from_run=a.from_run))
             results[-1]["provenance"]["command"] = command
             if a.output:  # written after every case: a later case that runs out of memory keeps the earlier ones
                 with open(a.output, "w") as f:
@@ -138,7 +138,7 @@ def _bench(a, device: str, on_cpu: bool, command: str) -> int:
     cases = [c for c in CASES if re.search(a.filter, c[0])]
     results = []
     for case, n, steps in tqdm(cases, desc="bench", unit="case", disable=a.format != "human" or len(cases) < 2, leave=False):
-        r = run_case(case, case, max(2, int(n * scale)), a.steps or steps, device, order={"zorder": "strewn"}.get(a.order, a.order or "strewn"))
+        r = run_case(case, case, max(2, int(n * scale)), a.steps or steps, device, order="strewn" if a.order in (None, "zorder") else a.order)
         r.provenance["command"] = command
         results.append(r)
         if a.format == "human":
