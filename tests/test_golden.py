@@ -68,7 +68,7 @@ CASES = {
 # first recorded at d0a9503 (unchanged through f94ddc4); regenerated for the float32 charge-pair
 # close range and the capsule prefilter's rounding bound (commit "precision where it pays"), and
 # again when strewing began to number the filings along a Z-order curve (the same filings under
-# other ids: a run from the old numbering, renumbered, agrees to 1e-8 m after 100 steps), both
+# other ids: tests/test_strew.py checks that the run is the same, renumbered, to rounding), both
 # by design (warp-lang 1.19.0, numpy 2.4.6, AMD EPYC, x86_64); see the module docstring
 GOLDEN_ENV = {"commit": "zorder strewing", "warp": "1.19.0", "numpy": "2.4.6", "machine": "x86_64", "cpu_features": "avx2,fma"}
 GOLDEN = {

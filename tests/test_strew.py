@@ -185,3 +185,29 @@ def test_filings_are_numbered_along_the_z_order_curve_the_device_sort_uses():
     # is a small fraction of the random order's
     gap = lambda p: np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1).mean()  # noqa: E731
     assert gap(pos) < 0.25 * gap(pos[np.random.default_rng(0).permutation(500)])
+
+
+def test_the_z_order_numbering_changes_ids_not_physics(monkeypatch):
+    """The same filings numbered as drawn (the permutation switched off) and in Z-order step to the
+    same state, renumbered, up to the rounding of sums taken in another order."""
+    import warpmag
+    import warpmag.strew as ws
+    from warpmag.reorder import zorder_permutation
+
+    s = load_scene("bar_magnet", overrides={"particles.count": 100, "strew.x": [-0.033, -0.027], "strew.y": [-0.003, 0.003], "strew.height": [0.03e-3, 0.3e-3]})
+    zpos, zquat, zaxes = strew(s, 100, seed=0)
+    monkeypatch.setattr(ws, "zorder_permutation", lambda p, size, cell: np.arange(len(p)))
+    pos, quat, axes = strew(s, 100, seed=0)
+    perm = zorder_permutation(pos, s.plate.size, 2.0 * axes[:, 0].max())
+    assert not np.array_equal(perm, np.arange(100))  # the numbering does change
+    for a, b in ((zpos, pos), (zquat, quat), (zaxes, axes)):
+        np.testing.assert_array_equal(a, b[perm])
+    runs = [warpmag.Simulation.from_arrays(s, p, q, a, device="cpu") for p, q, a in ((pos, quat, axes), (zpos, zquat, zaxes))]
+    for r in runs:
+        r.step(20)
+    drawn, zordered = (r.snapshot() for r in runs)
+    # measured (development CPU, 2026-12-22): equal positions and 9e-7 m/s apart in velocity after
+    # 20 steps (sums over neighbours in another order round differently); the filings move (below)
+    np.testing.assert_allclose(zordered.positions, drawn.positions[perm], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(zordered.velocities, drawn.velocities[perm], rtol=0, atol=1e-5)
+    assert np.abs(drawn.velocities).max() > 1e-2
